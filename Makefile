@@ -1,0 +1,35 @@
+# EpiDiffVO reproduction suite. `make reproduce` and `make test` create .venv from
+# environment.lock when it is absent (or older than the lock file).
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PROFILE ?= default
+
+.PHONY: reproduce test lab bench lock clean-outputs
+
+$(VENV)/.installed: environment.lock pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip>=24"
+	$(PY) -m pip install --quiet -r environment.lock
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (epidiff)" >/dev/null
+	touch $@
+
+reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (PROFILE=ci|default|paper)
+	$(PY) scripts/reproduce.py --profile $(PROFILE)
+
+test: $(VENV)/.installed  ## the test suite (what CI runs)
+	$(PY) -m pytest -q
+
+lab: $(VENV)/.installed  ## JupyterLab on the project's environment
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
+
+bench: $(VENV)/.installed  ## speed benchmarks (not tests); results under outputs/bench
+	$(PY) -m epidiff.bench.render_bench --out outputs/bench
+
+lock:  ## regenerate environment.lock from the current .venv
+	$(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//' > environment.lock
+
+clean-outputs:
+	rm -rf outputs
