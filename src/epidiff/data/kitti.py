@@ -1,0 +1,323 @@
+"""KITTI odometry reader (format-exact; SPEC section 2).
+
+Layout::
+
+    ROOT/sequences/SS/image_0/NNNNNN.png   grey left      image_2/  colour left
+    ROOT/sequences/SS/image_1/NNNNNN.png   grey right     image_3/  colour right
+    ROOT/sequences/SS/calib.txt            'P0: 12 numbers' .. 'P3:', 'Tr:' (P2, P3, Tr optional)
+    ROOT/sequences/SS/times.txt            optional, one time in seconds per frame
+    ROOT/sequences/SS/depth_0/NNNNNN.npy   optional, float32 z-depth of camera 0 (metres);
+                                           not in the real dataset, written by the renderer
+    ROOT/poses/SS.txt                      12 numbers per line: row-major 3x4 T_w_c of camera 0
+
+Choices, documented here and in the README's "Interpretations":
+
+- Rectified projection matrices are ``P_k = K [I | t_k]`` (all cameras share the rectified
+  orientation of camera 0), so ``t_k = K^-1 P_k[:, 3]`` and camera k's centre is ``-t_k`` in
+  camera-0 coordinates. The baseline is ``b = t_left[0] - t_right[0]``; for the grey pair
+  (``P0`` has zero translation, ``P1[1:, 3] = 0``) this is exactly SPEC's
+  ``b = -P1[0, 3] / P1[0, 0]``. For the colour pair both ``P2`` and ``P3`` have translations
+  (and a small z part), hence the full ``K^-1`` form relative to the left camera.
+- The ground-truth poses are those of camera 0. For ``color=True`` they are moved to camera 2
+  by conjugation, ``T_w2_c2(k) = inv(T_c0_c2) @ T_w_c0(k) @ T_c0_c2`` with
+  ``T_c0_c2 = [I | -t_2]``: relative poses are camera 2's own and the first pose stays the
+  identity. For the grey pair ``t_0 = 0`` and the poses are the file's, unchanged.
+- A poses file with more lines than images (e.g. an image excerpt of a full sequence) is
+  accepted and its first N poses used; fewer lines than images is an error.
+- Test sequences 11-21 have no public ground truth: their ``T_w_c`` is ``None``. For 00-10 a
+  missing poses file is an error.
+- Without ``times.txt`` the times are ``0.1 * i`` s (KITTI's nominal 10 Hz).
+- Depth maps (``depth_0/``) are read only when asked for (``depth=True``): KITTI's depth is
+  StereoSGBM by default (SPEC 3.4), the rendered depth is an opt-in exact alternative.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from epidiff.data.types import StereoSequence, read_image
+from epidiff.errors import ConfigError, DatasetError
+
+__all__ = [
+    "read_kitti_calib",
+    "read_kitti_poses",
+    "read_kitti_times",
+    "normalize_seq_id",
+    "load_kitti_sequence",
+    "KITTI_FRAME_RATE_HZ",
+    "FIRST_TEST_SEQUENCE",
+]
+
+KITTI_FRAME_RATE_HZ = 10.0  # nominal rate used when times.txt is absent
+FIRST_TEST_SEQUENCE = 11  # sequences >= 11 have no public ground-truth poses
+_MATRIX_KEYS = ("P0", "P1", "P2", "P3", "Tr")
+_ORTHO_TOL = 1e-3  # KITTI poses are printed with 7 significant digits
+
+
+def _parse_numbers(path: Path, lineno: int, label: str, fields: list[str]) -> np.ndarray:
+    try:
+        return np.array([float(f) for f in fields], dtype=np.float64)
+    except ValueError:
+        bad = next(f for f in fields if not _is_float(f))
+        raise DatasetError(f"{path}: line {lineno} {label}has a non-numeric value {bad!r}") from None
+
+
+def _is_float(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def read_kitti_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a KITTI odometry ``calib.txt``.
+
+    Args:
+        path: the file; lines ``KEY: v1 v2 ...``.
+
+    Returns:
+        ``{key: array}``; ``P0..P3`` and ``Tr`` as ``(3, 4)`` float64 (projection matrices in
+        pixels; ``Tr`` velodyne->camera 0, metres), any other key as a flat float64 array.
+
+    Raises:
+        DatasetError: missing file, a line without ``KEY:``, a non-numeric value, a
+            repeated key, or a matrix key without exactly 12 numbers (message names the
+            file, the line and what was expected).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: calibration file not found (expected KITTI calib.txt with P0..P3 lines)")
+    out: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        key = key.strip()
+        if not sep or not key or " " in key:
+            raise DatasetError(f"{path}: line {lineno} {line[:30]!r} is not 'KEY: numbers'")
+        if key in out:
+            raise DatasetError(f"{path}: line {lineno} repeats key {key!r}")
+        values = _parse_numbers(path, lineno, f"'{key}:' ", rest.split())
+        if key in _MATRIX_KEYS:
+            if values.size != 12:
+                raise DatasetError(f"{path}: line {lineno} '{key}:' has {values.size} numbers, expected 12")
+            values = values.reshape(3, 4)
+        if not np.all(np.isfinite(values)):
+            raise DatasetError(f"{path}: line {lineno} '{key}:' has non-finite values")
+        out[key] = values
+    return out
+
+
+def read_kitti_poses(path: str | Path) -> np.ndarray:
+    """Read a KITTI pose file: one row-major 3x4 ``T_w_c`` (12 numbers) per line.
+
+    Args:
+        path: e.g. ``ROOT/poses/06.txt``.
+
+    Returns:
+        ``(N, 4, 4)`` float64 camera-to-world poses (metres), bottom row ``[0, 0, 0, 1]``.
+
+    Raises:
+        DatasetError: missing file, no poses, a line without 12 numbers, non-numeric or
+            non-finite values, or a rotation block that is not orthonormal (to 1e-3).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: pose file not found (expected 12 numbers per line, row-major 3x4 T_w_c)")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 12:
+            raise DatasetError(f"{path}: line {lineno} has {len(fields)} numbers, expected 12 (row-major 3x4 pose)")
+        rows.append(_parse_numbers(path, lineno, "", fields))
+    if not rows:
+        raise DatasetError(f"{path}: no poses found (expected 12 numbers per line)")
+    M = np.stack(rows)
+    if not np.all(np.isfinite(M)):
+        bad = int(np.flatnonzero(~np.isfinite(M).all(axis=1))[0])
+        raise DatasetError(f"{path}: pose {bad} has non-finite values")
+    T = np.zeros((len(rows), 4, 4))
+    T[:, :3, :] = M.reshape(-1, 3, 4)
+    T[:, 3, 3] = 1.0
+    R = T[:, :3, :3]
+    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    if np.any(err > _ORTHO_TOL):
+        bad = int(np.argmax(err > _ORTHO_TOL))
+        raise DatasetError(f"{path}: pose {bad} has a non-orthonormal rotation (max |R^T R - I| = {err[bad]:.3g})")
+    return T
+
+
+def read_kitti_times(path: str | Path) -> np.ndarray:
+    """Read ``times.txt``: one time in seconds per line -> ``(N,)`` float64."""
+    path = Path(path)
+    values = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 1:
+            raise DatasetError(f"{path}: line {lineno} has {len(fields)} values, expected 1 time in seconds")
+        values.append(_parse_numbers(path, lineno, "", fields)[0])
+    return np.asarray(values, dtype=np.float64)
+
+
+def normalize_seq_id(seq: str | int) -> str:
+    """``9``, ``"9"`` or ``"09"`` -> ``"09"`` (papermill turns ``-p seq 09`` into the int 9)."""
+    if isinstance(seq, bool):
+        raise ConfigError(f"seq: expected a sequence number like 9 or '09', got {seq!r}")
+    if isinstance(seq, (int, np.integer)):
+        value = int(seq)
+    elif isinstance(seq, str) and seq.strip().isdigit():
+        value = int(seq.strip())
+    else:
+        raise ConfigError(f"seq: expected a sequence number like 9 or '09', got {seq!r}")
+    if value < 0:
+        raise ConfigError(f"seq: expected a non-negative sequence number, got {seq!r}")
+    return f"{value:02d}"
+
+
+def _list_pngs(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: image folder not found (expected NNNNNN.png files)")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".png" and not p.name.startswith("."))
+    if not files:
+        raise DatasetError(f"{folder}: no .png images found")
+    return files
+
+
+def _camera_translation(P: np.ndarray) -> np.ndarray:
+    """``t = K^-1 P[:, 3]`` for a rectified ``P = K [I | t]`` (metres, camera-0 axes)."""
+    return np.linalg.solve(P[:, :3], P[:, 3])
+
+
+def load_kitti_sequence(
+    root: str | Path, seq: str | int, color: bool = False, n_frames: int | None = None, depth: bool = False
+) -> StereoSequence:
+    """Load one KITTI odometry sequence (images lazily, calibration and poses eagerly).
+
+    Args:
+        root: dataset root holding ``sequences/`` and ``poses/``.
+        seq: sequence id, int ``9`` or string ``"09"``.
+        color: ``False``: grey pair ``image_0/1`` with ``P0/P1``; ``True``: colour pair
+            ``image_2/3`` with ``P2/P3`` (poses moved to camera 2, see module docstring).
+        n_frames: keep only the first ``n_frames`` frames (``None``: all).
+        depth: also expose ``depth_0/NNNNNN.npy`` (camera-0 depth, rendered datasets only) as
+            ``depth_paths``; only with ``color=False``.
+
+    Returns:
+        StereoSequence with ``layout="kitti"``, ``K = P_left[:, :3]`` (contiguous float64),
+        ``baseline_m`` in metres, ``T_w_c`` ``(N, 4, 4)`` or ``None`` (test sequences 11-21
+        without a poses file), ``times`` ``(N,)`` seconds, ``image_size`` ``(H, W)``.
+
+    Raises:
+        ConfigError: bad ``seq`` or ``n_frames``, or ``depth=True`` with ``color=True``.
+        DatasetError: a missing folder or file, malformed calibration/poses/times, fewer
+            poses or times than images, left/right image lists that differ, or first
+            left/right images that do not decode or differ in size (names the path).
+    """
+    sid = normalize_seq_id(seq)
+    if depth and color:
+        raise ConfigError("depth: depth_0/ is camera 0's depth; it cannot be used with color=True")
+    root = Path(root)
+    seq_dir = root / "sequences" / sid
+    if not seq_dir.is_dir():
+        raise DatasetError(
+            f"{seq_dir}: sequence folder not found (expected ROOT/sequences/{sid}/ with image_0, image_1, calib.txt)"
+        )
+    left_name, right_name, kl, kr = ("image_2", "image_3", "P2", "P3") if color else ("image_0", "image_1", "P0", "P1")
+    left = _list_pngs(seq_dir / left_name)
+    right = _list_pngs(seq_dir / right_name)
+    if len(right) != len(left):
+        raise DatasetError(
+            f"{seq_dir / right_name}: {len(right)} images, expected {len(left)} like {seq_dir / left_name}"
+        )
+    for pl, pr in zip(left, right):
+        if pl.name != pr.name:
+            raise DatasetError(f"{pr}: right image name differs from left image {pl.name!r} at the same position")
+
+    calib_path = seq_dir / "calib.txt"
+    calib = read_kitti_calib(calib_path)
+    for key in (kl, kr):
+        if key not in calib:
+            raise DatasetError(
+                f"{calib_path}: no '{key}:' line (found {sorted(calib)}), needed for {left_name}/{right_name}"
+            )
+    P_l, P_r = calib[kl], calib[kr]
+    K = np.ascontiguousarray(P_l[:, :3], dtype=np.float64)
+    if not np.allclose(P_r[:, :3], K, rtol=1e-6, atol=1e-9):
+        raise DatasetError(f"{calib_path}: '{kl}:' and '{kr}:' have different K = P[:, :3]; expected a rectified pair")
+    t_l, t_r = _camera_translation(P_l), _camera_translation(P_r)
+    baseline = float(t_l[0] - t_r[0])
+    if not baseline > 0:
+        raise DatasetError(
+            f"{calib_path}: baseline from '{kl}:'/'{kr}:' is {baseline} m, expected > 0 (right camera at +x)"
+        )
+
+    n_all = len(left)
+    pose_path = root / "poses" / f"{sid}.txt"
+    T_w_c: np.ndarray | None
+    if pose_path.is_file():
+        T_w_c = read_kitti_poses(pose_path)
+        if len(T_w_c) < n_all:
+            raise DatasetError(
+                f"{pose_path}: {len(T_w_c)} poses, expected at least {n_all} (one per image in {seq_dir / left_name})"
+            )
+        T_w_c = T_w_c[:n_all]
+        T_c0_cl = np.eye(4)
+        T_c0_cl[:3, 3] = -t_l
+        if np.any(t_l != 0):
+            T_w_c = np.linalg.inv(T_c0_cl) @ T_w_c @ T_c0_cl
+    elif int(sid) >= FIRST_TEST_SEQUENCE:
+        T_w_c = None
+    else:
+        raise DatasetError(f"{pose_path}: pose file not found (sequences 00-10 have ground truth)")
+
+    times_path = seq_dir / "times.txt"
+    if times_path.is_file():
+        times = read_kitti_times(times_path)
+        if len(times) < n_all:
+            raise DatasetError(f"{times_path}: {len(times)} times, expected at least {n_all} (one per image)")
+        times = times[:n_all]
+    else:
+        times = np.arange(n_all, dtype=np.float64) / KITTI_FRAME_RATE_HZ
+
+    depth_paths = None
+    if depth:
+        depth_dir = seq_dir / "depth_0"
+        if not depth_dir.is_dir():
+            raise DatasetError(f"{depth_dir}: depth folder not found (depth=True expects NNNNNN.npy per image)")
+        depth_paths = [depth_dir / (p.stem + ".npy") for p in left]
+        for p in depth_paths:
+            if not p.is_file():
+                raise DatasetError(f"{p}: depth map not found (expected one per image in {seq_dir / left_name})")
+
+    img_l = read_image(left[0], color=False)
+    read_image(right[0], color=False, expected_size=img_l.shape[:2])
+    image_size = (int(img_l.shape[0]), int(img_l.shape[1]))
+
+    if n_frames is None:
+        n = n_all
+    elif isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= n_all:
+        raise ConfigError(
+            f"n_frames: expected an int in 1..{n_all} (images in {seq_dir / left_name}) or None, got {n_frames!r}"
+        )
+    else:
+        n = int(n_frames)
+    return StereoSequence(
+        name=f"kitti/{sid}" + ("/color" if color else ""),
+        root=seq_dir,
+        left_paths=left[:n],
+        right_paths=right[:n],
+        depth_paths=None if depth_paths is None else depth_paths[:n],
+        K=K,
+        baseline_m=baseline,
+        T_w_c=None if T_w_c is None else T_w_c[:n],
+        times=times[:n],
+        image_size=image_size,
+        layout="kitti",
+    )
