@@ -1,0 +1,1 @@
+"""Evaluation: metrics (eval.metrics), pipelines and tables; import the submodules directly."""
