@@ -1,0 +1,12 @@
+# ci: tiny and fast (CI and tests). Rendered data, small images, few frames.
+out_dir: outputs/ci/01_data_prep
+root: outputs/ci/data
+render_height: 160
+render_width: 512
+render_frames_eval: 12
+render_frames_train: 6
+render_frames_tartanair: 10
+max_baseline: 2
+check_pairs: 4
+depth_cache: outputs/ci/cache/sgbm
+sgbm_num_disparities: 64

@@ -1,0 +1,11 @@
+out_dir: outputs/ci/05_eval_kitti
+kitti_root: outputs/ci/data/kitti
+n_frames: 12
+matcher_ckpt: outputs/ci/02_train_matcher/matcher.pt
+ddpm_ckpt: outputs/ci/03_train_ddpm/ddpm.pt
+graph_ckpt: outputs/ci/04_train_graph_svd/graph.pt
+dsac_ckpt: outputs/ci/04_train_graph_svd/dsac.pt
+dfm_ckpt: outputs/ci/04_train_graph_svd/dfm.pt
+depth_cache: outputs/ci/cache/sgbm
+sgbm_num_disparities: 64
+table_out: outputs/ci/05_eval_kitti/table1_kitti

@@ -1,0 +1,7 @@
+out_dir: outputs/default/05_eval_kitti
+kitti_root: data/rendered/kitti
+seq: "09"
+n_frames: 100
+scale: stereo
+methods: all
+table_out: figures/table1_kitti

@@ -1,0 +1,87 @@
+"""Per-frame depth of the left camera: the dataset's own depth, or cached StereoSGBM depth.
+
+SPEC 3.4: TartanAir and the rendered data carry depth; for KITTI the depth is StereoSGBM on the
+rectified pair with hole filling, ``z = f b / d``. SGBM depth is cached as float32 ``.npy``
+files (one per frame, written atomically) so notebooks 01-06 compute it once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..errors import DatasetError
+from ..geometry.stereo import SGBMConfig, depth_from_disparity, sgbm_disparity
+from ..io.atomic import atomic_save_npy
+from .types import StereoSequence
+
+
+class DepthProvider:
+    """``provider(i) -> float32 (H, W)`` depth in metres of frame ``i`` (NaN where unknown).
+
+    Args:
+        seq: the sequence.
+        source: ``"auto"`` (dataset depth when present, else SGBM), ``"dataset"`` or ``"sgbm"``.
+        cache_dir: folder for cached SGBM depth (``None``: no cache).
+        sgbm: StereoSGBM parameters.
+    """
+
+    def __init__(self, seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None,
+                 sgbm: SGBMConfig | None = None) -> None:
+        if source not in ("auto", "dataset", "sgbm"):
+            raise DatasetError(f"depth source: expected 'auto', 'dataset' or 'sgbm', got {source!r}")
+        has_depth = seq.depth_paths is not None
+        if source == "auto":
+            source = "dataset" if has_depth else "sgbm"
+        if source == "dataset" and not has_depth:
+            raise DatasetError(f"{seq.root}: depth source 'dataset' requested but the sequence has no depth files")
+        if source == "sgbm" and seq.right_paths is None:
+            raise DatasetError(f"{seq.root}: SGBM depth needs right images, and this sequence has none")
+        self.seq = seq
+        self.source = source
+        self.sgbm = sgbm or SGBMConfig()
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+
+    def _cache_path(self, i: int) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        return self.cache_dir / f"{Path(self.seq.left_paths[i]).stem}.npy"
+
+    def __call__(self, i: int) -> np.ndarray:
+        if self.source == "dataset":
+            return self.seq.load_depth(i)
+        path = self._cache_path(i)
+        if path is not None and path.is_file():
+            return np.load(path)
+        disp = sgbm_disparity(self.seq.load_left(i), self.seq.load_right(i), self.sgbm)
+        depth = depth_from_disparity(disp, float(self.seq.K[0, 0]), self.seq.baseline_m).astype(np.float32)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_save_npy(path, depth)
+        return depth
+
+    def warm(self, n: int | None = None, progress: bool = True) -> None:
+        """Compute and cache the depth of frames ``0..n-1`` (all by default); no-op for dataset depth."""
+        if self.source == "dataset" or self.cache_dir is None:
+            return
+        for i in tqdm(range(len(self.seq) if n is None else n), desc=f"{self.seq.name}: SGBM depth",
+                      disable=not progress):
+            p = self._cache_path(i)
+            if p is None or not p.is_file():
+                self(i)
+
+
+def depth_cache_dir(cache_root: str | Path, seq: StereoSequence, sgbm: SGBMConfig | None = None) -> Path:
+    """A cache folder unique to this sequence's files and the SGBM parameters.
+
+    The key hashes the sequence's absolute root and the SGBM configuration, so the rendered and
+    the real sequence "09", or two SGBM settings, never share cached depth.
+    """
+    cfg = dataclasses.asdict(sgbm or SGBMConfig())
+    key = json.dumps({"root": str(Path(seq.root).resolve()), "sgbm": cfg}, sort_keys=True, default=str)
+    return Path(cache_root) / f"{seq.name}-{hashlib.sha1(key.encode()).hexdigest()[:10]}"

@@ -1,0 +1,93 @@
+"""Dataset preparation of notebook 01: render the embedded default, open and index roots.
+
+``dataset`` is one of ``"render"`` (the embedded default: ``root/kitti`` in KITTI layout with
+sequences 00-10 and ``root/tartanair`` in TartanAir layout), ``"kitti"`` or ``"tartanair"`` (a real
+root in the original layout).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from ..errors import ConfigError, DatasetError
+from ..io.atomic import atomic_save_json
+from .kitti import load_kitti_sequence, normalize_seq_id
+from .pairs import build_pair_index
+from .tartanair import load_tartanair_trajectory
+from .types import StereoSequence
+
+DATASETS = ("render", "kitti", "tartanair")
+KITTI_SEQS = tuple(f"{i:02d}" for i in range(11))
+#: KITTI sequences used for training (the paper: 00-08; 09 is the test sequence).
+KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
+
+
+def _check_dataset(dataset: str) -> None:
+    if dataset not in DATASETS:
+        raise ConfigError(f"dataset: expected one of {DATASETS}, got {dataset!r}")
+
+
+def render_default_dataset(root: str | Path, eval_seq: str, kitti_eval, kitti_train, tartanair,
+                           env: str = "neighborhood", difficulty: str = "Easy", traj: str = "P000") -> dict:
+    """Render KITTI-layout sequences 00-10 (``eval_seq`` with ``kitti_eval``'s length, the others
+    with ``kitti_train``'s) and one TartanAir-layout trajectory. Finished sequences with the same
+    configuration are skipped by the renderer.
+
+    Returns:
+        ``{"kitti": Path, "tartanair": Path}`` roots.
+    """
+    from .render import render_kitti_layout, render_tartanair_layout
+
+    root = Path(root)
+    eval_seq = normalize_seq_id(eval_seq)
+    others = tuple(s for s in KITTI_SEQS if s != eval_seq)
+    render_kitti_layout(root / "kitti", seqs=others, cfg=kitti_train)
+    render_kitti_layout(root / "kitti", seqs=(eval_seq,), cfg=kitti_eval)
+    ta = render_tartanair_layout(root / "tartanair", cfg=tartanair, env=env, difficulty=difficulty, traj=traj)
+    return {"kitti": root / "kitti", "tartanair": Path(ta)}
+
+
+def open_sequence(dataset: str, root: str | Path, seq: str | int = "09", env: str = "neighborhood",
+                  difficulty: str = "Easy", traj: str | int = "P000", n_frames: int | None = None) -> StereoSequence:
+    """The sequence notebook 01 checks: KITTI ``seq`` for "render" and "kitti", else the trajectory."""
+    _check_dataset(dataset)
+    root = Path(root)
+    if dataset == "tartanair":
+        return load_tartanair_trajectory(root, env, difficulty, traj, n_frames=n_frames)
+    return load_kitti_sequence(root / "kitti" if dataset == "render" else root, seq, n_frames=n_frames)
+
+
+def kitti_training_sequences(root: str | Path, seqs=KITTI_TRAIN_SEQS) -> list[StereoSequence]:
+    """The KITTI-layout training sequences present under ``root`` (with poses)."""
+    root = Path(root)
+    out = []
+    for s in seqs:
+        if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file():
+            out.append(load_kitti_sequence(root, s))
+    if not out:
+        raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(seqs)} (sequences/SS with poses/SS.txt)")
+    return out
+
+
+def training_sequences(dataset: str, root: str | Path, env: str = "neighborhood", difficulty: str = "Easy",
+                       traj: str | int = "P000") -> list[StereoSequence]:
+    """Training sequences: KITTI layouts 00-08 (those present), or the one TartanAir trajectory."""
+    _check_dataset(dataset)
+    root = Path(root)
+    if dataset == "tartanair":
+        return [load_tartanair_trajectory(root, env, difficulty, traj)]
+    return kitti_training_sequences(root / "kitti" if dataset == "render" else root)
+
+
+def save_pair_index(seqs: list[StereoSequence], max_baseline: int, out_path: str | Path) -> dict:
+    """Build and save the training pair index (rows ``seq_idx, i, j`` with ``1 <= j - i <= B``).
+
+    Saved as JSON: ``{"sequences": [{"name", "root", "frames"}], "max_baseline", "n_pairs",
+    "pairs": [[seq_idx, i, j], ...]}``; the same dict is returned.
+    """
+    index = build_pair_index([len(s) for s in seqs], max_baseline)
+    rec = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s in seqs],
+           "max_baseline": int(max_baseline), "n_pairs": int(len(index)), "pairs": index.tolist()}
+    atomic_save_json(out_path, rec)
+    return rec

@@ -1,0 +1,106 @@
+"""Build the parts of a row (matcher, refiner, estimator) from names and checkpoint paths.
+
+Learned parts come from the training notebooks; a missing checkpoint stops the evaluation with a
+message naming the notebook that writes it (SPEC section 6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from ..errors import ConfigError
+from ..estimators import make_estimator
+from ..matchers.base import make_matcher
+from .methods import parse_method
+
+#: Learned parts: name -> (checkpoint parameter, notebook that trains it).
+LEARNED = {
+    "Sparse Epi Matcher": ("matcher_ckpt", "notebooks/02_train_matcher.ipynb"),
+    "DDPM": ("ddpm_ckpt", "notebooks/03_train_ddpm.ipynb"),
+    "GraphDiffSVD": ("graph_ckpt", "notebooks/04_train_graph_svd.ipynb"),
+    "DSAC": ("dsac_ckpt", "notebooks/04_train_graph_svd.ipynb"),
+    "DFM": ("dfm_ckpt", "notebooks/04_train_graph_svd.ipynb"),
+}
+
+
+@dataclass(frozen=True)
+class PartsConfig:
+    """Checkpoint paths (the notebook parameters of the same names) and the device."""
+
+    matcher_ckpt: str | None = None
+    ddpm_ckpt: str | None = None
+    graph_ckpt: str | None = None
+    dsac_ckpt: str | None = None
+    dfm_ckpt: str | None = None
+    device: str = "cpu"
+
+    def checkpoint(self, part: str) -> Path:
+        """The checkpoint of a learned part; ConfigError naming the notebook when it is missing."""
+        param, notebook = LEARNED[part]
+        value = getattr(self, param)
+        if not value or not Path(value).is_file():
+            raise ConfigError(
+                f"{param}: checkpoint {value!r} for '{part}' not found; it is written by {notebook} "
+                f"(`make reproduce` runs it), or pass -p {param} /path/to/checkpoint.pt"
+            )
+        return Path(value)
+
+
+def _registries():
+    from .. import matchers  # noqa: F401  (importing the package registers its matchers)
+    from ..estimators import ESTIMATORS
+    from ..matchers.base import MATCHERS
+
+    return MATCHERS, ESTIMATORS
+
+
+def implemented(part: str, kind: str) -> bool:
+    """Whether this version of the library has the part (``kind``: matcher/refiner/estimator)."""
+    matchers, estimators = _registries()
+    table = {"matcher": matchers, "estimator": estimators, "refiner": REFINERS}[kind]
+    return part in table
+
+
+def split_available(rows: Iterable[str]) -> tuple[list[str], list[str]]:
+    """Rows whose every part exists in this library version, and the rest."""
+    ok, missing = [], []
+    for name in rows:
+        s = parse_method(name)
+        has = implemented(s.matcher, "matcher") and implemented(s.estimator, "estimator") and (
+            s.refiner is None or implemented(s.refiner, "refiner"))
+        (ok if has else missing).append(name)
+    return ok, missing
+
+
+#: Refiner constructors, filled by the refiner modules (``name -> factory(ckpt, device)``).
+REFINERS: dict = {}
+
+
+class Parts:
+    """Factories handed to :func:`epidiff.eval.pipeline.evaluate_sequence`."""
+
+    def __init__(self, cfg: PartsConfig) -> None:
+        self.cfg = cfg
+        self._matchers, self._estimators = _registries()
+
+    def matcher(self, name: str):
+        if name not in self._matchers:
+            raise ConfigError(f"methods: unknown matcher {name!r}; known: {sorted(self._matchers)}")
+        kwargs = {"device": self.cfg.device} if name in LEARNED or name == "XFeat" else {}
+        if name in LEARNED:
+            kwargs["checkpoint"] = str(self.cfg.checkpoint(name))
+        return make_matcher(name, **kwargs)
+
+    def refiner(self, name: str):
+        if name not in REFINERS:
+            raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
+        return REFINERS[name](checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+
+    def estimator(self, name: str):
+        if name not in self._estimators:
+            raise ConfigError(f"methods: unknown estimator {name!r}; known: {sorted(self._estimators)}")
+        if name in LEARNED:
+            return make_estimator(name, checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+        return make_estimator(name)

@@ -1,0 +1,128 @@
+"""Data-check, per-pair error and trajectory figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg", force=False)
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ..io.atomic import atomic_write  # noqa: E402
+
+
+def save_figure(fig: plt.Figure, path: str | Path, formats: Sequence[str] = ("png", "pdf"), dpi: int = 130) -> list[Path]:
+    """Save ``fig`` as ``path`` with each suffix in ``formats`` (atomically) and close it."""
+    base = Path(path)
+    base.parent.mkdir(parents=True, exist_ok=True)
+    out = []
+    for fmt in formats:
+        p = base.with_suffix(f".{fmt}")
+        with atomic_write(p, mode="wb") as fh:
+            fig.savefig(fh, format=fmt, dpi=dpi, bbox_inches="tight")
+        out.append(p)
+    plt.close(fig)
+    return out
+
+
+def _epiline_segments(lines: np.ndarray, width: int) -> np.ndarray:
+    """Endpoints (N, 2, 2) of lines ``a x + b y + c = 0`` across an image of ``width`` pixels."""
+    a, b, c = lines[:, 0], lines[:, 1], lines[:, 2]
+    b = np.where(np.abs(b) < 1e-12, 1e-12, b)
+    xs = np.array([0.0, width - 1.0])
+    ys = -(a[:, None] * xs[None] + c[:, None]) / b[:, None]
+    return np.stack([np.broadcast_to(xs, ys.shape), ys], axis=-1)
+
+
+def plot_data_check(left: np.ndarray, right: np.ndarray, depth: np.ndarray | None, img_j: np.ndarray,
+                    x0: np.ndarray, x1: np.ndarray, F_gt: np.ndarray, title: str, n_lines: int = 40) -> plt.Figure:
+    """Stereo pair, depth, and ground-truth epipolar lines (of frame i's matches) over frame j.
+
+    Args:
+        left, right: frame i's stereo pair, uint8 (H, W).
+        depth: frame i's depth (H, W) in metres, NaN unknown (``None``: panel says so).
+        img_j: frame j's left image.
+        x0, x1: (N, 2) matches i -> j in pixels.
+        F_gt: (3, 3) ground-truth fundamental matrix, ``x1^T F x0 = 0``.
+    """
+    fig, ax = plt.subplots(2, 2, figsize=(13, 6.5))
+    ax[0, 0].imshow(left, cmap="gray")
+    ax[0, 0].set_title("left (frame i)")
+    ax[0, 1].imshow(right, cmap="gray")
+    ax[0, 1].set_title("right (frame i)")
+    if depth is not None:
+        im = ax[1, 0].imshow(depth, cmap="magma_r", vmin=0, vmax=np.nanpercentile(depth, 95))
+        fig.colorbar(im, ax=ax[1, 0], fraction=0.03, label="depth (m)")
+        ax[1, 0].set_title(f"depth (valid {np.isfinite(depth).mean():.0%})")
+    else:
+        ax[1, 0].text(0.5, 0.5, "no depth", ha="center", transform=ax[1, 0].transAxes)
+    ax[1, 1].imshow(img_j, cmap="gray")
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(x0), size=min(n_lines, len(x0)), replace=False) if len(x0) else np.zeros(0, int)
+    if len(pick):
+        lines = (F_gt @ np.c_[x0[pick], np.ones(len(pick))].T).T
+        for seg in _epiline_segments(lines, img_j.shape[1]):
+            ax[1, 1].plot(seg[:, 0], seg[:, 1], "-", lw=0.6, color="lime", alpha=0.8)
+        ax[1, 1].plot(x1[pick, 0], x1[pick, 1], "o", ms=3, color="red")
+    ax[1, 1].set_xlim(0, img_j.shape[1])
+    ax[1, 1].set_ylim(img_j.shape[0], 0)
+    ax[1, 1].set_title("frame j: GT epipolar lines of matches (green) and matched points (red)")
+    for a in ax.ravel():
+        a.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_per_pair_errors(per_pair: Sequence[Mapping], keys: Sequence[str] = ("RRE_deg", "RTE_m", "Sampson_gt_px2"),
+                         title: str = "") -> plt.Figure:
+    """Per-pair error of every row (one panel per metric; failures marked with x)."""
+    methods = list(dict.fromkeys(r["method"] for r in per_pair))
+    fig, ax = plt.subplots(len(keys), 1, figsize=(11, 2.6 * len(keys)), sharex=True, squeeze=False)
+    for m in methods:
+        rs = [r for r in per_pair if r["method"] == m]
+        i = np.array([r["i"] for r in rs])
+        for a, k in zip(ax[:, 0], keys):
+            v = np.array([np.nan if r[k] is None else r[k] for r in rs], float)
+            (line,) = a.plot(i, v, "-", lw=1, label=m)
+            bad = np.array([not r["ok"] for r in rs])
+            if bad.any():
+                a.plot(i[bad], np.zeros(bad.sum()), "x", color=line.get_color())
+    for a, k in zip(ax[:, 0], keys):
+        a.set_ylabel(k)
+        a.grid(alpha=0.3)
+        if k.startswith("Sampson") or k.startswith("RRE"):
+            a.set_yscale("log")
+    ax[-1, 0].set_xlabel("pair start frame i")
+    ax[0, 0].legend(fontsize=7, ncol=2)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectories(T_gt: np.ndarray, trajs: Mapping[str, np.ndarray], title: str = "") -> plt.Figure:
+    """(a) X-Z plane (top view, camera frame of the first pose) and (b) 3-D, every row vs GT."""
+    fig = plt.figure(figsize=(13, 5.5))
+    a2 = fig.add_subplot(1, 2, 1)
+    a3 = fig.add_subplot(1, 2, 2, projection="3d")
+    for name, T in [("ground truth", T_gt), *trajs.items()]:
+        p = T[:, :3, 3]
+        style = dict(lw=2.2, color="k") if name == "ground truth" else dict(lw=1)
+        a2.plot(p[:, 0], p[:, 2], label=name, **style)
+        a3.plot(p[:, 0], p[:, 2], -p[:, 1], **style)
+    a2.set_xlabel("x (m)")
+    a2.set_ylabel("z (m)")
+    a2.set_aspect("equal", adjustable="datalim")
+    a2.grid(alpha=0.3)
+    a2.set_title("(a) X-Z plane")
+    a2.legend(fontsize=7)
+    a3.set_xlabel("x (m)")
+    a3.set_ylabel("z (m)")
+    a3.set_zlabel("up = -y (m)")
+    a3.set_title("(b) 3-D")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
