@@ -1,0 +1,9 @@
+out_dir: outputs/ci/06_eval_tartanair
+tartanair_root: outputs/ci/data/tartanair
+n_frames: 10
+matcher_ckpt: outputs/ci/02_train_matcher/matcher.pt
+ddpm_ckpt: outputs/ci/03_train_ddpm/ddpm.pt
+graph_ckpt: outputs/ci/04_train_graph_svd/graph.pt
+dsac_ckpt: outputs/ci/04_train_graph_svd/dsac.pt
+dfm_ckpt: outputs/ci/04_train_graph_svd/dfm.pt
+table_out: outputs/ci/06_eval_tartanair/table2_tartanair

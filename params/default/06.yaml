@@ -1,0 +1,9 @@
+out_dir: outputs/default/06_eval_tartanair
+tartanair_root: data/rendered/tartanair
+env: neighborhood
+difficulty: Easy
+traj: P000
+n_frames: 100
+scale: stereo
+methods: all
+table_out: figures/table2_tartanair

@@ -1,0 +1,4 @@
+out_dir: outputs/paper/07_figures
+profile: paper
+outputs_root: outputs/paper
+figures_dir: figures/paper_profile
