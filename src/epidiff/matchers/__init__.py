@@ -7,6 +7,8 @@ module and import that module here.
 
 from .base import MATCHERS, Correspondences, Matcher, check_image, make_matcher, register_matcher
 from .sift import SiftConfig, SiftFeatures, SiftMatcher
+from . import epi  # noqa: E402,F401  registers "Sparse Epi Matcher" (its model imports are lazy)
+from . import xfeat  # noqa: E402,F401  registers "XFeat" (the wheel is imported when the matcher is built)
 
 __all__ = [
     "MATCHERS",

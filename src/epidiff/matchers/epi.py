@@ -1,0 +1,218 @@
+"""The Sparse Epi Matcher as a matcher (SPEC 3.1), registered as "Sparse Epi Matcher".
+
+Images of any size are resized to the network resolution (``image_hw``, default 480 x 640,
+per-axis scale as :func:`epidiff.data.resize.resize_image_and_K`), matched by
+:class:`epidiff.models.matcher.SparseEpiMatcher` and the keypoints mapped back to ORIGINAL
+pixels with :func:`epidiff.data.resize.keypoints_to_original` (SPEC 1). Inference runs under
+``torch.inference_mode`` on the configured device.
+
+Layering: this module sits in ``matchers`` but wraps a model of ``models`` and reads
+checkpoints of ``train``; those imports happen inside the functions that need them, so that
+importing :mod:`epidiff.matchers` never pulls the model or training code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping
+
+import cv2
+import numpy as np
+import torch
+
+from ..config import from_dict
+from ..data.resize import keypoints_to_original, resize_image_and_K
+from ..errors import CheckpointError, ConfigError
+from ..paths import resolve
+from .base import Correspondences, check_image, register_matcher
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
+
+__all__ = ["EpiMatcherConfig", "EpiFeatures", "SparseEpiMatcherRunner", "load_sparse_epi_matcher"]
+
+
+@dataclass(frozen=True)
+class EpiMatcherConfig:
+    """Parameters of the "Sparse Epi Matcher" matcher.
+
+    Attributes:
+        checkpoint: a training checkpoint of :mod:`epidiff.train` or a plain ``torch.save``
+            dict ``{"model": state_dict, "config": SparseEpiMatcherConfig fields}``; relative
+            paths are relative to the repository root. ``None``: an untrained model (random
+            initialisation with ``seed``), the "untrained" reference.
+        model: :class:`SparseEpiMatcherConfig` fields overriding those of the checkpoint (e.g.
+            ``tau``, ``top_k``, ``sinkhorn_iters``); with ``checkpoint=None`` the configuration of
+            the untrained model. Fields that change the weights' shapes make loading fail.
+        device: torch device string the model runs on ("cpu", "cuda", "cuda:1").
+        grey: convert RGB input to grey (cv2) before matching, as the KITTI grey cameras.
+        min_score: drop matches whose patch cosine similarity is below this (-1 keeps all).
+        return_descriptors: put the unit fine descriptors in ``desc0`` / ``desc1``.
+        seed: seed of the random initialisation when ``checkpoint`` is None.
+    """
+
+    checkpoint: str | None = None
+    model: Mapping[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
+    grey: bool = True
+    min_score: float = -1.0
+    return_descriptors: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, Mapping):
+            raise ConfigError(f"EpiMatcherConfig.model: expected a mapping, got {type(self.model).__name__}")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigError(f"EpiMatcherConfig.device: {self.device!r} is not a torch device ({exc})") from None
+
+
+def _plain_config(cfg_dict: Any, path: Path) -> "SparseEpiMatcherConfig":
+    from ..models.matcher import SparseEpiMatcherConfig
+
+    if not isinstance(cfg_dict, Mapping):
+        raise CheckpointError(f"{path}: 'config' must be a dict of SparseEpiMatcherConfig fields")
+    try:
+        return from_dict(SparseEpiMatcherConfig, cfg_dict)
+    except ConfigError as exc:
+        raise CheckpointError(f"{path}: bad matcher config ({exc})") from exc
+
+
+def load_sparse_epi_matcher(
+    checkpoint: str | Path | None, overrides: Mapping[str, Any] | None = None, seed: int = 0
+) -> "SparseEpiMatcher":
+    """Build a :class:`SparseEpiMatcher` from a checkpoint, strictly (CPU, ``eval()`` mode).
+
+    Args:
+        checkpoint: training checkpoint (``format == "epidiff-train-checkpoint"``; the model is
+            rebuilt by its task with :func:`epidiff.train.checkpoint.load_model_from_checkpoint`)
+            or a plain dict file with ``model`` and ``config``; ``None``: random initialisation.
+        overrides: configuration fields replacing the stored ones.
+        seed: torch seed of the random initialisation (``checkpoint=None`` only).
+
+    Raises:
+        CheckpointError: the file is missing, unreadable, or its weights do not fit.
+    """
+    from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
+
+    overrides = dict(overrides or {})
+    if checkpoint is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return SparseEpiMatcher(from_dict(SparseEpiMatcherConfig, overrides)).eval()
+    path = resolve(checkpoint)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: Sparse Epi Matcher checkpoint not found")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure means an unusable file
+        raise CheckpointError(f"{path}: cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{path}: expected a dict, got {type(raw).__name__}")
+    from ..train.checkpoint import FORMAT, load_model_from_checkpoint
+
+    if raw.get("format") == FORMAT:
+        trained = load_model_from_checkpoint(path, map_location="cpu")
+        if not isinstance(trained, SparseEpiMatcher):
+            raise CheckpointError(
+                f"{path}: task {raw.get('task')!r} builds a {type(trained).__name__}, not a SparseEpiMatcher"
+            )
+        cfg, state = trained.cfg, trained.state_dict()
+    else:
+        if "model" not in raw or "config" not in raw:
+            raise CheckpointError(f"{path}: expected a training checkpoint or a dict with 'model' and 'config', "
+                                  f"got keys {sorted(raw)}")
+        cfg, state = _plain_config(raw["config"], path), raw["model"]
+    try:
+        # the weights come from the file: never re-read the ResNet file named in the config
+        cfg = dataclasses.replace(cfg, **overrides, resnet_weights=None)
+    except (TypeError, ConfigError) as exc:
+        raise ConfigError(f"EpiMatcherConfig.model: bad override ({exc})") from exc
+    model = SparseEpiMatcher(cfg)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit SparseEpiMatcher({cfg}): {exc}") from exc
+    return model.eval()
+
+
+@dataclass(frozen=True)
+class EpiFeatures:
+    """Network features of one image, reusable for the pair before and after it.
+
+    Attributes:
+        feats: :meth:`SparseEpiMatcher.extract` output for a batch of one, on the model device.
+        scale_xy: ``(2,)`` ``(W_net / W, H_net / H)`` of the resize.
+        shape: ``(H, W)`` of the original image.
+    """
+
+    feats: dict[str, torch.Tensor]
+    scale_xy: np.ndarray
+    shape: tuple[int, int]
+
+
+@register_matcher("Sparse Epi Matcher")
+class SparseEpiMatcherRunner:
+    """Stage 1 of EpiDiffVO behind the :class:`~epidiff.matchers.base.Matcher` interface.
+
+    ``Correspondences.scores`` is the patch cosine similarity (paper ``sim(p1, p2)``), matches
+    sorted by descending score; at most ``top_k`` per pair.
+    """
+
+    name = "Sparse Epi Matcher"
+    config_cls = EpiMatcherConfig
+
+    def __init__(self, cfg: EpiMatcherConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else EpiMatcherConfig()
+        if not isinstance(self.cfg, EpiMatcherConfig):
+            raise ConfigError(f"SparseEpiMatcherRunner: expected an EpiMatcherConfig, got {type(self.cfg).__name__}")
+        self.device = torch.device(self.cfg.device)
+        self.model = load_sparse_epi_matcher(self.cfg.checkpoint, self.cfg.model, self.cfg.seed).to(self.device)
+
+    def extract(self, img: np.ndarray) -> EpiFeatures:
+        """Resize one image (``(H, W)`` / ``(H, W, 3)`` uint8, ORIGINAL size) and extract features."""
+        a = check_image(img)
+        if self.cfg.grey and a.ndim == 3:
+            a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
+        img_r, _, scale = resize_image_and_K(a, np.eye(3), self.model.cfg.image_hw)
+        x = torch.from_numpy(np.ascontiguousarray(img_r)).to(self.device)
+        x = x[None, None] if x.ndim == 2 else x.permute(2, 0, 1)[None]
+        with torch.inference_mode():
+            feats = self.model.extract(x.float() / 255.0)
+        return EpiFeatures(feats, scale, (int(a.shape[0]), int(a.shape[1])))
+
+    def match_features(self, f0: EpiFeatures, f1: EpiFeatures) -> Correspondences:
+        """Match precomputed features of image i (``f0``) to image j (``f1``)."""
+        with torch.inference_mode():
+            out = self.model.match_features(f0.feats, f1.feats)
+        keep = out["match_mask"][0] & (out["scores"][0] >= self.cfg.min_score)
+        k0 = out["keypoints0"][0][keep].double().cpu().numpy()
+        k1 = out["keypoints1"][0][keep].double().cpu().numpy()
+        ret_d = self.cfg.return_descriptors
+        return Correspondences(
+            x0=keypoints_to_original(k0, f0.scale_xy),
+            x1=keypoints_to_original(k1, f1.scale_xy),
+            scores=out["scores"][0][keep].double().cpu().numpy(),
+            desc0=out["descriptors0"][0][keep].float().cpu().numpy() if ret_d else None,
+            desc1=out["descriptors1"][0][keep].float().cpu().numpy() if ret_d else None,
+        )
+
+    def match(self, img0: np.ndarray, img1: np.ndarray) -> Correspondences:
+        """Match image i to image j (see :class:`epidiff.matchers.base.Matcher`)."""
+        return self.match_features(self.extract(img0), self.extract(img1))
+
+    def match_sequence(self, images: Iterable[np.ndarray]) -> Iterator[Correspondences]:
+        """Correspondences of consecutive pairs ``(k-1, k)``; each frame is extracted once.
+
+        Yields:
+            One :class:`Correspondences` per consecutive pair, ``N - 1`` for ``N`` images.
+        """
+        prev: EpiFeatures | None = None
+        for img in images:
+            cur = self.extract(img)
+            if prev is not None:
+                yield self.match_features(prev, cur)
+            prev = cur
