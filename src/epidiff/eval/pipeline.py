@@ -30,6 +30,7 @@ from ..geometry.stereo import lift_keypoints
 from ..io.poses import write_kitti_poses, write_tum_poses
 from ..matchers.base import Correspondences
 from . import metrics
+from .kitti_odometry import kitti_relative_metrics
 from .methods import MethodSpec, parse_method
 
 
@@ -82,6 +83,7 @@ class RowResult:
             return float(vals.mean()) if len(vals) else float("nan")
 
         absm = metrics.absolute_metrics(T_gt, self.T_w_c)
+        kitti = kitti_relative_metrics(T_gt, self.T_w_c)  # None where the path is shorter than 100 m
         return {
             "method": self.spec.name,
             "RRE_deg": mean("rre_deg"),
@@ -91,6 +93,8 @@ class RowResult:
             "ATE_m": absm["ATE_m"],
             "APE_m": absm["APE_m"],
             "APE_R_deg": absm["APE_R_deg"],
+            "t_rel_pct": kitti["t_rel_pct"],
+            "r_rel_deg_per_100m": kitti["r_rel_deg_per_100m"],
             "pairs": len(self.pairs),
             "failures": len(self.pairs) - len(ok),
             "seconds": self.seconds,

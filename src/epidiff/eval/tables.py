@@ -21,6 +21,8 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
 )
 EXTRA_COLUMNS: tuple[tuple[str, str], ...] = (
     ("Sampson_gt_px2", "Sampson GT-F (px^2)"),
+    ("t_rel_pct", "KITTI t_rel (%)"),
+    ("r_rel_deg_per_100m", "KITTI r_rel (deg/100 m)"),
     ("pairs", "pairs"),
     ("failures", "failures"),
 )
