@@ -90,7 +90,14 @@ class TaskBase:
 TaskFactory = Callable[[dict[str, Any]], Task]
 _REGISTRY: dict[str, TaskFactory] = {}
 # Modules imported on demand by make_task when a name is not registered yet.
-_KNOWN_TASK_MODULES: dict[str, str] = {"toy": "epidiff.train.toy"}
+_KNOWN_TASK_MODULES: dict[str, str] = {
+    "toy": "epidiff.train.toy",
+    "matcher": "epidiff.train.tasks.matcher_task",
+    "ddpm": "epidiff.train.tasks_ddpm",
+    "graph": "epidiff.train.tasks_graph",
+    "dsac": "epidiff.train.tasks_baselines",
+    "dfm": "epidiff.train.tasks_baselines",
+}
 
 
 def register_task(name: str) -> Callable[[TaskFactory], TaskFactory]:
