@@ -1,0 +1,10 @@
+"""Refiners: parts that move matched keypoints before the estimator (SPEC 3, "+ DDPM" rows).
+
+Importing this package registers every refiner in :data:`epidiff.eval.parts.REFINERS`
+(``name -> factory(checkpoint=..., device=...)``; the object's ``refine(img0, img1, corr, K)``
+returns moved :class:`epidiff.matchers.Correspondences`).
+"""
+
+from .ddpm_refiner import DDPMRefiner, make_ddpm_refiner
+
+__all__ = ["DDPMRefiner", "make_ddpm_refiner"]

@@ -1,0 +1,72 @@
+"""The "DDPM" refiner: Stage 2 keypoint realignment from a trained ``"ddpm"`` checkpoint (SPEC 3.3).
+
+Registered at import as ``REFINERS["DDPM"]`` of :mod:`epidiff.eval.parts`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from epidiff.errors import ConfigError
+from epidiff.eval.parts import REFINERS
+from epidiff.matchers.base import Correspondences
+from epidiff.models.ddpm import KeypointDiffusion, pair_condition
+from epidiff.train.checkpoint import load_model_from_checkpoint
+from epidiff.train.tasks_ddpm import make_ddpm_task
+
+__all__ = ["DDPMRefiner", "make_ddpm_refiner"]
+
+
+class DDPMRefiner:
+    """Moves both keypoints of every correspondence by the sampled offsets ``k0 * patch_size``.
+
+    Args:
+        checkpoint: a checkpoint of the ``"ddpm"`` task.
+        device: where the model runs (``"cpu"``, ``"cuda"``...).
+        sampler: ``"ddim"`` (default) or ``"ddpm"`` (ancestral, all T steps).
+        steps: DDIM steps; default the checkpoint's ``ddim_steps``.
+        eta: DDIM stochasticity; default the checkpoint's ``ddim_eta``.
+        seed: seed of the sampling noise (same seed, same refined keypoints).
+    """
+
+    name = "DDPM"
+
+    def __init__(self, checkpoint: str, device: str = "cpu", sampler: str = "ddim", steps: int | None = None,
+                 eta: float | None = None, seed: int = 0) -> None:
+        if sampler not in ("ddim", "ddpm"):
+            raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
+        self.device = torch.device(device)
+        model = load_model_from_checkpoint(checkpoint, task_factory=make_ddpm_task, map_location=self.device)
+        if not isinstance(model, KeypointDiffusion):
+            raise ConfigError(f"{checkpoint}: not a DDPM checkpoint (model is {type(model).__name__})")
+        self.model, self.sampler, self.steps, self.eta, self.seed = model, sampler, steps, eta, int(seed)
+
+    def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
+        """Realign ``corr`` (ORIGINAL pixels) of images i (``img0``) and j (``img1``), intrinsics ``K (3, 3)``.
+
+        Returns:
+            Correspondences with moved ``x0``/``x1``, the same scores and descriptors.
+        """
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K: expected shape (3, 3), got {K.shape}")
+        if len(corr) == 0:
+            return corr
+        cfg = self.model.cfg
+        cond = torch.from_numpy(pair_condition(corr.x0, corr.x1, K, K, cfg, img0, img1))[None].to(self.device)
+        mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=self.device)
+        g = torch.Generator().manual_seed(self.seed)
+        with torch.inference_mode():
+            k0 = self.model.sample(cond, mask, sampler=self.sampler, steps=self.steps, eta=self.eta, generator=g)
+        d = k0[0].double().cpu().numpy() * cfg.patch_size
+        return Correspondences(x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores,
+                               desc0=corr.desc0, desc1=corr.desc1)
+
+
+def make_ddpm_refiner(checkpoint: str, device: str = "cpu", **kwargs) -> DDPMRefiner:
+    """Factory registered as ``REFINERS["DDPM"]``."""
+    return DDPMRefiner(checkpoint, device=device, **kwargs)
+
+
+REFINERS["DDPM"] = make_ddpm_refiner

@@ -1,0 +1,140 @@
+"""Stage 2 DDPM keypoint realignment: model maths, sampling, training signal, task and refiner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from epidiff.geometry.epipolar import sampson_distance
+from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, beta_schedule, offset_targets
+from epidiff.train import TrainConfig, make_task, registered_tasks, seed_everything, train
+from epidiff.train.tasks_ddpm import DDPMTask, collate_pairs, evaluate_refinement, synthetic_records
+
+SMALL = {"d_model": 32, "n_layers": 2, "n_heads": 4, "num_steps": 20, "ddim_steps": 5, "descriptor": "none"}
+
+
+def _model(**kw) -> KeypointDiffusion:
+    torch.manual_seed(0)
+    m = KeypointDiffusion(DDPMConfig(**{**SMALL, **kw})).eval()
+    with torch.no_grad():  # the output layer starts at zero; make eps_hat non-trivial
+        m.out[1].weight.normal_(0, 0.3)
+        m.out[1].bias.normal_(0, 0.1)
+    return m
+
+
+def test_padding_does_not_change_real_outputs():
+    m = _model()
+    g = torch.Generator().manual_seed(1)
+    C = m.cfg.cond_dim
+    k, cond = torch.randn(1, 10, 4, generator=g), torch.randn(1, 10, C, generator=g)
+    t = torch.tensor([7])
+    ref = m(k, t, cond, torch.ones(1, 10, dtype=torch.bool))
+    kp = torch.cat([k, 100 * torch.randn(1, 6, 4, generator=g)], 1)
+    cp = torch.cat([cond, 100 * torch.randn(1, 6, C, generator=g)], 1)
+    mask = torch.arange(16)[None] < 10
+    out = m(kp, t, cp, mask)
+    assert out.shape == (1, 16, 4)
+    torch.testing.assert_close(out[:, :10], ref, atol=1e-5, rtol=1e-5)
+    assert torch.all(out[:, 10:] == 0)
+    with pytest.raises(ValueError, match="cond"):
+        m(k, t, cond[..., :-1], torch.ones(1, 10, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_forward_process_closed_form(schedule):
+    cfg = DDPMConfig(**{**SMALL, "schedule": schedule, "beta_end": 0.2})
+    m = KeypointDiffusion(cfg)
+    betas = beta_schedule(cfg)
+    if schedule == "cosine":  # Nichol & Dhariwal eq. 17: abar_t = f(t) / f(0)
+        f = lambda u: np.cos((u / cfg.num_steps + 0.008) / 1.008 * np.pi / 2) ** 2  # noqa: E731
+        T = cfg.num_steps  # the last beta is clipped to 0.999 (abar_T = f(T) / f(0) would be ~0)
+        np.testing.assert_allclose(m.abar.numpy()[:-1], f(np.arange(1, T)) / f(0), rtol=1e-4)
+        assert abs(float(betas[-1]) - 0.999) < 1e-12
+    else:
+        np.testing.assert_allclose(betas.numpy(), np.linspace(1e-4, 0.2, cfg.num_steps), rtol=1e-12)
+    torch.manual_seed(0)
+    k0 = torch.full((20000, 1, 4), 0.7)
+    t = torch.full((20000,), 9)
+    kt = m.q_sample(k0, t, torch.randn_like(k0))
+    a = float(torch.prod(1 - betas[:10]))
+    assert abs(kt.mean().item() - np.sqrt(a) * 0.7) < 0.02
+    assert abs(kt.var().item() - (1 - a)) < 0.02
+
+
+def test_ddim_all_steps_eta1_equals_ddpm_and_steps_respected():
+    m = _model()
+    cond = torch.randn(2, 12, m.cfg.cond_dim, generator=torch.Generator().manual_seed(3))
+    mask = torch.ones(2, 12, dtype=torch.bool)
+    mask[1, 8:] = False
+    a = m.sample(cond, mask, "ddpm", generator=torch.Generator().manual_seed(5))
+    b = m.sample(cond, mask, "ddim", steps=m.cfg.num_steps, eta=1.0, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    calls = []
+    h = m.register_forward_hook(lambda *_: calls.append(1))
+    m.sample(cond, mask, "ddim", steps=4, eta=0.0, generator=torch.Generator().manual_seed(5))
+    h.remove()
+    assert len(calls) == 4
+
+
+def test_offset_targets_closed_forms():
+    r = synthetic_records(1, 200, seed=4, desc_dim=0)[0]
+    rng = np.random.default_rng(0)
+    x0, x1 = r.x0 + rng.normal(0, 1.5, r.x0.shape), r.x1 + rng.normal(0, 1.5, r.x1.shape)
+    d_init = sampson_distance(x0, x1, r.F)
+    d = offset_targets(x0, x1, r.F, "x1")  # the paper's x1_gt with x0 unmoved: exactly on l1 = F x0
+    assert np.all(d[:, :2] == 0)
+    assert sampson_distance(x0 + d[:, :2], x1 + d[:, 2:], r.F).max() < 1e-12 * max(1.0, d_init.max())
+    s = offset_targets(x0, x1, r.F, "sampson")  # H&Z: the first-order correction has |delta|^2 = d_S
+    np.testing.assert_allclose((s ** 2).sum(1), d_init, rtol=1e-6, atol=1e-12)
+    for target in ("half", "sampson"):  # consistent to first order: residual drops by orders of magnitude
+        dd = offset_targets(x0, x1, r.F, target)
+        assert sampson_distance(x0 + dd[:, :2], x1 + dd[:, 2:], r.F).mean() < 1e-3 * d_init.mean()
+
+
+def test_training_lowers_gt_sampson_on_synthetic_scene():
+    """A short training on noisy synthetic two-view pairs; refinement (DDIM, 10 steps) must lower
+    the mean ground-truth-F Sampson distance of held-out pairs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small tensors: one thread is fastest on a shared machine
+    seed_everything(0)
+    task = DDPMTask({"data": "synthetic", "synthetic_pairs": 40, "synthetic_points": 48, "sigma_px": 1.5,
+                     "model": {**SMALL, "d_model": 64, "num_steps": 50, "ddim_steps": 10}})
+    m = task.build_model()
+    tr, va = task.train_dataset(), task.val_dataset()
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    for _ in range(300):
+        batch = collate_pairs([tr[i] for i in torch.randint(0, len(tr), (4,)).tolist()])
+        loss = task.loss(m, batch)["total"].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    rows = evaluate_refinement(m.eval(), va)
+    torch.set_num_threads(threads)
+    before = np.mean([r["initial_sampson_px2"] for r in rows])
+    after = np.mean([r["refined_sampson_px2"] for r in rows])
+    print(f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % lower)")
+    assert after < 0.85 * before
+
+
+def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
+    import epidiff.refiners  # noqa: F401  (registers REFINERS["DDPM"])
+    from epidiff.eval.parts import REFINERS
+    from epidiff.matchers.base import Correspondences
+
+    assert "ddpm" in registered_tasks()
+    params = {"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 32, "sigma_px": 1.0,
+              "model": {**SMALL, "descriptor": "patch", "desc_patch": 3}}
+    task = make_task("ddpm", params)
+    res = train(task, TrainConfig(epochs=1, batch_size=2, lr=1e-3, ckpt_out=str(tmp_path / "ddpm.pt")), progress=False)
+    refiner = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu")
+    r = synthetic_records(1, 40, seed=9, desc_dim=0)[0]
+    img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
+    corr = Correspondences(x0=r.x0, x1=r.x1 + 0.5, scores=np.linspace(1, 0, 40))
+    a, b = refiner.refine(img, img, corr, r.K0), refiner.refine(img, img, corr, r.K0)
+    np.testing.assert_array_equal(a.x0, b.x0)  # same seed, same refined keypoints
+    np.testing.assert_array_equal(a.x1, b.x1)
+    np.testing.assert_array_equal(a.scores, corr.scores)
+    assert not np.allclose(a.x1, corr.x1)
+    other = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu", seed=1).refine(img, img, corr, r.K0)
+    assert not np.array_equal(other.x1, a.x1)
