@@ -126,3 +126,43 @@ def plot_trajectories(T_gt: np.ndarray, trajs: Mapping[str, np.ndarray], title: 
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def plot_realigned_keypoints(img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, x1_refined: np.ndarray,
+                             F_gt: np.ndarray, title: str = "", n: int = 60, zoom: int = 4) -> plt.Figure:
+    """Paper "Result Plots (b)": matched keypoints in image j before (red) and after DDPM
+    realignment (cyan) with their ground-truth epipolar lines ``F x0`` (green); the right panel
+    zooms into a few keypoints so the sub-pixel moves are visible."""
+    fig, ax = plt.subplots(1, 2, figsize=(14, 4.8), gridspec_kw={"width_ratios": [2.2, 1]})
+    ax[0].imshow(img1, cmap="gray")
+    pick = np.random.default_rng(0).choice(len(x0), size=min(n, len(x0)), replace=False) if len(x0) else []
+    lines = (F_gt @ np.c_[x0, np.ones(len(x0))].T).T if len(x0) else np.zeros((0, 3))
+    for k in pick:
+        seg = _epiline_segments(lines[k:k + 1], img1.shape[1])[0]
+        ax[0].plot(seg[:, 0], seg[:, 1], "-", color="lime", lw=0.4, alpha=0.6)
+    if len(pick):
+        ax[0].plot(x1[pick, 0], x1[pick, 1], "o", ms=3, color="red", label="matched")
+        ax[0].plot(x1_refined[pick, 0], x1_refined[pick, 1], "o", ms=3, mfc="none", color="cyan", label="realigned")
+        ax[0].legend(fontsize=8, loc="lower right")
+    ax[0].set_xlim(0, img1.shape[1])
+    ax[0].set_ylim(img1.shape[0], 0)
+    ax[0].axis("off")
+    ax[0].set_title(title)
+    # zoom: the largest moves, each centred, line drawn in local coordinates
+    moves = np.linalg.norm(x1_refined - x1, axis=1) if len(x1) else np.zeros(0)
+    top = np.argsort(-moves)[:zoom]
+    for r, k in enumerate(top):
+        c = x1[k]
+        a, b, cc = lines[k]
+        xs = np.array([-4.0, 4.0])
+        ys = -(a * (c[0] + xs) + cc) / (b if abs(b) > 1e-12 else 1e-12) - c[1]
+        off = r * 10.0
+        ax[1].plot(xs + off, ys, "-", color="green", lw=1)
+        ax[1].plot(off, 0, "o", color="red")
+        ax[1].plot(x1_refined[k, 0] - c[0] + off, x1_refined[k, 1] - c[1], "o", mfc="none", color="c", ms=9)
+    ax[1].set_aspect("equal")
+    ax[1].set_ylim(4, -4)
+    ax[1].set_title(f"{len(top)} largest moves (px, each centred on its match)")
+    ax[1].grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
