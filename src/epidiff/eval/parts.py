@@ -50,6 +50,7 @@ class PartsConfig:
 
 def _registries():
     from .. import matchers  # noqa: F401  (importing the package registers its matchers)
+    from .. import estimators_learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
     from .. import refiners  # noqa: F401  (registers REFINERS["DDPM"])
     from ..estimators import ESTIMATORS
     from ..matchers.base import MATCHERS

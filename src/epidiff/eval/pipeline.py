@@ -201,7 +201,9 @@ def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> 
 def _estimate_pair(estimator, corr: Correspondences, K: np.ndarray, i: int, j: int, T_i_j_gt: np.ndarray,
                    F_gt: np.ndarray, depth_i: np.ndarray | None, cfg: EvalConfig) -> PairRecord:
     n = len(corr)
-    out = estimator.estimate(corr.x0, corr.x1, K)
+    # learned estimators that lift correspondences (GraphDiffSVD) get frame i's depth
+    kw = {"depth0": depth_i} if getattr(estimator, "uses_depth", False) else {}
+    out = estimator.estimate(corr.x0, corr.x1, K, **kw)
     if not out.ok:
         return PairRecord(i, j, False, out.status, n, 0)
     used = np.asarray(out.inliers, bool)

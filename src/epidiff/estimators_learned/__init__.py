@@ -1,0 +1,15 @@
+"""Learned relative-pose estimators (SPEC 3.7, 3.8); importing this package registers them in
+:data:`epidiff.estimators.ESTIMATORS`.
+
+- ``"GraphDiffSVD"``: :mod:`epidiff.estimators_learned.graph_diff_svd` (Stage 3 checkpoint).
+- ``"DSAC"``: :mod:`epidiff.estimators_learned.dsac_estimator` (Brachmann et al. 2017).
+- ``"DFM"``: :mod:`epidiff.estimators_learned.dfm_estimator` (Deep Fundamental Matrix, Ranftl & Koltun 2018).
+
+Layering: above ``models`` and ``train`` (it loads their checkpoints), below ``eval``.
+"""
+
+from . import dfm_estimator  # noqa: F401  registers "DFM"
+from . import dsac_estimator  # noqa: F401  registers "DSAC"
+from .graph_diff_svd import GraphDiffSVDEstimator, GraphDiffSVDEstimatorConfig
+
+__all__ = ["GraphDiffSVDEstimator", "GraphDiffSVDEstimatorConfig"]

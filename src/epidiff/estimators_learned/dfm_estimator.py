@@ -1,0 +1,84 @@
+"""Estimator ``"DFM"``: a trained Deep Fundamental Matrix (:mod:`epidiff.models.dfm`).
+
+The model's last-iteration E (learned IRLS on the weighted 8-point) is the estimate; its
+inliers are the correspondences with Sampson distance below ``inlier_px^2`` under E, and the
+pose comes from the shared recovery (``epidiff.estimators.recover_pose_cv2``). Degenerate input
+(fewer than 8 correspondences, zero motion, fewer than 8 correspondences whose final weight
+is at least ``weight_floor``, e.g. all weights ~0, a solver failure) gives ``ok=False`` with a status.
+Deterministic (no sampling).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from epidiff.errors import ConfigError
+from epidiff.estimators import EstimatorResult, register_estimator
+from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, weighted_count
+
+from .dsac_estimator import check_estimate_inputs, finish, load_baseline_model, precheck_points, to_batch
+
+__all__ = ["DFMEstimatorConfig", "DFMEstimator"]
+
+
+@dataclass(frozen=True)
+class DFMEstimatorConfig:
+    """Configuration of the ``"DFM"`` estimator.
+
+    Attributes:
+        checkpoint: training checkpoint of task ``"dfm"`` (required).
+        device: torch device of the model.
+        inlier_px: None = the checkpoint's ``inlier_px``; else the Sampson inlier threshold (px).
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+    checkpoint: str | None = None
+    device: str = "cpu"
+    inlier_px: float | None = None
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.inlier_px is not None and (not isinstance(self.inlier_px, (int, float)) or self.inlier_px <= 0):
+            raise ConfigError(f"DFMEstimatorConfig.inlier_px: expected None or a number > 0, got {self.inlier_px!r}")
+        if not isinstance(self.min_flow_px, (int, float)) or self.min_flow_px < 0:
+            raise ConfigError(f"DFMEstimatorConfig.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
+
+
+@register_estimator("DFM")
+class DFMEstimator:
+    """Trained Deep Fundamental Matrix (see the module docstring)."""
+
+    name = "DFM"
+    config_cls = DFMEstimatorConfig
+
+    def __init__(self, cfg: DFMEstimatorConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else DFMEstimatorConfig()
+        if not isinstance(self.cfg, DFMEstimatorConfig):
+            raise ConfigError(f"DFMEstimator: expected a DFMEstimatorConfig, got {type(self.cfg).__name__}")
+        over = {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
+        self.model: DeepFundamentalMatrix = load_baseline_model(
+            self.cfg.checkpoint, "dfm", DeepFundamentalMatrix, DFMConfig, self.cfg.device, over)  # type: ignore[assignment]
+        self.device = torch.device(self.cfg.device)
+
+    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
+                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
+        """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
+        a, b, Km = check_estimate_inputs(x0, x1, K)
+        reason = precheck_points(a, b, self.cfg.min_flow_px)
+        if reason is not None:
+            return EstimatorResult.failure(len(a), reason)
+        try:
+            with torch.no_grad():
+                out = self.model(*to_batch(a, b, Km, self.device))
+        except (RuntimeError, ValueError) as exc:
+            return EstimatorResult.failure(len(a), f"DFM: model failed: {type(exc).__name__}: {exc}")
+        c = self.model.cfg
+        n_w = int(weighted_count(out["w"][-1], c.weight_floor)[0])
+        if n_w < 8:
+            return EstimatorResult.failure(len(a), f"DFM: degenerate weighting: {n_w} correspondences with weight "
+                                                   f">= {c.weight_floor:g} (< 8)")
+        inl = (out["residual"][-1, 0] < c.inlier_px**2).cpu().numpy()
+        return finish("DFM", out["E"][-1, 0].cpu().numpy(), a, b, Km, inl, c.inlier_px)

@@ -1,0 +1,178 @@
+"""Estimator ``"DSAC"``: a trained :class:`epidiff.models.dsac.DSAC` behind the Estimator protocol.
+
+The model gives E (its arg-max hypothesis refined on its soft inliers); the pose comes from the
+same recovery as every other row (``epidiff.estimators.recover_pose_cv2``: ``cv2.recoverPose``
+on the estimator's inliers, four solutions plus chirality). Degenerate input (fewer than 8
+correspondences, non-finite points, zero motion, all learned weights ~0, too few soft inliers,
+a solver failure) gives ``ok=False`` with a status, never NaN or an exception; malformed arguments (shapes, K) raise.
+Hypothesis sampling uses a generator seeded with ``seed``: the same input gives the same result.
+
+This module also holds the checkpoint loading and the input checks the ``"DFM"`` estimator shares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from epidiff.config import from_dict
+from epidiff.errors import CheckpointError, ConfigError
+from epidiff.estimators import EstimatorResult, recover_pose_cv2, register_estimator
+from epidiff.models.dsac import DSAC, DSACConfig
+
+__all__ = ["DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "check_estimate_inputs",
+           "precheck_points", "to_batch"]
+
+#: Correspondences the 8-point needs.
+MIN_POINTS = 8
+
+
+def load_baseline_model(path: str | None, task: str, model_cls: type, cfg_cls: type, device: str,
+                        overrides: dict | None = None) -> torch.nn.Module:
+    """Rebuild a DSAC / DFM model from a training checkpoint of task ``task`` (strict weights).
+
+    The architecture comes from the checkpoint's ``task_params["model"]`` (plus ``overrides``
+    of inference-only fields); the training data are not touched.
+
+    Raises:
+        ConfigError: no checkpoint given. CheckpointError: unreadable file, another task's
+            checkpoint, or weights that do not fit.
+    """
+    from epidiff.paths import resolve
+    from epidiff.train.checkpoint import load_checkpoint
+
+    if not path:
+        raise ConfigError(f"{task.upper()} estimator: 'checkpoint' is required (train it with "
+                          f"`python -m epidiff.train {task}` or notebooks/04_train_graph_svd.ipynb)")
+    p = resolve(path)
+    ckpt = load_checkpoint(p, map_location="cpu")
+    if ckpt["task"] != task:
+        raise CheckpointError(f"{p}: checkpoint of task {ckpt['task']!r}, expected {task!r}")
+    mdict = dict(dict(ckpt["task_params"]).get("model") or {})
+    mdict.update(overrides or {})
+    model = model_cls(from_dict(cfg_cls, mdict))
+    try:
+        model.load_state_dict(ckpt["model"], strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{p}: weights do not fit {model_cls.__name__}: {exc}") from exc
+    return model.to(torch.device(device)).eval()
+
+
+def check_estimate_inputs(x0: Any, x1: Any, K: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous float64 ``x0, x1 (N, 2)`` and ``K (3, 3)``; ValueError naming the bad argument."""
+    a = np.ascontiguousarray(x0, dtype=np.float64)
+    b = np.ascontiguousarray(x1, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"estimate: x0 must have shape (N, 2), got {a.shape}")
+    if b.shape != a.shape:
+        raise ValueError(f"estimate: x1 must have the shape of x0 {a.shape}, got {b.shape}")
+    Km = np.ascontiguousarray(K, dtype=np.float64)
+    if Km.shape != (3, 3) or not np.isfinite(Km).all() or Km[0, 0] <= 0 or Km[1, 1] <= 0:
+        raise ValueError(f"estimate: K must be a finite (3, 3) intrinsics matrix, got {K!r}")
+    return a, b, Km
+
+
+def precheck_points(x0: np.ndarray, x1: np.ndarray, min_flow_px: float) -> str | None:
+    """Why no essential matrix can be estimated from these points (or None)."""
+    n = len(x0)
+    if n < MIN_POINTS:
+        return f"too few correspondences ({n} < {MIN_POINTS})"
+    if not (np.isfinite(x0).all() and np.isfinite(x1).all()):
+        return "non-finite correspondences"
+    flow = float(np.median(np.linalg.norm(x1 - x0, axis=1)))
+    if flow < min_flow_px:
+        return f"degenerate: median flow {flow:.3g} px < min_flow_px {min_flow_px:g} (zero motion, translation undefined)"
+    return None
+
+
+def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``(1, N, 2)``, ``(1, N, 2)``, ``(1, 3, 3)`` float64 and an all-True ``(1, N)`` mask on ``device``."""
+    t = lambda a: torch.from_numpy(a)[None].to(device)  # noqa: E731
+    return t(x0), t(x1), t(K), torch.ones(1, len(x0), dtype=torch.bool, device=device)
+
+
+def finish(name: str, E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, inliers: np.ndarray,
+           threshold_px: float) -> EstimatorResult:
+    """Checks on the model's E and inliers, then the shared pose recovery."""
+    n = len(x0)
+    if not np.isfinite(E).all():
+        return EstimatorResult.failure(n, f"{name}: non-finite essential matrix")
+    s = np.linalg.svd(E, compute_uv=False)
+    if s[0] <= 0 or s[1] <= 1e-9 * s[0]:
+        return EstimatorResult.failure(n, f"{name}: degenerate essential matrix (singular values {s.tolist()})")
+    if int(inliers.sum()) < MIN_POINTS:
+        return EstimatorResult.failure(n, f"{name}: only {int(inliers.sum())} inliers (< {MIN_POINTS})", inliers)
+    return recover_pose_cv2(E, x0, x1, K, inliers, threshold_px)
+
+
+@dataclass(frozen=True)
+class DSACEstimatorConfig:
+    """Configuration of the ``"DSAC"`` estimator.
+
+    Attributes:
+        checkpoint: training checkpoint of task ``"dsac"`` (required).
+        device: torch device of the model (``"cpu"``, ``"cuda"``).
+        hypotheses: H at inference; None = the checkpoint's ``hypotheses_eval``.
+        seed: seed of the hypothesis sampling (per call, so results are reproducible).
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+    checkpoint: str | None = None
+    device: str = "cpu"
+    hypotheses: int | None = None
+    seed: int = 0
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.hypotheses is not None and (not isinstance(self.hypotheses, int) or self.hypotheses < 1):
+            raise ConfigError(f"DSACEstimatorConfig.hypotheses: expected None or an integer >= 1, got {self.hypotheses!r}")
+        if not isinstance(self.min_flow_px, (int, float)) or self.min_flow_px < 0:
+            raise ConfigError(f"DSACEstimatorConfig.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
+
+
+@register_estimator("DSAC")
+class DSACEstimator:
+    """Trained DSAC (see the module docstring)."""
+
+    name = "DSAC"
+    config_cls = DSACEstimatorConfig
+
+    def __init__(self, cfg: DSACEstimatorConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else DSACEstimatorConfig()
+        if not isinstance(self.cfg, DSACEstimatorConfig):
+            raise ConfigError(f"DSACEstimator: expected a DSACEstimatorConfig, got {type(self.cfg).__name__}")
+        self.model: DSAC = load_baseline_model(self.cfg.checkpoint, "dsac", DSAC, DSACConfig, self.cfg.device,
+                                               {"seed": self.cfg.seed})  # type: ignore[assignment]
+        self.device = torch.device(self.cfg.device)
+
+    @property
+    def checkpoint(self) -> Path | None:
+        """The checkpoint the model came from."""
+        return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
+
+    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
+                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
+        """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
+        a, b, Km = check_estimate_inputs(x0, x1, K)
+        reason = precheck_points(a, b, self.cfg.min_flow_px)
+        if reason is not None:
+            return EstimatorResult.failure(len(a), reason)
+        try:
+            with torch.no_grad():
+                g = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
+                out = self.model(*to_batch(a, b, Km, self.device), generator=g, hypotheses=self.cfg.hypotheses)
+        except (RuntimeError, ValueError) as exc:  # LinAlgError is a RuntimeError
+            return EstimatorResult.failure(len(a), f"DSAC: model failed: {type(exc).__name__}: {exc}")
+        w_max = float(out["w"][0].max())
+        if not np.isfinite(w_max) or w_max < 1e-6:
+            return EstimatorResult.failure(len(a), f"DSAC: degenerate: all learned weights ~0 (max {w_max:.3g})")
+        soft = out["soft_inliers"][0].cpu().numpy()
+        if not np.isfinite(soft).all() or soft.sum() < self.model.cfg.min_soft_inliers:
+            return EstimatorResult.failure(len(a), f"DSAC: degenerate: {float(np.nansum(soft)):.3g} soft inliers "
+                                                   f"(< {self.model.cfg.min_soft_inliers:g})")
+        E = out["E"][0].cpu().numpy()
+        return finish("DSAC", E, a, b, Km, soft > 0.5, self.model.cfg.inlier_px)

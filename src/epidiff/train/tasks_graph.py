@@ -1,0 +1,378 @@
+"""Training task ``"graph"``: Stage 3, GraphDiffSVD (SPEC 3.4-3.7) on lifted correspondences.
+
+Data (``data``): pairs ``(i, j)``, ``1 <= j - i <= max_baseline``, of the training sequences:
+
+- ``"render"`` (default): the rendered KITTI-layout sequences 00-08 with their EXACT depth
+  (``depth_0/``; a notebook-01 root holding ``kitti/`` is accepted);
+- ``"tartanair"``: one TartanAir trajectory with the dataset's depth;
+- ``"kitti"``: real KITTI odometry with cached StereoSGBM depth
+  (:class:`epidiff.data.depth.DepthProvider`, ``depth_cache`` folder);
+- ``"synthetic"``: two-view scenes drawn from a smooth random depth map (exact correspondences
+  and depth, no images; :func:`synthetic_pair`).
+
+Correspondences come from a matcher of ``epidiff.matchers.MATCHERS`` (default SIFT), computed
+once per pair when the dataset is built (tqdm), capped to the top ``max_corr`` by score, lifted
+with the depth of frame i (``lift_keypoints``), and their two graph masks
+(:func:`epidiff.models.graph_batch.sample_graph_masks`) built once. Batches are padded to the
+largest set of the batch with a ``mask``. Optional corruption, per access (fresh in training
+from torch's global RNG, fixed per pair in validation): isotropic Gaussian noise of
+``sigma_px`` on both keypoints and a share ``outlier_ratio`` of correspondences whose ``x1`` is
+replaced by a uniform random pixel. The lifted points and graphs are those of the uncorrupted
+``x0`` (an outlier keeps its place in both graphs; the noise is pixel-level). The DDPM refiner
+option (``refiner_ckpt``) is not offered yet: ``epidiff.refiners`` does not exist.
+
+Run: ``python -m epidiff.train epidiff.train.tasks_graph:graph --set data=render --set root=outputs/data``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from epidiff.config import from_dict, to_dict
+from epidiff.errors import ConfigError, DatasetError
+from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
+from epidiff.geometry.se3 import point_transform, so3_exp
+from epidiff.geometry.stereo import lift_keypoints
+from epidiff.models.graph_batch import pad_masks, sample_graph_masks
+from epidiff.models.graph_svd import GraphDiffSVD, GraphSVDConfig, graph_svd_losses
+
+from .trainer import TaskBase, register_task
+
+__all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "GraphPairDataset", "collate_graph",
+           "synthetic_pair", "make_record", "make_graph_task"]
+
+DATA = ("synthetic", "render", "kitti", "tartanair")
+KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
+
+
+@dataclass(frozen=True)
+class GraphTaskConfig:
+    """Parameters of the ``"graph"`` task (stored in checkpoints).
+
+    Attributes:
+        model: :class:`epidiff.models.graph_svd.GraphSVDConfig` fields.
+        data: ``"render"``, ``"tartanair"``, ``"kitti"`` or ``"synthetic"`` (module docstring).
+        root: dataset root (unused for synthetic).
+        seqs: KITTI / render sequence ids (``None``: those of 00-08 present).
+        env, difficulty, traj: TartanAir trajectory (all ``None``: ``root`` is the trajectory).
+        depth_cache: ``"kitti"``: SGBM depth cache folder (``None``: no cache).
+        matcher, matcher_params, matcher_ckpt: matcher name, configuration, learned checkpoint.
+        max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (seeded
+            random subset), None = all.
+        max_corr: correspondences kept per pair (top by score); min_corr: fewer -> pair dropped.
+        sigma_px: Gaussian keypoint noise (pixels) added per access.
+        outlier_ratio: share of correspondences turned into outliers per access.
+        val_fraction: share of pairs held out (seeded permutation).
+        data_seed: seed of subsets, split, synthetic scenes and validation corruption.
+        synthetic_pairs, synthetic_points: size of the synthetic set.
+        synthetic_invalid_depth: share of synthetic points whose depth is marked unknown.
+    """
+
+    model: dict = field(default_factory=dict)
+    data: str = "render"
+    root: str | None = None
+    seqs: list | None = None
+    env: str | None = "neighborhood"
+    difficulty: str | None = "Easy"
+    traj: str | None = "P000"
+    depth_cache: str | None = None
+    matcher: str = "SIFT"
+    matcher_params: dict = field(default_factory=dict)
+    matcher_ckpt: str | None = None
+    max_baseline: int = 3
+    stride: int = 1
+    max_pairs: int | None = 400
+    max_corr: int = 256
+    min_corr: int = 16
+    sigma_px: float = 0.0
+    outlier_ratio: float = 0.0
+    val_fraction: float = 0.1
+    data_seed: int = 0
+    synthetic_pairs: int = 256
+    synthetic_points: int = 128
+    synthetic_invalid_depth: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.data not in DATA:
+            raise ConfigError(f"graph task data: expected one of {DATA}, got {self.data!r}")
+        if self.data != "synthetic" and not self.root:
+            raise ConfigError(f"graph task root: required for data={self.data!r}")
+        if not 0 < self.val_fraction < 1:
+            raise ConfigError(f"graph task val_fraction: expected in (0, 1), got {self.val_fraction!r}")
+        for f in ("outlier_ratio", "synthetic_invalid_depth"):
+            if not 0 <= getattr(self, f) < 1:
+                raise ConfigError(f"graph task {f}: expected in [0, 1), got {getattr(self, f)!r}")
+        if self.sigma_px < 0:
+            raise ConfigError(f"graph task sigma_px: expected >= 0, got {self.sigma_px!r}")
+        for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"graph task {f}: expected an integer >= 1, got {v!r}")
+        if self.min_corr < 8:
+            raise ConfigError(f"graph task min_corr: expected >= 8 (8-point), got {self.min_corr}")
+
+
+@dataclass
+class GraphRecord:
+    """One pair: ``x0, x1 (N, 2)`` px, ``scores (N,)``, ``P (N, 3)`` lifted (0 where invalid),
+    ``valid (N,)``, ``K (3, 3)``, ``F, E (3, 3)`` ground truth, graph masks ``(N, N)``,
+    ``image_hw``, ``name``."""
+
+    x0: np.ndarray
+    x1: np.ndarray
+    scores: np.ndarray
+    P: np.ndarray
+    valid: np.ndarray
+    K: np.ndarray
+    F: np.ndarray
+    E: np.ndarray
+    mask3d: np.ndarray
+    mask2d: np.ndarray
+    image_hw: tuple[int, int]
+    name: str
+
+
+def make_record(x0: np.ndarray, x1: np.ndarray, scores: np.ndarray, P: np.ndarray, valid: np.ndarray, K: np.ndarray,
+                R: np.ndarray, t: np.ndarray, image_hw: tuple[int, int], name: str, k3d: int, k2d: int) -> GraphRecord:
+    """A :class:`GraphRecord` with ``E = [t]x R``, ``F = K^-T E K^-1`` and the graph masks."""
+    valid = np.asarray(valid, bool) & np.isfinite(P).all(1)
+    P = np.where(valid[:, None], P, 0.0)
+    E = essential_from_Rt(R, t)
+    m3, m2, _ = sample_graph_masks(x0, P, valid, k3d, k2d)
+    return GraphRecord(np.asarray(x0, np.float64), np.asarray(x1, np.float64), np.asarray(scores, np.float64),
+                       P, valid, K, fundamental_from_essential(E, K), E, m3, m2, tuple(image_hw), name)
+
+
+def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int, int] = (480, 640),
+                   f: float = 500.0) -> dict[str, np.ndarray]:
+    """Exact two-view correspondences from a smooth random depth map (KITTI-like forward motion).
+
+    Depth: a 4 x 6 grid of log-uniform depths in [5, 40] m, bicubically upsampled to the image.
+    Camera j: ~1 m forward with ~2 deg rotation (``X_j = R X_i + t``). Keypoints ``x0`` uniform
+    in image i, lifted with ``lift_keypoints``, projected into image j; kept when inside it.
+
+    Returns:
+        dict ``x0, x1 (n, 2)`` px, ``P (n, 3)`` m, ``K``, ``R``, ``t``, ``depth (H, W)`` float32.
+    """
+    H, W = image_hw
+    K = np.array([[f, 0, W / 2.0], [0, f, H / 2.0], [0, 0, 1.0]])
+    coarse = np.exp(rng.uniform(np.log(5.0), np.log(40.0), (4, 6))).astype(np.float32)
+    depth = np.clip(cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC), 3.0, None)
+    R = so3_exp(rng.normal(scale=0.03, size=3))
+    t = np.array([0.0, 0.0, -1.0]) + rng.normal(scale=0.2, size=3)
+    out: list[np.ndarray] = []
+    while sum(len(o) for o in out) < n_points:
+        x0 = rng.uniform([1, 1], [W - 2, H - 2], (4 * n_points, 2))
+        P, _ = lift_keypoints(x0, depth, K)
+        Xj = P @ R.T + t
+        x1 = Xj[:, :2] / Xj[:, 2:] * f + [W / 2.0, H / 2.0]
+        ok = (Xj[:, 2] > 1) & np.all((x1 > 0) & (x1 < [W - 1, H - 1]), 1)
+        out.append(np.concatenate([x0[ok], x1[ok], P[ok]], 1))
+    a = np.concatenate(out)[:n_points]
+    return {"x0": a[:, :2], "x1": a[:, 2:4], "P": a[:, 4:], "K": K, "R": R, "t": t, "depth": depth}
+
+
+def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px: float, outlier_ratio: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noise on both keypoints and ``round(ratio N)`` outliers (``x1`` uniform in the image).
+
+    Returns:
+        ``x0, x1`` corrupted and the ``(N,)`` bool outlier flags.
+    """
+    n = len(x0)
+    a = x0 + sigma_px * rng.standard_normal(x0.shape)
+    b = x1 + sigma_px * rng.standard_normal(x1.shape)
+    out = np.zeros(n, bool)
+    k = int(round(outlier_ratio * n))
+    if k:
+        idx = rng.choice(n, k, replace=False)
+        out[idx] = True
+        H, W = image_hw
+        b[idx] = rng.uniform([0, 0], [W - 1, H - 1], (k, 2))
+    return a, b, out
+
+
+class GraphPairDataset(Dataset):
+    """Items: ``x0, x1 (N, 2)`` f64 px (corrupted), ``P (N, 3)``, ``valid``, ``scores``, ``K``,
+    ``F``, ``E`` f64, ``mask3d, mask2d (N, N)`` bool."""
+
+    def __init__(self, records: list[GraphRecord], sigma_px: float, outlier_ratio: float, train: bool,
+                 seed: int) -> None:
+        self.records, self.sigma, self.ratio, self.train, self.seed = records, sigma_px, outlier_ratio, train, seed
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        r = self.records[idx]
+        s = int(torch.randint(0, 2**62, ()).item()) if self.train else int(
+            np.random.SeedSequence([self.seed, idx]).generate_state(1, np.uint64)[0])
+        x0, x1, _ = corrupt(r.x0, r.x1, r.image_hw, self.sigma, self.ratio, np.random.default_rng(s))
+        t = torch.from_numpy
+        return {"x0": t(x0), "x1": t(x1), "P": t(r.P), "valid": t(r.valid), "scores": t(r.scores),
+                "K": t(r.K), "F": t(r.F), "E": t(r.E), "mask3d": t(r.mask3d), "mask2d": t(r.mask2d)}
+
+
+def collate_graph(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Pad to the largest N of the batch; ``mask (B, N)`` True for real correspondences."""
+    n = max(int(it["x0"].shape[0]) for it in items)
+    pad = torch.nn.functional.pad
+    out: dict[str, torch.Tensor] = {}
+    for key in ("x0", "x1", "P"):
+        out[key] = torch.stack([pad(it[key], (0, 0, 0, n - it[key].shape[0])) for it in items])
+    for key in ("valid", "scores"):
+        out[key] = torch.stack([pad(it[key], (0, n - it[key].shape[0])) for it in items])
+    out["mask"] = torch.stack([torch.arange(n) < it["x0"].shape[0] for it in items])
+    for key in ("mask3d", "mask2d"):
+        out[key] = pad_masks([it[key] for it in items], n)
+    for key in ("K", "F", "E"):
+        out[key] = torch.stack([it[key] for it in items])
+    return out
+
+
+class GraphTask(TaskBase):
+    """The ``"graph"`` task (module docstring); datasets are built on first use."""
+
+    name = "graph"
+
+    def __init__(self, params: dict[str, Any] | None = None) -> None:
+        self.cfg = from_dict(GraphTaskConfig, params)
+        self.mcfg = from_dict(GraphSVDConfig, self.cfg.model)
+        self.params = to_dict(self.cfg)
+        self._split: tuple[list[GraphRecord], list[GraphRecord]] | None = None
+        self._desc: dict = {}
+
+    def build_model(self) -> torch.nn.Module:
+        """:class:`GraphDiffSVD` with the task's ``model`` configuration."""
+        return GraphDiffSVD(self.mcfg)
+
+    def _sequences(self) -> list[tuple[Any, Any]]:
+        """``[(StereoSequence, depth_fn)]`` of the configured data."""
+        from epidiff.data.depth import DepthProvider, depth_cache_dir
+        from epidiff.data.kitti import load_kitti_sequence, normalize_seq_id
+        from epidiff.data.tartanair import load_tartanair_trajectory
+
+        c = self.cfg
+        root = Path(c.root)  # type: ignore[arg-type]
+        if c.data == "tartanair":
+            s = load_tartanair_trajectory(root, c.env, c.difficulty, c.traj)
+            return [(s, DepthProvider(s, "dataset"))]
+        if c.data == "render" and (root / "kitti" / "sequences").is_dir():
+            root = root / "kitti"
+        ids = [normalize_seq_id(s) for s in c.seqs] if c.seqs else [
+            s for s in KITTI_TRAIN_SEQS if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file()]
+        if not ids:
+            raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(KITTI_TRAIN_SEQS)}")
+        out = []
+        for sid in ids:
+            if c.data == "render":
+                s = load_kitti_sequence(root, sid, depth=True)
+                out.append((s, DepthProvider(s, "dataset")))
+            else:
+                s = load_kitti_sequence(root, sid)
+                cache = depth_cache_dir(c.depth_cache, s) if c.depth_cache else None
+                out.append((s, DepthProvider(s, "sgbm", cache_dir=cache)))
+        return out
+
+    def _records(self) -> list[GraphRecord]:
+        c, m = self.cfg, self.mcfg
+        if c.data == "synthetic":
+            rng = np.random.default_rng(c.data_seed)
+            recs = []
+            for k in range(c.synthetic_pairs):
+                p = synthetic_pair(rng, c.synthetic_points)
+                valid = rng.random(len(p["x0"])) >= c.synthetic_invalid_depth
+                recs.append(make_record(p["x0"], p["x1"], np.ones(len(p["x0"])), p["P"], valid, p["K"], p["R"],
+                                        p["t"], (480, 640), f"synthetic/{k}", m.k_knn, m.k_knn_2d))
+            self._desc = {"data": "synthetic", "pairs": len(recs)}
+            return recs
+        from epidiff.data.pairs import build_pair_index
+        from epidiff.matchers import make_matcher
+
+        seqs = self._sequences()
+        index = build_pair_index([len(s) for s, _ in seqs], c.max_baseline, c.stride)
+        if c.max_pairs is not None and len(index) > c.max_pairs:
+            rows = np.sort(np.random.default_rng(c.data_seed).choice(len(index), c.max_pairs, replace=False))
+            index = index[rows]
+        kw = dict(c.matcher_params)
+        if c.matcher_ckpt:
+            kw["checkpoint"] = c.matcher_ckpt
+        matcher = make_matcher(c.matcher, **kw)
+        split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
+        feats: dict[tuple[int, int], Any] = {}
+        recs = []
+        for si, i, j in tqdm(index.tolist(), desc=f"graph: matching pairs ({c.matcher})", dynamic_ncols=True):
+            s, depth = seqs[si]
+            if split:
+                for k in (i, j):
+                    if (si, k) not in feats:
+                        feats[(si, k)] = matcher.detect(s.load_left(k))
+                for key in [key for key in feats if key[0] != si or key[1] < i]:
+                    del feats[key]
+                corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
+            else:
+                corr = matcher.match(s.load_left(i), s.load_left(j))
+            if len(corr) < c.min_corr:
+                continue
+            top = np.argsort(-np.asarray(corr.scores), kind="stable")[: c.max_corr]
+            x0, x1 = corr.x0[top], corr.x1[top]
+            P, valid = lift_keypoints(x0, depth(i), s.K)
+            R, t = point_transform(s.T_i_j(i, j))
+            recs.append(make_record(x0, x1, np.asarray(corr.scores)[top], P, valid, s.K, R, t, s.image_size,
+                                    f"{s.name}/{i}-{j}", m.k_knn, m.k_knn_2d))
+        self._desc = {"data": c.data, "matcher": c.matcher, "pairs": len(recs),
+                      "sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s, _ in seqs]}
+        return recs
+
+    def split(self) -> tuple[list[GraphRecord], list[GraphRecord]]:
+        """``(train, val)`` records (built once, seeded permutation)."""
+        if self._split is None:
+            recs = self._records()
+            if len(recs) < 2:
+                raise DatasetError(f"graph task: {len(recs)} usable pair(s) (>= {self.cfg.min_corr} matches), need >= 2")
+            perm = np.random.default_rng(self.cfg.data_seed + 1).permutation(len(recs))
+            n_val = max(1, int(round(self.cfg.val_fraction * len(recs))))
+            self._split = ([recs[k] for k in sorted(perm[n_val:])], [recs[k] for k in sorted(perm[:n_val])])
+        return self._split
+
+    def train_dataset(self) -> Dataset:
+        """Training pairs, fresh corruption at every access."""
+        c = self.cfg
+        return GraphPairDataset(self.split()[0], c.sigma_px, c.outlier_ratio, True, c.data_seed)
+
+    def val_dataset(self) -> Dataset:
+        """Held-out pairs, fixed corruption."""
+        c = self.cfg
+        return GraphPairDataset(self.split()[1], c.sigma_px, c.outlier_ratio, False, c.data_seed)
+
+    def collate(self, items: list) -> Any:
+        """:func:`collate_graph`."""
+        return collate_graph(items)
+
+    def loss(self, model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per-sample ``F3`` terms (:func:`epidiff.models.graph_svd.graph_svd_losses`)."""
+        b = batch
+        out = model(b["x0"], b["x1"], b["K"], b["P"], b["valid"], b["mask"], b["mask3d"], b["mask2d"],
+                    scores=b["scores"], with_pose=False)
+        return graph_svd_losses(out, b["x0"], b["x1"], b["mask"], b["F"], b["E"], self.mcfg)
+
+    def describe_data(self) -> dict:
+        """Sequences / pairs used, and a hash of the training pair names."""
+        names = "\n".join(r.name for r in self.split()[0])
+        return dict(self._desc, train_pairs=len(self.split()[0]), val_pairs=len(self.split()[1]),
+                    train_names_sha1=hashlib.sha1(names.encode()).hexdigest())
+
+
+@register_task("graph")
+def make_graph_task(params: dict[str, Any]) -> GraphTask:
+    """Factory of the ``"graph"`` task."""
+    return GraphTask(params)

@@ -1,0 +1,191 @@
+"""DSAC and Deep Fundamental Matrix baselines: models, tasks, estimators (fast, CPU).
+
+References: closed forms (the log-probability of uniform draws without replacement, the sign /
+scale invariance of the essential distance), a synthetic two-view scene with known pose (noise
+and 35% outliers), the unweighted 8-point and OpenCV RANSAC on the same correspondences.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from epidiff.errors import CheckpointError, ConfigError
+from epidiff.estimators import ESTIMATORS, make_estimator, recover_pose_cv2
+from epidiff.estimators_learned import dfm_estimator, dsac_estimator  # noqa: F401  (register DSAC, DFM)
+from epidiff.eval.metrics import rre_deg
+from epidiff.geometry.epipolar import essential_from_Rt
+from epidiff.geometry.solvers import weighted_eight_point
+from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, essential_distance
+from epidiff.models.dsac import DSAC, DSACConfig, sample_minimal_sets
+from epidiff.train import TrainConfig, train
+from epidiff.train.tasks_baselines import DFMTask, DSACTask, synthetic_pairs
+
+DATA = dict(data="synthetic", synthetic_pairs=64, synthetic_points=128, max_corr=128, sigma_px=0.5,
+            outlier_fraction=0.35, val_fraction=0.25)
+
+
+def _batch(B: int = 2, N: int = 40, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    pairs = synthetic_pairs(B, N, seed)
+    x0 = torch.from_numpy(np.stack([p.x0 for p in pairs]))
+    x1 = torch.from_numpy(np.stack([p.x1 for p in pairs]))
+    K = torch.from_numpy(np.stack([p.K for p in pairs]))
+    mask = torch.ones(B, N, dtype=torch.bool)
+    mask[1, 30:] = False
+    return x0, x1, K, mask
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Both models trained briefly on the synthetic scenes; best checkpoints and the tasks."""
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("baselines")
+    out = {}
+    for name, cls, model, epochs in (("dsac", DSACTask, {"hypotheses": 32}, 3), ("dfm", DFMTask, {}, 8)):
+        task = cls({**DATA, "model": model})
+        res = train(task, TrainConfig(epochs=epochs, batch_size=8, lr=1e-3, seed=0, ckpt_out=str(d / f"{name}.pt")),
+                    progress=False)
+        out[name] = (task, res)
+    return out
+
+
+def test_shapes() -> None:
+    x0, x1, K, mask = _batch()
+    torch.manual_seed(0)
+    o = DSAC(DSACConfig(hypotheses=16, hidden=16, blocks=1))(x0, x1, K, mask)
+    assert o["E"].shape == (2, 3, 3) and o["E_h"].shape == (2, 16, 3, 3) and o["idx"].shape == (2, 16, 8)
+    assert o["p"].shape == o["scores"].shape == o["log_q"].shape == (2, 16)
+    assert torch.allclose(o["p"].sum(-1), torch.ones(2, dtype=torch.float64))
+    assert (o["idx"][1] < 30).all(), "padded correspondences must never be sampled"
+    assert o["w"][1, 30:].abs().max() == 0 and o["soft_inliers"][1, 30:].abs().max() == 0
+    o = DeepFundamentalMatrix(DFMConfig(iterations=3, hidden=16, blocks=1))(x0, x1, K, mask)
+    assert o["E"].shape == (3, 2, 3, 3) and o["w"].shape == o["residual"].shape == (3, 2, 40)
+    assert (o["w"] > 0).all(dim=-1)[:, 0].all() and (o["w"] < 1).all() and o["w"][:, 1, 30:].abs().max() == 0
+    assert torch.isfinite(o["E"]).all()
+    with pytest.raises(ConfigError, match=">= 8 valid"):
+        DeepFundamentalMatrix()(x0[:, :7], x1[:, :7], K, mask[:, :7])
+
+
+def test_sampling_log_prob_closed_form_and_determinism() -> None:
+    N, H = 20, 50
+    q = torch.full((1, N), 1.0 / N, dtype=torch.float64)
+    idx, log_q = sample_minimal_sets(q, H, 8, torch.Generator().manual_seed(3))
+    ref = -sum(math.log(N - m) for m in range(8))  # uniform ordered draw without replacement
+    assert torch.allclose(log_q, torch.full_like(log_q, ref))
+    assert all(len(set(r.tolist())) == 8 for r in idx[0])
+    idx2, _ = sample_minimal_sets(q, H, 8, torch.Generator().manual_seed(3))
+    assert torch.equal(idx, idx2)
+    # DSAC forward: same generator seed -> same hypotheses and estimate; eval mode is seeded itself
+    x0, x1, K, mask = _batch()
+    torch.manual_seed(0)
+    m = DSAC(DSACConfig(hypotheses=16, hidden=16, blocks=1)).eval()
+    a, b = m(x0, x1, K, mask), m(x0, x1, K, mask)
+    assert torch.equal(a["idx"], b["idx"]) and torch.equal(a["E"], b["E"])
+
+
+def test_essential_distance_sign_and_scale() -> None:
+    E = torch.randn(4, 3, 3, dtype=torch.float64)
+    assert torch.allclose(essential_distance(-3.0 * E, E), torch.zeros(4, dtype=torch.float64), atol=1e-12)
+    G = torch.randn(4, 3, 3, dtype=torch.float64)
+    u = lambda M: M / M.flatten(-2).norm(dim=-1)[..., None, None]  # noqa: E731
+    ref = torch.minimum((u(E) - u(G)).flatten(-2).norm(dim=-1), (u(E) + u(G)).flatten(-2).norm(dim=-1))
+    assert torch.allclose(essential_distance(2.0 * E, G), ref)
+
+
+def test_dfm_gradient_finite() -> None:
+    x0, x1, K, mask = _batch()
+    torch.manual_seed(0)
+    m = DeepFundamentalMatrix(DFMConfig(iterations=2, hidden=16, blocks=1))
+    pairs = synthetic_pairs(2, 40, 0)
+    E_gt = torch.from_numpy(np.stack([essential_from_Rt(p.R, p.t) for p in pairs]))
+    loss = m.loss(m(x0, x1, K, mask), {"x0": x0, "x1": x1, "K": K, "mask": mask, "E_gt": E_gt})
+    loss["total"].sum().backward()
+    grads = [p.grad for p in m.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert loss["virt"].max() < 0.05, "noise-free data: ground-truth-consistent 8-point is near exact"
+
+
+def _rre_table(task, est) -> dict[str, float]:
+    val, ran = task.val_dataset(), make_estimator("RANSAC")
+    r: dict[str, list[float]] = {"model": [], "8pt": [], "RANSAC": []}
+    for k in range(len(val)):
+        it = val[k]
+        m = it["mask"].numpy()
+        x0, x1, K, Rg = it["x0"].numpy()[m], it["x1"].numpy()[m], it["K"].numpy(), it["R_gt"].numpy()
+        E8 = weighted_eight_point(x0, x1, None, K0=K)
+        for key, o in (("model", est.estimate(x0, x1, K)), ("RANSAC", ran.estimate(x0, x1, K)),
+                       ("8pt", recover_pose_cv2(E8, x0, x1, K, np.ones(len(x0), bool), 2.0))):
+            r[key].append(float(rre_deg(o.R, Rg)) if o.ok else 180.0)
+    return {k: float(np.mean(v)) for k, v in r.items()}
+
+
+@pytest.mark.parametrize("name", ["DSAC", "DFM"])
+def test_trained_beats_unweighted_eight_point(trained: dict, name: str) -> None:
+    task, res = trained[name.lower()]
+    assert np.isfinite(res.best_val)
+    est = make_estimator(name, checkpoint=str(res.best_path))
+    rre = _rre_table(task, est)
+    print(f"{name} held-out mean RRE (deg): {rre}")
+    assert rre["model"] < 0.5 * rre["8pt"], rre
+
+
+@pytest.mark.parametrize("name", ["DSAC", "DFM"])
+def test_checkpoint_round_trip(trained: dict, name: str) -> None:
+    task, res = trained[name.lower()]
+    assert name in ESTIMATORS
+    est = make_estimator(name, checkpoint=str(res.best_path))
+    saved = torch.load(res.best_path, map_location="cpu", weights_only=True)["model"]
+    got = est.model.state_dict()
+    assert set(saved) == set(got) and all(torch.equal(saved[k], got[k]) for k in saved)
+    it = task.val_dataset()[0]
+    m = it["mask"].numpy()
+    a = est.estimate(it["x0"].numpy()[m], it["x1"].numpy()[m], it["K"].numpy())
+    b = make_estimator(name, checkpoint=str(res.best_path)).estimate(it["x0"].numpy()[m], it["x1"].numpy()[m],
+                                                                     it["K"].numpy())
+    assert a.ok and b.ok and np.array_equal(a.E, b.E) and np.array_equal(a.R, b.R)
+    other = trained["dfm" if name == "DSAC" else "dsac"][1].best_path
+    with pytest.raises(CheckpointError, match="expected"):
+        make_estimator(name, checkpoint=str(other))
+    with pytest.raises(ConfigError, match="checkpoint"):
+        make_estimator(name)
+
+
+@pytest.mark.parametrize("name", ["DSAC", "DFM"])
+def test_degenerate_inputs_flagged(trained: dict, name: str) -> None:
+    est = make_estimator(name, checkpoint=str(trained[name.lower()][1].best_path))
+    p = synthetic_pairs(1, 64, 5)[0]
+    cases = {
+        "few": (p.x0[:7], p.x1[:7]),
+        "zero motion": (p.x0, p.x0.copy()),
+        "nan": (np.where(np.arange(64)[:, None] == 3, np.nan, p.x0), p.x1),
+    }
+    for label, (a, b) in cases.items():
+        r = est.estimate(a, b, p.K)
+        assert not r.ok and r.status != "ok" and r.E is None and r.inliers.shape == (len(a),), label
+    # all learned weights ~0: flagged, no NaN, no exception
+    with torch.no_grad():
+        for net in ([est.model.net] if name == "DSAC" else est.model.nets):
+            net.out.bias.fill_(-1e4)
+    r = est.estimate(p.x0, p.x1, p.K)
+    assert not r.ok and "degenerate" in r.status and r.E is None, r.status
+
+
+def test_task_on_real_kitti_excerpt(kitti_root) -> None:
+    """SIFT matches of real KITTI pairs with the ground-truth E of the poses: most matches are
+    consistent with it (GT Sampson median well below a pixel^2), padded and masked to max_corr."""
+    from epidiff.geometry.epipolar import fundamental_from_essential, sampson_distance
+
+    task = DFMTask({"data": "kitti", "root": str(kitti_root), "max_pairs": 3, "max_baseline": 1, "max_corr": 256,
+                    "val_fraction": 0.3})
+    tr, va = task.split()
+    assert len(tr) == 2 and len(va) == 1
+    it = task.train_dataset()[0]
+    m = it["mask"].numpy()
+    assert it["x0"].shape == (256, 2) and 16 <= m.sum() <= 256 and not it["is_outlier"].any()
+    F = fundamental_from_essential(it["E_gt"].numpy(), it["K"].numpy())
+    d = sampson_distance(it["x0"].numpy()[m], it["x1"].numpy()[m], F)
+    assert np.median(d) < 1.0, np.median(d)
+    assert task.describe_data()["matcher"] == "SIFT"
