@@ -166,3 +166,36 @@ def plot_realigned_keypoints(img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, x
     ax[1].grid(alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def plot_steiner_graph(img: np.ndarray, x: np.ndarray, P: np.ndarray, edges: np.ndarray, is_mst: np.ndarray,
+                       title: str = "") -> plt.Figure:
+    """A Steiner graph over lifted keypoints (paper Sec. III-D): MST edges (orange, thick) and
+    kNN edges (blue, thin), (a) on the image and (b) over the 3-D points (camera frame, top view
+    x-z and height -y)."""
+    fig = plt.figure(figsize=(14, 5))
+    a = fig.add_subplot(1, 2, 1)
+    a.imshow(img, cmap="gray")
+    for mst, style in ((False, dict(color="tab:blue", lw=0.5, alpha=0.6)), (True, dict(color="tab:orange", lw=1.6))):
+        for i, j in edges[is_mst == mst]:
+            a.plot(x[[i, j], 0], x[[i, j], 1], "-", **style)
+    a.plot(x[:, 0], x[:, 1], ".", color="red", ms=3)
+    a.plot([], [], "-", color="tab:orange", lw=1.6, label=f"MST ({int(is_mst.sum())} edges)")
+    a.plot([], [], "-", color="tab:blue", lw=0.5, label=f"kNN ({int((~is_mst).sum())} edges)")
+    a.legend(fontsize=8, loc="lower right")
+    a.set_xlim(0, img.shape[1])
+    a.set_ylim(img.shape[0], 0)
+    a.axis("off")
+    a.set_title("(a) on the image")
+    b = fig.add_subplot(1, 2, 2, projection="3d")
+    for mst, style in ((False, dict(color="tab:blue", lw=0.4, alpha=0.5)), (True, dict(color="tab:orange", lw=1.4))):
+        for i, j in edges[is_mst == mst]:
+            b.plot(P[[i, j], 0], P[[i, j], 2], -P[[i, j], 1], "-", **style)
+    b.scatter(P[:, 0], P[:, 2], -P[:, 1], s=3, c="red")
+    b.set_xlabel("x (m)")
+    b.set_ylabel("z (m)")
+    b.set_zlabel("-y (m)")
+    b.set_title("(b) lifted 3-D points")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
