@@ -9,7 +9,7 @@ import torch
 from epidiff.geometry.epipolar import sampson_distance
 from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, beta_schedule, offset_targets
 from epidiff.train import TrainConfig, make_task, registered_tasks, seed_everything, train
-from epidiff.train.tasks_ddpm import DDPMTask, collate_pairs, evaluate_refinement, synthetic_records
+from epidiff.train.tasks.ddpm_task import DDPMTask, collate_pairs, evaluate_refinement, synthetic_records
 
 SMALL = {"d_model": 32, "n_layers": 2, "n_heads": 4, "num_steps": 20, "ddim_steps": 5, "descriptor": "none"}
 

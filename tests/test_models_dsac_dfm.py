@@ -22,7 +22,7 @@ from epidiff.geometry.solvers import weighted_eight_point
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, essential_distance
 from epidiff.models.dsac import DSAC, DSACConfig, sample_minimal_sets
 from epidiff.train import TrainConfig, train
-from epidiff.train.tasks_baselines import DFMTask, DSACTask, synthetic_pairs
+from epidiff.train.tasks.baselines_task import DFMTask, DSACTask, synthetic_pairs
 
 DATA = dict(data="synthetic", synthetic_pairs=64, synthetic_points=128, max_corr=128, sigma_px=0.5,
             outlier_fraction=0.35, val_fraction=0.25)

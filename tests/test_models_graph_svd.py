@@ -22,7 +22,7 @@ from epidiff.models.graph_batch import batch_graph_masks, knn_mask_torch, sample
 from epidiff.models.graph_svd import (GraphDiffSVD, GraphSVDConfig, graph_svd_losses, metric_scale_torch,
                                       weighted_svd_hypotheses)
 from epidiff.train import TrainConfig, load_checkpoint, train
-from epidiff.train.tasks_graph import GraphTask, collate_graph, corrupt, make_record, synthetic_pair
+from epidiff.train.tasks.graph_task import GraphTask, collate_graph, corrupt, make_record, synthetic_pair
 
 import epidiff.estimators_learned  # noqa: F401  (registers "GraphDiffSVD")
 

@@ -41,6 +41,8 @@ __all__ = [
     "register_estimator",
     "make_estimator",
     "recover_pose_cv2",
+    "check_correspondences",
+    "precheck_motion",
 ]
 
 #: Points of the minimal five-point sample; fewer correspondences cannot define E.
@@ -106,25 +108,42 @@ class Estimator(Protocol):
         ...
 
 
-def _check_inputs(x0: Any, x1: Any, K: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contiguous float64 copies of the inputs (SPEC 3.8: USAC returns None for a K view)."""
+def check_correspondences(
+    x0: Any, x1: Any, K: Any, name: str = "estimate"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous float64 copies of ``x0, x1 (N, 2)`` pixels and ``K (3, 3)`` (SPEC 3.8: USAC
+    returns None for a K view).
+
+    Args:
+        x0, x1: ``(N, 2)`` matched pixels of images i and j.
+        K: ``(3, 3)`` intrinsics (finite, positive focal lengths).
+        name: prefix of the error messages (the calling function).
+
+    Raises:
+        ValueError: a shape or K is not as described (the message names the argument).
+    """
     a = np.ascontiguousarray(x0, dtype=np.float64)
     b = np.ascontiguousarray(x1, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 2:
-        raise ValueError(f"estimate: x0 must have shape (N, 2), got {a.shape}")
+        raise ValueError(f"{name}: x0 must have shape (N, 2), got {a.shape}")
     if b.shape != a.shape:
-        raise ValueError(f"estimate: x1 must have the shape of x0 {a.shape}, got {b.shape}")
+        raise ValueError(f"{name}: x1 must have the shape of x0 {a.shape}, got {b.shape}")
     Km = np.ascontiguousarray(K, dtype=np.float64)
     if Km.shape != (3, 3) or not np.isfinite(Km).all() or Km[0, 0] <= 0 or Km[1, 1] <= 0:
-        raise ValueError(f"estimate: K must be a finite (3, 3) intrinsics matrix, got {K!r}")
+        raise ValueError(f"{name}: K must be a finite (3, 3) intrinsics matrix, got {K!r}")
     return a, b, Km
 
 
-def _precheck(x0: np.ndarray, x1: np.ndarray, min_flow_px: float) -> str | None:
-    """Reason why no pose can be estimated from these points, or None."""
+def precheck_motion(x0: np.ndarray, x1: np.ndarray, min_flow_px: float, min_points: int = MIN_POINTS) -> str | None:
+    """Reason why no pose can be estimated from these ``(N, 2)`` points, or None.
+
+    Too few points (``N < min_points``: 5 for the five-point estimators, 8 for 8-point ones),
+    non-finite points, or a median flow ``|x1 - x0|`` below ``min_flow_px`` pixels (zero motion:
+    the translation direction is undefined).
+    """
     n = len(x0)
-    if n < MIN_POINTS:
-        return f"too few correspondences ({n} < {MIN_POINTS})"
+    if n < min_points:
+        return f"too few correspondences ({n} < {min_points})"
     if not (np.isfinite(x0).all() and np.isfinite(x1).all()):
         return "non-finite correspondences"
     flow = float(np.median(np.linalg.norm(x1 - x0, axis=1)))
@@ -333,8 +352,8 @@ class _OpenCVEssential:
         self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
     ) -> EstimatorResult:
         """See :class:`Estimator`; ``image_size_hw`` is unused by OpenCV."""
-        a, b, Km = _check_inputs(x0, x1, K)
-        reason = _precheck(a, b, self.cfg.min_flow_px)
+        a, b, Km = check_correspondences(x0, x1, K)
+        reason = precheck_motion(a, b, self.cfg.min_flow_px)
         if reason is not None:
             return EstimatorResult.failure(len(a), reason)
         try:
@@ -394,8 +413,8 @@ class MagsacEstimator:
         self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
     ) -> EstimatorResult:
         """See :class:`Estimator`; ``image_size_hw`` defaults to ``(2 cy, 2 cx)``."""
-        a, b, Km = _check_inputs(x0, x1, K)
-        reason = _precheck(a, b, self.cfg.min_flow_px)
+        a, b, Km = check_correspondences(x0, x1, K)
+        reason = precheck_motion(a, b, self.cfg.min_flow_px)
         if reason is not None:
             return EstimatorResult.failure(len(a), reason)
         if image_size_hw is None:

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 
 from epidiff.errors import ConfigError
-from epidiff.estimators import EstimatorResult, register_estimator
+from epidiff.estimators import EstimatorResult, check_correspondences, precheck_motion, register_estimator
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, weighted_count
 
-from .dsac_estimator import check_estimate_inputs, finish, load_baseline_model, precheck_points, to_batch
+from .dsac_estimator import MIN_POINTS, finish, load_baseline_model, to_batch
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -66,8 +66,8 @@ class DFMEstimator:
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
                  image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
         """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
-        a, b, Km = check_estimate_inputs(x0, x1, K)
-        reason = precheck_points(a, b, self.cfg.min_flow_px)
+        a, b, Km = check_correspondences(x0, x1, K)
+        reason = precheck_motion(a, b, self.cfg.min_flow_px, MIN_POINTS)
         if reason is not None:
             return EstimatorResult.failure(len(a), reason)
         try:

@@ -7,27 +7,28 @@ correspondences, non-finite points, zero motion, all learned weights ~0, too few
 a solver failure) gives ``ok=False`` with a status, never NaN or an exception; malformed arguments (shapes, K) raise.
 Hypothesis sampling uses a generator seeded with ``seed``: the same input gives the same result.
 
-This module also holds the checkpoint loading and the input checks the ``"DFM"`` estimator shares.
+This module also holds the checkpoint loading and the pose finishing the ``"DFM"`` estimator shares; the
+input checks are :func:`epidiff.estimators.check_correspondences` / :func:`~epidiff.estimators.precheck_motion`
+(with the 8-point minimum).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from epidiff.config import from_dict
 from epidiff.errors import CheckpointError, ConfigError
-from epidiff.estimators import EstimatorResult, recover_pose_cv2, register_estimator
+from epidiff.estimators import (EstimatorResult, check_correspondences, precheck_motion, recover_pose_cv2,
+                                register_estimator)
 from epidiff.models.dsac import DSAC, DSACConfig
 
-__all__ = ["DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "check_estimate_inputs",
-           "precheck_points", "to_batch"]
+__all__ = ["DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
 
-#: Correspondences the 8-point needs.
+#: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
 MIN_POINTS = 8
 
 
@@ -60,33 +61,6 @@ def load_baseline_model(path: str | None, task: str, model_cls: type, cfg_cls: t
     except RuntimeError as exc:
         raise CheckpointError(f"{p}: weights do not fit {model_cls.__name__}: {exc}") from exc
     return model.to(torch.device(device)).eval()
-
-
-def check_estimate_inputs(x0: Any, x1: Any, K: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contiguous float64 ``x0, x1 (N, 2)`` and ``K (3, 3)``; ValueError naming the bad argument."""
-    a = np.ascontiguousarray(x0, dtype=np.float64)
-    b = np.ascontiguousarray(x1, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 2:
-        raise ValueError(f"estimate: x0 must have shape (N, 2), got {a.shape}")
-    if b.shape != a.shape:
-        raise ValueError(f"estimate: x1 must have the shape of x0 {a.shape}, got {b.shape}")
-    Km = np.ascontiguousarray(K, dtype=np.float64)
-    if Km.shape != (3, 3) or not np.isfinite(Km).all() or Km[0, 0] <= 0 or Km[1, 1] <= 0:
-        raise ValueError(f"estimate: K must be a finite (3, 3) intrinsics matrix, got {K!r}")
-    return a, b, Km
-
-
-def precheck_points(x0: np.ndarray, x1: np.ndarray, min_flow_px: float) -> str | None:
-    """Why no essential matrix can be estimated from these points (or None)."""
-    n = len(x0)
-    if n < MIN_POINTS:
-        return f"too few correspondences ({n} < {MIN_POINTS})"
-    if not (np.isfinite(x0).all() and np.isfinite(x1).all()):
-        return "non-finite correspondences"
-    flow = float(np.median(np.linalg.norm(x1 - x0, axis=1)))
-    if flow < min_flow_px:
-        return f"degenerate: median flow {flow:.3g} px < min_flow_px {min_flow_px:g} (zero motion, translation undefined)"
-    return None
 
 
 def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
@@ -157,8 +131,8 @@ class DSACEstimator:
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
                  image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
         """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
-        a, b, Km = check_estimate_inputs(x0, x1, K)
-        reason = precheck_points(a, b, self.cfg.min_flow_px)
+        a, b, Km = check_correspondences(x0, x1, K)
+        reason = precheck_motion(a, b, self.cfg.min_flow_px, MIN_POINTS)
         if reason is not None:
             return EstimatorResult.failure(len(a), reason)
         try:

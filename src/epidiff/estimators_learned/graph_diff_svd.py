@@ -23,7 +23,7 @@ from ..estimators import EstimatorResult, register_estimator
 from ..geometry.stereo import lift_keypoints
 from ..models.graph_batch import sample_graph_masks
 from ..models.graph_svd import GraphDiffSVD
-from ..train import tasks_graph  # noqa: F401  (registers the "graph" task for checkpoint loading)
+from ..train.tasks import graph_task  # noqa: F401  (registers the "graph" task for checkpoint loading)
 from ..train.checkpoint import load_model_from_checkpoint
 
 __all__ = ["GraphDiffSVDEstimatorConfig", "GraphDiffSVDEstimator"]

@@ -13,7 +13,7 @@ from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import KeypointDiffusion, pair_condition
 from epidiff.train.checkpoint import load_model_from_checkpoint
-from epidiff.train.tasks_ddpm import make_ddpm_task
+from epidiff.train.tasks.ddpm_task import make_ddpm_task
 
 __all__ = ["DDPMRefiner", "make_ddpm_refiner"]
 

@@ -93,10 +93,10 @@ _REGISTRY: dict[str, TaskFactory] = {}
 _KNOWN_TASK_MODULES: dict[str, str] = {
     "toy": "epidiff.train.toy",
     "matcher": "epidiff.train.tasks.matcher_task",
-    "ddpm": "epidiff.train.tasks_ddpm",
-    "graph": "epidiff.train.tasks_graph",
-    "dsac": "epidiff.train.tasks_baselines",
-    "dfm": "epidiff.train.tasks_baselines",
+    "ddpm": "epidiff.train.tasks.ddpm_task",
+    "graph": "epidiff.train.tasks.graph_task",
+    "dsac": "epidiff.train.tasks.baselines_task",
+    "dfm": "epidiff.train.tasks.baselines_task",
 }
 
 

@@ -1,6 +1,7 @@
 """Training task ``"graph"``: Stage 3, GraphDiffSVD (SPEC 3.4-3.7) on lifted correspondences.
 
-Data (``data``): pairs ``(i, j)``, ``1 <= j - i <= max_baseline``, of the training sequences:
+Data (``data``): the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs`, with depth
+(:func:`~epidiff.train.tasks.matched_pairs.depth_sequences`):
 
 - ``"render"`` (default): the rendered KITTI-layout sequences 00-08 with their EXACT depth
   (``depth_0/``; a notebook-01 root holding ``kitti/`` is accepted);
@@ -11,114 +12,80 @@ Data (``data``): pairs ``(i, j)``, ``1 <= j - i <= max_baseline``, of the traini
   and depth, no images; :func:`synthetic_pair`).
 
 Correspondences come from a matcher of ``epidiff.matchers.MATCHERS`` (default SIFT), computed
-once per pair when the dataset is built (tqdm), capped to the top ``max_corr`` by score, lifted
-with the depth of frame i (``lift_keypoints``), and their two graph masks
-(:func:`epidiff.models.graph_batch.sample_graph_masks`) built once. Batches are padded to the
-largest set of the batch with a ``mask``. Optional corruption, per access (fresh in training
+once per pair when the dataset is built (tqdm), capped to the top ``max_corr`` by score,
+optionally realigned by the Stage 2 DDPM refiner (``refiner_ckpt``: Stage 3 then trains on the
+outputs of Stage 2), lifted with the depth of frame i (``lift_keypoints``), and their two graph
+masks (:func:`epidiff.models.graph_batch.sample_graph_masks`) built once. Batches are padded to
+the largest set of the batch with a ``mask``. Optional corruption, per access (fresh in training
 from torch's global RNG, fixed per pair in validation): isotropic Gaussian noise of
 ``sigma_px`` on both keypoints and a share ``outlier_ratio`` of correspondences whose ``x1`` is
 replaced by a uniform random pixel. The lifted points and graphs are those of the uncorrupted
-``x0`` (an outlier keeps its place in both graphs; the noise is pixel-level). The DDPM refiner
-option (``refiner_ckpt``) is not offered yet: ``epidiff.refiners`` does not exist.
+``x0`` (an outlier keeps its place in both graphs; the noise is pixel-level).
 
-Run: ``python -m epidiff.train epidiff.train.tasks_graph:graph --set data=render --set root=outputs/data``.
+Run: ``python -m epidiff.train epidiff.train.tasks.graph_task:graph --set data=render --set root=outputs/data``.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from tqdm import tqdm
 
 from epidiff.config import from_dict, to_dict
-from epidiff.errors import ConfigError, DatasetError
+from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
-from epidiff.geometry.se3 import point_transform, so3_exp
+from epidiff.geometry.se3 import so3_exp
 from epidiff.geometry.stereo import lift_keypoints
 from epidiff.models.graph_batch import pad_masks, sample_graph_masks
 from epidiff.models.graph_svd import GraphDiffSVD, GraphSVDConfig, graph_svd_losses
 
-from .trainer import TaskBase, register_task
+from ..trainer import TaskBase, register_task
+from . import matched_pairs as mp
+from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences, item_rng, split_records
 
 __all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "GraphPairDataset", "collate_graph",
-           "synthetic_pair", "make_record", "make_graph_task"]
-
-DATA = ("synthetic", "render", "kitti", "tartanair")
-KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
+           "synthetic_pair", "corrupt", "make_record", "make_graph_task"]
 
 
 @dataclass(frozen=True)
-class GraphTaskConfig:
+class GraphTaskConfig(MatchedPairsConfig):
     """Parameters of the ``"graph"`` task (stored in checkpoints).
+
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
+    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
+    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
+    ``max_corr``, ``min_corr`` (>= 8), ``sigma_px``, ``val_fraction``, ``data_seed``,
+    ``synthetic_pairs``, ``synthetic_points``).
 
     Attributes:
         model: :class:`epidiff.models.graph_svd.GraphSVDConfig` fields.
-        data: ``"render"``, ``"tartanair"``, ``"kitti"`` or ``"synthetic"`` (module docstring).
-        root: dataset root (unused for synthetic).
         seqs: KITTI / render sequence ids (``None``: those of 00-08 present).
-        env, difficulty, traj: TartanAir trajectory (all ``None``: ``root`` is the trajectory).
         depth_cache: ``"kitti"``: SGBM depth cache folder (``None``: no cache).
-        matcher, matcher_params, matcher_ckpt: matcher name, configuration, learned checkpoint.
-        max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (seeded
-            random subset), None = all.
-        max_corr: correspondences kept per pair (top by score); min_corr: fewer -> pair dropped.
-        sigma_px: Gaussian keypoint noise (pixels) added per access.
         outlier_ratio: share of correspondences turned into outliers per access.
-        val_fraction: share of pairs held out (seeded permutation).
-        data_seed: seed of subsets, split, synthetic scenes and validation corruption.
-        synthetic_pairs, synthetic_points: size of the synthetic set.
         synthetic_invalid_depth: share of synthetic points whose depth is marked unknown.
     """
 
+    label = "graph task"
+    min_corr_floor = 8
+
     model: dict = field(default_factory=dict)
-    data: str = "render"
-    root: str | None = None
     seqs: list | None = None
-    env: str | None = "neighborhood"
-    difficulty: str | None = "Easy"
-    traj: str | None = "P000"
     depth_cache: str | None = None
-    matcher: str = "SIFT"
-    matcher_params: dict = field(default_factory=dict)
-    matcher_ckpt: str | None = None
-    max_baseline: int = 3
-    stride: int = 1
-    max_pairs: int | None = 400
     max_corr: int = 256
-    min_corr: int = 16
-    sigma_px: float = 0.0
     outlier_ratio: float = 0.0
-    val_fraction: float = 0.1
-    data_seed: int = 0
     synthetic_pairs: int = 256
-    synthetic_points: int = 128
     synthetic_invalid_depth: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.data not in DATA:
-            raise ConfigError(f"graph task data: expected one of {DATA}, got {self.data!r}")
-        if self.data != "synthetic" and not self.root:
-            raise ConfigError(f"graph task root: required for data={self.data!r}")
-        if not 0 < self.val_fraction < 1:
-            raise ConfigError(f"graph task val_fraction: expected in (0, 1), got {self.val_fraction!r}")
+        super().__post_init__()
         for f in ("outlier_ratio", "synthetic_invalid_depth"):
             if not 0 <= getattr(self, f) < 1:
                 raise ConfigError(f"graph task {f}: expected in [0, 1), got {getattr(self, f)!r}")
-        if self.sigma_px < 0:
-            raise ConfigError(f"graph task sigma_px: expected >= 0, got {self.sigma_px!r}")
-        for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
-            v = getattr(self, f)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"graph task {f}: expected an integer >= 1, got {v!r}")
-        if self.min_corr < 8:
-            raise ConfigError(f"graph task min_corr: expected >= 8 (8-point), got {self.min_corr}")
 
 
 @dataclass
@@ -183,22 +150,13 @@ def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int,
 
 def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px: float, outlier_ratio: float,
             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Noise on both keypoints and ``round(ratio N)`` outliers (``x1`` uniform in the image).
+    """Noise on both keypoints and ``round(ratio N)`` outliers (``x1`` uniform in ``[0, W-1) x [0, H-1)``);
+    :func:`epidiff.train.tasks.matched_pairs.corrupt` with ``border_px=1``.
 
     Returns:
         ``x0, x1`` corrupted and the ``(N,)`` bool outlier flags.
     """
-    n = len(x0)
-    a = x0 + sigma_px * rng.standard_normal(x0.shape)
-    b = x1 + sigma_px * rng.standard_normal(x1.shape)
-    out = np.zeros(n, bool)
-    k = int(round(outlier_ratio * n))
-    if k:
-        idx = rng.choice(n, k, replace=False)
-        out[idx] = True
-        H, W = image_hw
-        b[idx] = rng.uniform([0, 0], [W - 1, H - 1], (k, 2))
-    return a, b, out
+    return mp.corrupt(x0, x1, image_hw, sigma_px, outlier_ratio, rng, border_px=1.0)
 
 
 class GraphPairDataset(Dataset):
@@ -214,9 +172,7 @@ class GraphPairDataset(Dataset):
 
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         r = self.records[idx]
-        s = int(torch.randint(0, 2**62, ()).item()) if self.train else int(
-            np.random.SeedSequence([self.seed, idx]).generate_state(1, np.uint64)[0])
-        x0, x1, _ = corrupt(r.x0, r.x1, r.image_hw, self.sigma, self.ratio, np.random.default_rng(s))
+        x0, x1, _ = corrupt(r.x0, r.x1, r.image_hw, self.sigma, self.ratio, item_rng(self.train, self.seed, idx))
         t = torch.from_numpy
         return {"x0": t(x0), "x1": t(x1), "P": t(r.P), "valid": t(r.valid), "scores": t(r.scores),
                 "K": t(r.K), "F": t(r.F), "E": t(r.E), "mask3d": t(r.mask3d), "mask2d": t(r.mask2d)}
@@ -255,34 +211,6 @@ class GraphTask(TaskBase):
         """:class:`GraphDiffSVD` with the task's ``model`` configuration."""
         return GraphDiffSVD(self.mcfg)
 
-    def _sequences(self) -> list[tuple[Any, Any]]:
-        """``[(StereoSequence, depth_fn)]`` of the configured data."""
-        from epidiff.data.depth import DepthProvider, depth_cache_dir
-        from epidiff.data.kitti import load_kitti_sequence, normalize_seq_id
-        from epidiff.data.tartanair import load_tartanair_trajectory
-
-        c = self.cfg
-        root = Path(c.root)  # type: ignore[arg-type]
-        if c.data == "tartanair":
-            s = load_tartanair_trajectory(root, c.env, c.difficulty, c.traj)
-            return [(s, DepthProvider(s, "dataset"))]
-        if c.data == "render" and (root / "kitti" / "sequences").is_dir():
-            root = root / "kitti"
-        ids = [normalize_seq_id(s) for s in c.seqs] if c.seqs else [
-            s for s in KITTI_TRAIN_SEQS if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file()]
-        if not ids:
-            raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(KITTI_TRAIN_SEQS)}")
-        out = []
-        for sid in ids:
-            if c.data == "render":
-                s = load_kitti_sequence(root, sid, depth=True)
-                out.append((s, DepthProvider(s, "dataset")))
-            else:
-                s = load_kitti_sequence(root, sid)
-                cache = depth_cache_dir(c.depth_cache, s) if c.depth_cache else None
-                out.append((s, DepthProvider(s, "sgbm", cache_dir=cache)))
-        return out
-
     def _records(self) -> list[GraphRecord]:
         c, m = self.cfg, self.mcfg
         if c.data == "synthetic":
@@ -295,53 +223,18 @@ class GraphTask(TaskBase):
                                         p["t"], (480, 640), f"synthetic/{k}", m.k_knn, m.k_knn_2d))
             self._desc = {"data": "synthetic", "pairs": len(recs)}
             return recs
-        from epidiff.data.pairs import build_pair_index
-        from epidiff.matchers import make_matcher
-
-        seqs = self._sequences()
-        index = build_pair_index([len(s) for s, _ in seqs], c.max_baseline, c.stride)
-        if c.max_pairs is not None and len(index) > c.max_pairs:
-            rows = np.sort(np.random.default_rng(c.data_seed).choice(len(index), c.max_pairs, replace=False))
-            index = index[rows]
-        kw = dict(c.matcher_params)
-        if c.matcher_ckpt:
-            kw["checkpoint"] = c.matcher_ckpt
-        matcher = make_matcher(c.matcher, **kw)
-        split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
-        feats: dict[tuple[int, int], Any] = {}
-        recs = []
-        for si, i, j in tqdm(index.tolist(), desc=f"graph: matching pairs ({c.matcher})", dynamic_ncols=True):
-            s, depth = seqs[si]
-            if split:
-                for k in (i, j):
-                    if (si, k) not in feats:
-                        feats[(si, k)] = matcher.detect(s.load_left(k))
-                for key in [key for key in feats if key[0] != si or key[1] < i]:
-                    del feats[key]
-                corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
-            else:
-                corr = matcher.match(s.load_left(i), s.load_left(j))
-            if len(corr) < c.min_corr:
-                continue
-            top = np.argsort(-np.asarray(corr.scores), kind="stable")[: c.max_corr]
-            x0, x1 = corr.x0[top], corr.x1[top]
-            P, valid = lift_keypoints(x0, depth(i), s.K)
-            R, t = point_transform(s.T_i_j(i, j))
-            recs.append(make_record(x0, x1, np.asarray(corr.scores)[top], P, valid, s.K, R, t, s.image_size,
-                                    f"{s.name}/{i}-{j}", m.k_knn, m.k_knn_2d))
-        self._desc = {"data": c.data, "matcher": c.matcher, "pairs": len(recs),
-                      "sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s, _ in seqs]}
+        seqs = depth_sequences(c, c.seqs, c.depth_cache)
+        pairs, desc = build_matched_pairs(c, need_depth=True, sequences=seqs)
+        recs = [make_record(r.x0, r.x1, r.scores, r.P, r.valid, r.K, *r.Rt, r.image_hw, r.name, m.k_knn, m.k_knn_2d)
+                for r in pairs]
+        self._desc = {"data": c.data, "matcher": c.matcher, "pairs": len(recs), **desc}
         return recs
 
     def split(self) -> tuple[list[GraphRecord], list[GraphRecord]]:
         """``(train, val)`` records (built once, seeded permutation)."""
         if self._split is None:
-            recs = self._records()
-            if len(recs) < 2:
-                raise DatasetError(f"graph task: {len(recs)} usable pair(s) (>= {self.cfg.min_corr} matches), need >= 2")
-            perm = np.random.default_rng(self.cfg.data_seed + 1).permutation(len(recs))
-            n_val = max(1, int(round(self.cfg.val_fraction * len(recs))))
-            self._split = ([recs[k] for k in sorted(perm[n_val:])], [recs[k] for k in sorted(perm[:n_val])])
+            self._split = split_records(self._records(), self.cfg.val_fraction, self.cfg.data_seed,
+                                        f"graph task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches)")
         return self._split
 
     def train_dataset(self) -> Dataset:

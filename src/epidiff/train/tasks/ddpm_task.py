@@ -1,11 +1,10 @@
 """Training task ``"ddpm"``: the Stage 2 keypoint realignment (SPEC 3.3) on matched frame pairs.
 
-Data: pairs ``(i, j)``, ``1 <= j - i <= max_baseline``, of the training sequences
-(``epidiff.data.prep.training_sequences``), or ``data="synthetic"`` two-view scenes with
-exact projections (no images; descriptors are zero). Correspondences come from a matcher of
-``epidiff.matchers.MATCHERS`` (default SIFT), computed once per pair when the dataset is built
-and kept in memory (top ``max_corr`` by score). Ground-truth ``F = K^-T [t]x R K^-1`` from the
-poses (SPEC 1). Training adds isotropic Gaussian noise of ``sigma_px`` pixels to both matched
+Data: the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs` (pairs ``(i, j)``,
+``1 <= j - i <= max_baseline``, of the training sequences, matched once by ``matcher``, default
+SIFT, top ``max_corr`` by score, kept in memory), or ``data="synthetic"`` two-view scenes with
+exact projections (no images; descriptors are zero). Ground-truth ``F = K^-T [t]x R K^-1`` from
+the poses (SPEC 1). Training adds isotropic Gaussian noise of ``sigma_px`` pixels to both matched
 keypoints (the paper's noise model, SPEC 3.3), drawn from torch's global RNG (so the trainer's
 seeding and resumption cover it); validation noise is fixed per pair (``data_seed``). The
 pseudo ground truth (``DDPMConfig.target``) and the consensus features are computed on the
@@ -16,83 +15,44 @@ Run: ``python -m epidiff.train ddpm --set data=render --set root=outputs/data --
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from tqdm import tqdm
 
 from epidiff.config import from_dict, to_dict
-from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
-from epidiff.geometry.se3 import point_transform, so3_exp
 from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, offset_targets, pair_condition
 
-from .trainer import TaskBase, register_task
+from ..trainer import TaskBase, register_task
+from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, item_rng, matches_sha256, split_records,
+                            synthetic_two_view)
 
 __all__ = ["DDPMTaskConfig", "DDPMTask", "PairRecord", "DDPMPairDataset", "collate_pairs",
-           "synthetic_records", "evaluate_refinement"]
-
-DATA = ("synthetic", "render", "kitti", "tartanair")
+           "synthetic_records", "evaluate_refinement", "make_ddpm_task"]
 
 
 @dataclass(frozen=True)
-class DDPMTaskConfig:
+class DDPMTaskConfig(MatchedPairsConfig):
     """Parameters of the ``"ddpm"`` task (stored in checkpoints).
+
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
+    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
+    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
+    ``max_corr``, ``min_corr``, ``val_fraction``, ``data_seed``, ``synthetic_pairs``,
+    ``synthetic_points``).
 
     Attributes:
         model: :class:`epidiff.models.ddpm.DDPMConfig` fields.
-        data: one of ``"synthetic"``, ``"render"``, ``"kitti"``, ``"tartanair"``.
-        root: dataset root (``training_sequences``); unused for synthetic.
-        env, difficulty, traj: TartanAir trajectory.
-        matcher: matcher name; matcher_params: its configuration; matcher_ckpt: checkpoint of a
-            learned matcher (passed as ``checkpoint``).
-        max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (a
-            seeded random subset), None = all.
-        max_corr: correspondences kept per pair (top by score); min_corr: pairs with fewer are
-            dropped.
         sigma_px: std of the isotropic Gaussian noise added to both keypoints (pixels).
-        val_fraction: share of pairs held out (seeded permutation).
-        data_seed: seed of the pair subset, the split, synthetic scenes and validation noise.
-        synthetic_pairs, synthetic_points: size of the synthetic set.
     """
 
-    model: dict = field(default_factory=dict)
-    data: str = "render"
-    root: str | None = None
-    env: str = "neighborhood"
-    difficulty: str = "Easy"
-    traj: str = "P000"
-    matcher: str = "SIFT"
-    matcher_params: dict = field(default_factory=dict)
-    matcher_ckpt: str | None = None
-    max_baseline: int = 3
-    stride: int = 1
-    max_pairs: int | None = 400
-    max_corr: int = 512
-    min_corr: int = 16
-    sigma_px: float = 1.0
-    val_fraction: float = 0.1
-    data_seed: int = 0
-    synthetic_pairs: int = 64
-    synthetic_points: int = 128
+    label = "ddpm task"
 
-    def __post_init__(self) -> None:
-        if self.data not in DATA:
-            raise ConfigError(f"ddpm task data: expected one of {DATA}, got {self.data!r}")
-        if self.data != "synthetic" and not self.root:
-            raise ConfigError(f"ddpm task root: required for data={self.data!r}")
-        if not 0 < self.val_fraction < 1:
-            raise ConfigError(f"ddpm task val_fraction: expected in (0, 1), got {self.val_fraction!r}")
-        if self.sigma_px < 0:
-            raise ConfigError(f"ddpm task sigma_px: expected >= 0, got {self.sigma_px!r}")
-        for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
-            v = getattr(self, f)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"ddpm task {f}: expected an integer >= 1, got {v!r}")
+    model: dict = field(default_factory=dict)
+    sigma_px: float = 1.0
 
 
 @dataclass
@@ -110,33 +70,16 @@ class PairRecord:
     name: str
 
 
-def gt_fundamental(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """``F = K1^-T [t]x R K0^-1`` with ``(R, t) = inv(T_i_j)`` (SPEC 1), ``(3, 3)`` float64."""
-    R, t = point_transform(T_i_j)
-    return fundamental_from_essential(essential_from_Rt(R, t), K0, K1)
-
-
 def synthetic_records(n_pairs: int, n_points: int, seed: int, desc_dim: int) -> list[PairRecord]:
-    """Two-view scenes with exact projections: 640x480, f = 500 px, points 4-40 m ahead, camera j
-    moved ~1 m forward with a few degrees of rotation. ``desc`` is zero (no images)."""
+    """Two-view scenes with exact projections (:func:`synthetic_two_view`: 640x480, f = 500 px,
+    points 4-40 m ahead, camera j ~1 m forward with a few degrees of rotation). ``desc`` is zero."""
     rng = np.random.default_rng(seed)
-    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     out = []
     for k in range(n_pairs):
-        R = so3_exp(rng.normal(scale=0.03, size=3))
-        t = np.array([0.0, 0.0, -1.0]) + rng.normal(scale=0.2, size=3)
-        pts = []
-        while sum(len(p) for p in pts) < n_points:
-            X = np.stack([rng.uniform(-15, 15, 512), rng.uniform(-4, 4, 512), rng.uniform(4, 40, 512)], 1)
-            Xj = X @ R.T + t
-            x0 = X[:, :2] / X[:, 2:] * 500 + [320, 240]
-            x1 = Xj[:, :2] / Xj[:, 2:] * 500 + [320, 240]
-            ok = (Xj[:, 2] > 1) & np.all((x0 > 0) & (x0 < [640, 480]) & (x1 > 0) & (x1 < [640, 480]), 1)
-            pts.append(np.concatenate([x0[ok], x1[ok]], 1))
-        p = np.concatenate(pts)[:n_points]
+        x0, x1, K, R, t = synthetic_two_view(rng, n_points, rot_sigma=0.03, t_sigma=0.2, y_half=4.0)
         F = fundamental_from_essential(essential_from_Rt(R, t), K, K)
-        out.append(PairRecord(p[:, :2], p[:, 2:], np.ones(n_points), np.zeros((n_points, desc_dim), np.float32),
-                              K, K, F, f"synthetic/{k}"))
+        out.append(PairRecord(x0, x1, np.ones(n_points), np.zeros((n_points, desc_dim), np.float32), K, K, F,
+                              f"synthetic/{k}"))
     return out
 
 
@@ -151,9 +94,7 @@ class DDPMPairDataset(Dataset):
 
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         r, c = self.records[idx], self.mcfg
-        s = int(torch.randint(0, 2**62, ()).item()) if self.train else int(
-            np.random.SeedSequence([self.seed, idx]).generate_state(1, np.uint64)[0])
-        rng = np.random.default_rng(s)
+        rng = item_rng(self.train, self.seed, idx)
         x0 = r.x0 + self.sigma * rng.standard_normal(r.x0.shape)
         x1 = r.x1 + self.sigma * rng.standard_normal(r.x1.shape)
         cond = pair_condition(x0, x1, r.K0, r.K1, c)  # positions and geometry ...
@@ -192,48 +133,24 @@ class DDPMTask(TaskBase):
         return KeypointDiffusion(self.mcfg)
 
     def _records(self) -> list[PairRecord]:
-        c = self.cfg
+        c, m = self.cfg, self.mcfg
         if c.data == "synthetic":
-            return synthetic_records(c.synthetic_pairs, c.synthetic_points, c.data_seed, self.mcfg.desc_dim)
-        from epidiff.data.pairs import build_pair_index
-        from epidiff.data.prep import training_sequences
-        from epidiff.matchers import make_matcher
+            return synthetic_records(c.synthetic_pairs, c.synthetic_points, c.data_seed, m.desc_dim)
         from epidiff.models.ddpm import patch_descriptors
 
-        seqs = training_sequences(c.data, c.root, env=c.env, difficulty=c.difficulty, traj=c.traj)
-        index = build_pair_index([len(s) for s in seqs], c.max_baseline, c.stride)
-        if c.max_pairs is not None and len(index) > c.max_pairs:
-            rows = np.sort(np.random.default_rng(c.data_seed).choice(len(index), c.max_pairs, replace=False))
-            index = index[rows]
-        kw = dict(c.matcher_params)
-        if c.matcher_ckpt:
-            kw["checkpoint"] = c.matcher_ckpt
-        matcher = make_matcher(c.matcher, **kw)
-        recs, p = [], self.mcfg.desc_patch
-        self._desc = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s in seqs]}
-        for si, i, j in tqdm(index.tolist(), desc=f"ddpm: matching pairs ({c.matcher})", dynamic_ncols=True):
-            s = seqs[si]
-            img0, img1 = s.load_left(i), s.load_left(j)
-            corr = matcher.match(img0, img1)
-            if len(corr) < c.min_corr:
-                continue
-            top = np.argsort(-corr.scores, kind="stable")[: c.max_corr]
-            x0, x1 = corr.x0[top], corr.x1[top]
-            desc = (np.concatenate([patch_descriptors(img0, x0, p), patch_descriptors(img1, x1, p)], 1)
-                    if self.mcfg.desc_dim else np.zeros((len(top), 0), np.float32))
-            recs.append(PairRecord(x0, x1, corr.scores[top], desc, s.K, s.K, gt_fundamental(s.T_i_j(i, j), s.K, s.K),
-                                   f"{s.name}/{i}-{j}"))
-        return recs
+        def desc_fn(img0: np.ndarray, img1: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+            p = m.desc_patch
+            return np.concatenate([patch_descriptors(img0, x0, p), patch_descriptors(img1, x1, p)], 1)
+
+        pairs, self._desc = build_matched_pairs(c, need_depth=False, desc_fn=desc_fn if m.desc_dim else None)
+        return [PairRecord(r.x0, r.x1, r.scores, r.desc if r.desc is not None else np.zeros((len(r.x0), 0), np.float32),
+                           r.K, r.K, r.F_gt, r.name) for r in pairs]
 
     def split(self) -> tuple[list[PairRecord], list[PairRecord]]:
         """``(train, val)`` records (built once, seeded permutation)."""
         if self._split is None:
-            recs = self._records()
-            if len(recs) < 2:
-                raise DatasetError(f"ddpm task: {len(recs)} usable pair(s) (>= {self.cfg.min_corr} matches), need >= 2")
-            perm = np.random.default_rng(self.cfg.data_seed + 1).permutation(len(recs))
-            n_val = max(1, int(round(self.cfg.val_fraction * len(recs))))
-            self._split = ([recs[k] for k in sorted(perm[n_val:])], [recs[k] for k in sorted(perm[:n_val])])
+            self._split = split_records(self._records(), self.cfg.val_fraction, self.cfg.data_seed,
+                                        f"ddpm task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches)")
         return self._split
 
     def train_dataset(self) -> Dataset:
@@ -256,14 +173,10 @@ class DDPMTask(TaskBase):
     def describe_data(self) -> dict:
         """Data source, matcher, pair names of both splits and a SHA-256 of the matches."""
         tr, va = self.split()
-        h = hashlib.sha256()
-        for r in tr + va:
-            h.update(np.ascontiguousarray(r.x0).tobytes())
-            h.update(np.ascontiguousarray(r.x1).tobytes())
         c = self.cfg
         return {"kind": f"ddpm realignment pairs ({c.data})", "root": c.root, "matcher": c.matcher,
                 "max_baseline": c.max_baseline, "sigma_px": c.sigma_px, **self._desc,
-                "train_pairs": [r.name for r in tr], "val_pairs": [r.name for r in va], "sha256": h.hexdigest()}
+                "train_pairs": [r.name for r in tr], "val_pairs": [r.name for r in va], "sha256": matches_sha256(tr + va)}
 
 
 @torch.no_grad()

@@ -1,0 +1,241 @@
+"""Training tasks ``"dsac"`` and ``"dfm"``: the learned robust-estimator baselines (SPEC 3.8).
+
+Data: the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs` (frame pairs
+``(i, j)``, ``1 <= j - i <= max_baseline``, of the training sequences, matched once by
+``matcher``, default SIFT, kept top ``max_corr`` by score; optionally realigned by the DDPM
+refiner, ``refiner_ckpt``), or ``data="synthetic"`` two-view scenes with exact projections (no
+images). Ground truth from the poses (SPEC 1): ``(R, t) = inv(T_i_j)``, ``E_gt = [t]x R`` scaled
+to unit Frobenius norm; pairs without motion (``|t| < 1e-6``) or with fewer than ``min_corr``
+matches are dropped. Items are padded to ``max_corr`` with a ``mask``.
+
+Optional synthetic corruption (for robustness training and the tests): isotropic Gaussian noise
+of ``sigma_px`` on both points, then a share ``outlier_fraction`` of the correspondences gets a
+uniformly random ``x1`` inside the image (``is_outlier`` marks them). Training pairs draw fresh
+corruption at every access from torch's global RNG (the trainer's seeding and resumption cover
+it); validation corruption is fixed per pair by ``data_seed``.
+
+Run: ``python -m epidiff.train --import epidiff.train.tasks.baselines_task dsac --set data=render
+--set root=outputs/data --set train.ckpt_out=...`` (``dfm`` likewise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from epidiff.config import from_dict, to_dict
+from epidiff.errors import ConfigError
+from epidiff.geometry.epipolar import essential_from_Rt
+from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig
+from epidiff.models.dsac import DSAC, DSACConfig
+
+from ..trainer import TaskBase, register_task
+from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, corrupt, item_rng, matches_sha256,
+                            split_records, synthetic_two_view)
+
+__all__ = ["BaselineTaskConfig", "BaselinePair", "BaselinePairDataset", "synthetic_pairs", "corrupt",
+           "DSACTask", "DFMTask", "make_dsac_task", "make_dfm_task"]
+
+
+@dataclass(frozen=True)
+class BaselineTaskConfig(MatchedPairsConfig):
+    """Parameters of the ``"dsac"`` and ``"dfm"`` tasks (stored in checkpoints).
+
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
+    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
+    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
+    ``max_corr``, ``min_corr`` (in ``[8, max_corr]``), ``sigma_px``, ``val_fraction``,
+    ``data_seed``, ``synthetic_pairs``, ``synthetic_points``).
+
+    Attributes:
+        model: :class:`DSACConfig` (task ``"dsac"``) or :class:`DFMConfig` (``"dfm"``) fields.
+        outlier_fraction: share of correspondences whose ``x1`` is replaced by a random pixel.
+    """
+
+    label = "baseline task"
+    min_corr_floor = 8
+
+    model: dict = field(default_factory=dict)
+    outlier_fraction: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.min_corr > self.max_corr:
+            raise ConfigError(f"baseline task min_corr: expected an integer in [8, max_corr={self.max_corr}], "
+                              f"got {self.min_corr!r}")
+        if not isinstance(self.outlier_fraction, (int, float)) or not 0 <= self.outlier_fraction < 1:
+            raise ConfigError(f"baseline task outlier_fraction: expected a number in [0, 1), got {self.outlier_fraction!r}")
+
+
+@dataclass
+class BaselinePair:
+    """One pair: ``x0, x1 (N, 2)`` float64 pixels (best first), ``K (3, 3)``, ground truth
+    ``R (3, 3)``, ``t (3,)`` (``X_j = R X_i + t``), ``image_hw`` (H, W), ``name``."""
+
+    x0: np.ndarray
+    x1: np.ndarray
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    image_hw: tuple[int, int]
+    name: str
+
+
+def synthetic_pairs(n_pairs: int, n_points: int, seed: int) -> list[BaselinePair]:
+    """Two-view scenes with exact projections (:func:`synthetic_two_view`): 640x480, f = 500 px, points
+    4-40 m ahead of camera i, camera j ~1 m forward with a few degrees of rotation (``R = exp(w)``,
+    ``w ~ N(0, 0.05^2)``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n_pairs):
+        x0, x1, K, R, t = synthetic_two_view(rng, n_points, rot_sigma=0.05, t_sigma=0.3, y_half=6.0)
+        out.append(BaselinePair(x0, x1, K, R, t, (480, 640), f"synthetic/{k}"))
+    return out
+
+
+class BaselinePairDataset(Dataset):
+    """Fixed-size items for the estimator baselines (``M = max_corr``)::
+
+        x0, x1 (M, 2) float64 pixels (zero padding), mask (M,) bool, is_outlier (M,) bool,
+        K (3, 3) float64, E_gt (3, 3) unit Frobenius, R_gt (3, 3), t_gt (3,) unit.
+
+    Args:
+        pairs: the pairs (already capped to ``max_corr``).
+        max_corr: M.
+        sigma_px, outlier_fraction: corruption (see the module docstring).
+        train: fresh corruption per access (torch global RNG) if True, else fixed per index.
+        seed: seed of the fixed validation corruption.
+    """
+
+    def __init__(self, pairs: list[BaselinePair], max_corr: int, sigma_px: float, outlier_fraction: float,
+                 train: bool, seed: int) -> None:
+        self.pairs, self.M = pairs, int(max_corr)
+        self.sigma, self.outl, self.train, self.seed = float(sigma_px), float(outlier_fraction), train, int(seed)
+        self._E = []
+        for p in pairs:
+            E = essential_from_Rt(p.R, p.t)
+            self._E.append(E / np.linalg.norm(E))
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        p = self.pairs[idx]
+        x0, x1, out = corrupt(p.x0, p.x1, p.image_hw, self.sigma, self.outl, item_rng(self.train, self.seed, idx))
+        n = min(len(x0), self.M)
+        pad = np.zeros((self.M, 2))
+        a, b = pad.copy(), pad.copy()
+        a[:n], b[:n] = x0[:n], x1[:n]
+        mask, is_out = np.zeros(self.M, bool), np.zeros(self.M, bool)
+        mask[:n], is_out[:n] = True, out[:n]
+        return {"x0": torch.from_numpy(a), "x1": torch.from_numpy(b), "mask": torch.from_numpy(mask),
+                "is_outlier": torch.from_numpy(is_out), "K": torch.from_numpy(p.K.copy()),
+                "E_gt": torch.from_numpy(self._E[idx].copy()), "R_gt": torch.from_numpy(p.R.copy()),
+                "t_gt": torch.from_numpy(p.t / np.linalg.norm(p.t))}
+
+
+class _BaselineTask(TaskBase):
+    """Shared data handling of the two baseline tasks; datasets are built on first use, so that
+    rebuilding the model from a checkpoint (``build_model``) never runs the matcher."""
+
+    name = "baseline"
+
+    def __init__(self, params: dict[str, Any] | None = None) -> None:
+        self.cfg = from_dict(BaselineTaskConfig, params)
+        self.mcfg = self._model_config(self.cfg.model)
+        self.params = to_dict(self.cfg)
+        self._split: tuple[list[BaselinePair], list[BaselinePair]] | None = None
+        self._desc: dict = {}
+
+    def _model_config(self, d: dict) -> Any:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _pairs(self) -> list[BaselinePair]:
+        c = self.cfg
+        if c.data == "synthetic":
+            return synthetic_pairs(c.synthetic_pairs, c.synthetic_points, c.data_seed)
+        pairs, self._desc = build_matched_pairs(c, need_depth=False, label=self.name)
+        out = []
+        for r in pairs:
+            R, t = r.Rt
+            if np.linalg.norm(t) >= 1e-6:
+                out.append(BaselinePair(r.x0, r.x1, r.K, R, t, r.image_hw, r.name))
+        return out
+
+    def split(self) -> tuple[list[BaselinePair], list[BaselinePair]]:
+        """``(train, val)`` pairs (matched once, seeded permutation)."""
+        if self._split is None:
+            self._split = split_records(self._pairs(), self.cfg.val_fraction, self.cfg.data_seed,
+                                        f"{self.name} task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches "
+                                        "and non-zero motion)")
+        return self._split
+
+    def _dataset(self, train: bool) -> BaselinePairDataset:
+        c = self.cfg
+        return BaselinePairDataset(self.split()[0 if train else 1], c.max_corr, c.sigma_px, c.outlier_fraction,
+                                   train, c.data_seed)
+
+    def train_dataset(self) -> Dataset:
+        """Training pairs, fresh corruption at every access."""
+        return self._dataset(True)
+
+    def val_dataset(self) -> Dataset:
+        """Held-out pairs, fixed corruption."""
+        return self._dataset(False)
+
+    def loss(self, model: torch.nn.Module, batch: Any) -> dict[str, torch.Tensor]:
+        """The model's per-pair losses; the forward pass runs as ``model(...)``."""
+        inner = model.module if hasattr(model, "module") else model
+        out = model(batch["x0"], batch["x1"], batch["K"], batch["mask"])
+        return inner.loss(out, batch)
+
+    def describe_data(self) -> dict:
+        """Data source, matcher, corruption, pair names of both splits and a SHA-256 of the matches."""
+        tr, va = self.split()
+        c = self.cfg
+        return {"kind": f"{self.name} estimator pairs ({c.data})", "root": c.root, "matcher": c.matcher,
+                "max_baseline": c.max_baseline, "sigma_px": c.sigma_px, "outlier_fraction": c.outlier_fraction,
+                **self._desc, "train_pairs": [p.name for p in tr], "val_pairs": [p.name for p in va],
+                "sha256": matches_sha256(tr + va)}
+
+
+class DSACTask(_BaselineTask):
+    """Task ``"dsac"``: :class:`epidiff.models.dsac.DSAC` on the expected pose loss."""
+
+    name = "dsac"
+
+    def _model_config(self, d: dict) -> DSACConfig:
+        return from_dict(DSACConfig, d)
+
+    def build_model(self) -> torch.nn.Module:
+        """:class:`DSAC` with the task's ``model`` configuration."""
+        return DSAC(self.mcfg)
+
+
+class DFMTask(_BaselineTask):
+    """Task ``"dfm"``: :class:`epidiff.models.dfm.DeepFundamentalMatrix`, every iteration supervised."""
+
+    name = "dfm"
+
+    def _model_config(self, d: dict) -> DFMConfig:
+        return from_dict(DFMConfig, d)
+
+    def build_model(self) -> torch.nn.Module:
+        """:class:`DeepFundamentalMatrix` with the task's ``model`` configuration."""
+        return DeepFundamentalMatrix(self.mcfg)
+
+
+@register_task("dsac")
+def make_dsac_task(params: dict[str, Any]) -> DSACTask:
+    """Factory registered as ``"dsac"``."""
+    return DSACTask(params)
+
+
+@register_task("dfm")
+def make_dfm_task(params: dict[str, Any]) -> DFMTask:
+    """Factory registered as ``"dfm"``."""
+    return DFMTask(params)

@@ -1,0 +1,367 @@
+"""Matched training pairs shared by the ``"ddpm"``, ``"graph"``, ``"dsac"`` and ``"dfm"`` tasks.
+
+Data: frame pairs ``(i, j)``, ``1 <= j - i <= max_baseline`` (anchor stride ``stride``), of the
+training sequences (``epidiff.data.prep.training_sequences``; with depth:
+:func:`depth_sequences`), optionally a seeded random subset of ``max_pairs`` of them. Every pair
+is matched ONCE, when a task first builds its datasets (tqdm progress bar), by a matcher of
+``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT; a matcher offering ``detect`` /
+``match_features`` detects every frame once); pairs with fewer than ``min_corr`` matches are
+dropped, the others keep their top ``max_corr`` correspondences by score (stable order).
+
+Stage 2 -> Stage 3 (issue 5): with ``refiner_ckpt`` set, the kept correspondences are moved by
+the trained DDPM refiner (``epidiff.refiners.ddpm_refiner.DDPMRefiner(refiner_ckpt, "cpu")``,
+the refiner's default DDIM sampling and seed) BEFORE they are cached, so a task trained with it
+sees the outputs of Stage 2 exactly as the evaluation pipeline ``matcher -> DDPM -> estimator``
+produces them. Descriptors and lifted points are then taken at the refined positions.
+
+Ground truth from the poses (SPEC 1): ``T_i_j`` maps points of camera j to camera i,
+``(R, t) = inv(T_i_j)`` (``X_j = R X_i + t``), ``F = K^-T [t]x R K^-1``.
+
+Also here: the seeded train/val split (:func:`split_records`), the per-access RNG of the
+datasets (:func:`item_rng`) and the noise / outlier corruption (:func:`corrupt`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Sequence, TypeVar
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from epidiff.errors import ConfigError, DatasetError
+from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
+from epidiff.geometry.se3 import point_transform, so3_exp
+from epidiff.geometry.stereo import lift_keypoints
+
+__all__ = ["DATA", "KITTI_TRAIN_SEQS", "MatchedPairsConfig", "MatchedPair", "build_matched_pairs",
+           "depth_sequences", "gt_fundamental", "split_records", "item_rng", "corrupt", "synthetic_two_view",
+           "matches_sha256"]
+
+DATA = ("synthetic", "render", "kitti", "tartanair")
+KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
+
+R_ = TypeVar("R_")
+#: ``desc_fn(img0, img1, x0, x1) -> (N, D)`` descriptors of the kept correspondences.
+DescFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class MatchedPairsConfig:
+    """Data fields shared by the matched-pair tasks (each task config derives from this one).
+
+    Attributes:
+        data: ``"synthetic"``, ``"render"``, ``"kitti"`` or ``"tartanair"``.
+        root: dataset root; unused for synthetic.
+        env, difficulty, traj: TartanAir trajectory (all ``None``: ``root`` is the trajectory).
+        matcher: name of any ``MATCHERS`` entry; matcher_params: its configuration;
+            matcher_ckpt: checkpoint of a learned matcher (passed as ``checkpoint``).
+        refiner_ckpt: ``"ddpm"`` checkpoint; when set the matches are realigned by the DDPM
+            refiner before caching (module docstring); None = raw matches.
+        max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (a
+            seeded random subset), None = all.
+        max_corr: correspondences kept per pair (top by score); min_corr: pairs with fewer are
+            dropped.
+        sigma_px: std of the isotropic Gaussian keypoint noise (pixels) of the task's datasets.
+        val_fraction: share of pairs held out (seeded permutation).
+        data_seed: seed of the pair subset, the split, synthetic scenes and validation corruption.
+        synthetic_pairs, synthetic_points: size of the synthetic set.
+    """
+
+    #: Prefix of the error messages (``"<label> <field>: expected ..."``).
+    label: ClassVar[str] = "matched-pairs task"
+    #: Smallest accepted ``min_corr``.
+    min_corr_floor: ClassVar[int] = 1
+
+    data: str = "render"
+    root: str | None = None
+    env: str | None = "neighborhood"
+    difficulty: str | None = "Easy"
+    traj: str | None = "P000"
+    matcher: str = "SIFT"
+    matcher_params: dict = field(default_factory=dict)
+    matcher_ckpt: str | None = None
+    refiner_ckpt: str | None = None
+    max_baseline: int = 3
+    stride: int = 1
+    max_pairs: int | None = 400
+    max_corr: int = 512
+    min_corr: int = 16
+    sigma_px: float = 0.0
+    val_fraction: float = 0.1
+    data_seed: int = 0
+    synthetic_pairs: int = 64
+    synthetic_points: int = 128
+
+    def __post_init__(self) -> None:
+        lab = self.label
+        if self.data not in DATA:
+            raise ConfigError(f"{lab} data: expected one of {DATA}, got {self.data!r}")
+        if self.data != "synthetic" and not self.root:
+            raise ConfigError(f"{lab} root: required for data={self.data!r}")
+        if self.refiner_ckpt is not None and (not isinstance(self.refiner_ckpt, str) or not self.refiner_ckpt):
+            raise ConfigError(f"{lab} refiner_ckpt: expected None or a checkpoint path, got {self.refiner_ckpt!r}")
+        for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{lab} {f}: expected an integer >= 1, got {v!r}")
+        if self.min_corr < self.min_corr_floor:
+            raise ConfigError(f"{lab} min_corr: expected >= {self.min_corr_floor}, got {self.min_corr}")
+        if not 0 < self.val_fraction < 1:
+            raise ConfigError(f"{lab} val_fraction: expected in (0, 1), got {self.val_fraction!r}")
+        if not isinstance(self.sigma_px, (int, float)) or self.sigma_px < 0:
+            raise ConfigError(f"{lab} sigma_px: expected a number >= 0, got {self.sigma_px!r}")
+
+
+@dataclass
+class MatchedPair:
+    """One matched pair of frames ``i < j`` of sequence ``seq``.
+
+    Attributes:
+        x0, x1: ``(N, 2)`` float64 pixels of images i and j (best score first).
+        scores: ``(N,)`` float64 matcher scores.
+        K: ``(3, 3)`` intrinsics of both images.
+        T_i_j: ``(4, 4)`` pose of camera j in camera i (SPEC 1).
+        F_gt: ``(3, 3)`` ground-truth fundamental matrix ``x1^T F x0 = 0``.
+        image_hw: ``(H, W)`` of the images.
+        seq, i, j: sequence name and frame ids.
+        P: ``(N, 3)`` points of ``x0`` lifted with the depth of frame i (camera i, metres; NaN
+            where unknown), only when built with ``need_depth``.
+        valid: ``(N,)`` bool, depth known (``need_depth`` only).
+        desc: ``(N, D)`` output of ``desc_fn`` (when given).
+    """
+
+    x0: np.ndarray
+    x1: np.ndarray
+    scores: np.ndarray
+    K: np.ndarray
+    T_i_j: np.ndarray
+    F_gt: np.ndarray
+    image_hw: tuple[int, int]
+    seq: str
+    i: int
+    j: int
+    P: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    desc: np.ndarray | None = None
+
+    @property
+    def name(self) -> str:
+        """``"<seq>/<i>-<j>"``."""
+        return f"{self.seq}/{self.i}-{self.j}"
+
+    @property
+    def Rt(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(R (3, 3), t (3,))`` with ``X_j = R X_i + t`` (``inv(T_i_j)``)."""
+        return point_transform(self.T_i_j)
+
+
+def gt_fundamental(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """``F = K1^-T [t]x R K0^-1`` with ``(R, t) = inv(T_i_j)`` (SPEC 1), ``(3, 3)`` float64."""
+    R, t = point_transform(T_i_j)
+    return fundamental_from_essential(essential_from_Rt(R, t), K0, K1)
+
+
+def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
+                    depth_cache: str | None = None) -> list[tuple[Any, Any]]:
+    """``[(StereoSequence, depth_fn)]`` of the configured training data, ``depth_fn(k) -> (H, W)`` m.
+
+    ``"render"``: KITTI-layout sequences with their exact depth (``root`` or ``root/kitti``);
+    ``"tartanair"``: the trajectory's depth; ``"kitti"``: StereoSGBM depth, cached under
+    ``depth_cache`` when given. ``seqs``: KITTI / render sequence ids (None: those of 00-08 present).
+    """
+    from epidiff.data.depth import DepthProvider, depth_cache_dir
+    from epidiff.data.kitti import load_kitti_sequence, normalize_seq_id
+    from epidiff.data.tartanair import load_tartanair_trajectory
+
+    root = Path(cfg.root)  # type: ignore[arg-type]
+    if cfg.data == "tartanair":
+        s = load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj)
+        return [(s, DepthProvider(s, "dataset"))]
+    if cfg.data == "render" and (root / "kitti" / "sequences").is_dir():
+        root = root / "kitti"
+    ids = [normalize_seq_id(s) for s in seqs] if seqs else [
+        s for s in KITTI_TRAIN_SEQS if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file()]
+    if not ids:
+        raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(KITTI_TRAIN_SEQS)}")
+    out = []
+    for sid in ids:
+        if cfg.data == "render":
+            s = load_kitti_sequence(root, sid, depth=True)
+            out.append((s, DepthProvider(s, "dataset")))
+        else:
+            s = load_kitti_sequence(root, sid)
+            cache = depth_cache_dir(depth_cache, s) if depth_cache else None
+            out.append((s, DepthProvider(s, "sgbm", cache_dir=cache)))
+    return out
+
+
+def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: DescFn | None = None, *,
+                        sequences: list[tuple[Any, Any]] | None = None,
+                        label: str | None = None) -> tuple[list[MatchedPair], dict]:
+    """Match every pair of the configured (non-synthetic) data once (module docstring).
+
+    Args:
+        cfg: the data fields (any :class:`MatchedPairsConfig`).
+        need_depth: lift ``x0`` with the depth of frame i (``lift_keypoints``) into ``P, valid``.
+        desc_fn: ``desc_fn(img0, img1, x0, x1) -> (N, D)`` stored as ``desc`` (None: no desc).
+        sequences: ``[(StereoSequence, depth_fn | None)]`` to use instead of the configured ones
+            (default: :func:`depth_sequences` with ``need_depth``, else ``training_sequences``).
+        label: prefix of the progress bar (default ``cfg.label``).
+
+    Returns:
+        ``(records, description)``: the kept pairs in pair-index order, and a JSON-able dict
+        ``{"sequences": [{"name", "root", "frames"}]}`` (plus ``refiner_ckpt`` when used).
+    """
+    from epidiff.data.pairs import build_pair_index
+    from epidiff.matchers import make_matcher
+    from epidiff.matchers.base import Correspondences
+
+    if cfg.data == "synthetic":
+        raise ConfigError(f"{cfg.label}: build_matched_pairs needs real data, got data='synthetic'")
+    if sequences is None:
+        if need_depth:
+            sequences = depth_sequences(cfg)
+        else:
+            from epidiff.data.prep import training_sequences
+
+            sequences = [(s, None) for s in training_sequences(cfg.data, cfg.root, env=cfg.env,
+                                                                 difficulty=cfg.difficulty, traj=cfg.traj)]
+    index = build_pair_index([len(s) for s, _ in sequences], cfg.max_baseline, cfg.stride)
+    if cfg.max_pairs is not None and len(index) > cfg.max_pairs:
+        rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
+        index = index[rows]
+    kw = dict(cfg.matcher_params)
+    if cfg.matcher_ckpt:
+        kw["checkpoint"] = cfg.matcher_ckpt
+    matcher = make_matcher(cfg.matcher, **kw)
+    refiner = None
+    if cfg.refiner_ckpt:
+        from epidiff.refiners.ddpm_refiner import DDPMRefiner
+
+        refiner = DDPMRefiner(cfg.refiner_ckpt, "cpu")
+    split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
+    feats: dict[tuple[int, int], Any] = {}
+    recs: list[MatchedPair] = []
+    desc = f"{label or cfg.label.split()[0]}: matching pairs ({cfg.matcher})"
+    for si, i, j in tqdm(index.tolist(), desc=desc, dynamic_ncols=True):
+        s, depth = sequences[si]
+        imgs: dict[int, np.ndarray] = {}
+
+        def img(k: int) -> np.ndarray:
+            if k not in imgs:
+                imgs[k] = s.load_left(k)
+            return imgs[k]
+
+        if split:
+            for k in (i, j):
+                if (si, k) not in feats:
+                    feats[(si, k)] = matcher.detect(img(k))
+            for key in [key for key in feats if key[0] != si or key[1] < i]:
+                del feats[key]
+            corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
+        else:
+            corr = matcher.match(img(i), img(j))
+        if len(corr) < cfg.min_corr:
+            continue
+        scores = np.asarray(corr.scores, np.float64)
+        top = np.argsort(-scores, kind="stable")[: cfg.max_corr]
+        x0, x1, scores = np.asarray(corr.x0, np.float64)[top], np.asarray(corr.x1, np.float64)[top], scores[top]
+        K = np.asarray(s.K, np.float64)
+        if refiner is not None:
+            ref = refiner.refine(img(i), img(j), Correspondences(x0=x0, x1=x1, scores=scores), K)
+            x0, x1 = ref.x0, ref.x1
+        T = np.asarray(s.T_i_j(i, j), np.float64)
+        rec = MatchedPair(x0, x1, scores, K, T, gt_fundamental(T, K, K),
+                          tuple(int(v) for v in s.image_size), s.name, int(i), int(j))
+        if need_depth:
+            rec.P, rec.valid = lift_keypoints(x0, depth(i), K)
+        if desc_fn is not None:
+            rec.desc = desc_fn(img(i), img(j), x0, x1)
+        recs.append(rec)
+    description: dict[str, Any] = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)}
+                                                 for s, _ in sequences]}
+    if cfg.refiner_ckpt:
+        description["refiner_ckpt"] = cfg.refiner_ckpt
+    return recs, description
+
+
+def split_records(records: list[R_], val_fraction: float, data_seed: int,
+                  context: str) -> tuple[list[R_], list[R_]]:
+    """``(train, val)``: ``max(1, round(val_fraction n))`` records held out by a permutation seeded
+    with ``data_seed + 1``; both lists keep the input order.
+
+    Raises:
+        DatasetError: fewer than 2 records (``context`` names the task and what "usable" means).
+    """
+    if len(records) < 2:
+        raise DatasetError(f"{context.format(n=len(records))}, need >= 2")
+    perm = np.random.default_rng(data_seed + 1).permutation(len(records))
+    n_val = max(1, int(round(val_fraction * len(records))))
+    return [records[k] for k in sorted(perm[n_val:])], [records[k] for k in sorted(perm[:n_val])]
+
+
+def item_rng(train: bool, seed: int, idx: int) -> np.random.Generator:
+    """RNG of one dataset access: fresh from torch's global RNG in training (covered by the
+    trainer's seeding and resumption), fixed by ``(seed, idx)`` in validation."""
+    s = int(torch.randint(0, 2**62, ()).item()) if train else int(
+        np.random.SeedSequence([seed, idx]).generate_state(1, np.uint64)[0])
+    return np.random.default_rng(s)
+
+
+def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px: float, outlier_fraction: float,
+            rng: np.random.Generator, border_px: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaussian noise ``sigma_px`` (px) on both ``(N, 2)`` keypoint sets, then ``round(outlier_fraction N)``
+    random rows get a uniformly random ``x1`` in ``[0, W - border_px) x [0, H - border_px)``.
+
+    Returns:
+        ``(x0, x1, is_outlier (N,) bool)``.
+    """
+    n = len(x0)
+    a = x0 + sigma_px * rng.standard_normal(x0.shape)
+    b = x1 + sigma_px * rng.standard_normal(x1.shape)
+    out = np.zeros(n, bool)
+    k = int(round(outlier_fraction * n))
+    if k:
+        rows = rng.choice(n, k, replace=False)
+        H, W = image_hw
+        b[rows] = rng.uniform([0.0, 0.0], [W - border_px, H - border_px], size=(k, 2))
+        out[rows] = True
+    return a, b, out
+
+
+def synthetic_two_view(rng: np.random.Generator, n_points: int, rot_sigma: float, t_sigma: float,
+                       y_half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A two-view scene with exact projections: 640x480, f = 500 px, points ``|x| < 15``,
+    ``|y| < y_half``, ``4 < z < 40`` m ahead of camera i; camera j ``R = exp(w)``,
+    ``w ~ N(0, rot_sigma^2)``, ``t = (0, 0, -1) + N(0, t_sigma^2)`` (``X_j = R X_i + t``).
+
+    Returns:
+        ``x0, x1 (n_points, 2)`` px (inside both images, in front of camera j), ``K``, ``R``, ``t``.
+    """
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    R = so3_exp(rng.normal(scale=rot_sigma, size=3))
+    t = np.array([0.0, 0.0, -1.0]) + rng.normal(scale=t_sigma, size=3)
+    got, n = [], 0
+    while n < n_points:
+        X = np.stack([rng.uniform(-15, 15, 512), rng.uniform(-y_half, y_half, 512), rng.uniform(4, 40, 512)], 1)
+        Xj = X @ R.T + t
+        x0 = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+        x1 = Xj[:, :2] / np.maximum(Xj[:, 2:], 1e-9) * 500 + [320, 240]
+        ok = (Xj[:, 2] > 1) & np.all((x0 > 0) & (x0 < [640, 480]) & (x1 > 0) & (x1 < [640, 480]), 1)
+        got.append(np.concatenate([x0[ok], x1[ok]], 1))
+        n += int(ok.sum())
+    p = np.concatenate(got)[:n_points]
+    return p[:, :2].copy(), p[:, 2:].copy(), K, R, t
+
+
+def matches_sha256(records: Sequence[Any]) -> str:
+    """SHA-256 (hex) of the ``x0`` then ``x1`` bytes of every record, in order."""
+    h = hashlib.sha256()
+    for r in records:
+        h.update(np.ascontiguousarray(r.x0).tobytes())
+        h.update(np.ascontiguousarray(r.x1).tobytes())
+    return h.hexdigest()
