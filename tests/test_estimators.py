@@ -218,3 +218,31 @@ def test_kitti06_sift_magsacpp_reference(kitti_root):
     assert path_m > 50.0
     assert np.mean(rre) < 0.06, np.mean(rre)
     assert m["ATE_m"] < 0.03, m
+
+
+def test_eight_point_reference_is_exact_without_outliers_and_breaks_with_them():
+    """The unweighted 8-point: exact on clean correspondences, far off with outliers (which is why
+    the paper weights them), through the same interface as the robust estimators."""
+    from epidiff.estimators import make_estimator
+    from epidiff.eval.metrics import rre_deg
+
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    P = np.c_[rng.uniform(-4, 4, 200), rng.uniform(-3, 3, 200), rng.uniform(5, 20, 200)]
+    ang = np.radians(3.0)
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    t = np.array([0.3, 0.0, 1.0])
+    Pj = P @ R.T + t
+    x0 = (P @ K.T)[:, :2] / P[:, 2:]
+    x1 = (Pj @ K.T)[:, :2] / Pj[:, 2:]
+    est = make_estimator("8-point")
+    clean = est.estimate(x0, x1, K)
+    assert clean.ok and rre_deg(clean.R, R) < 1e-6
+    assert np.allclose(clean.t / np.linalg.norm(clean.t), t / np.linalg.norm(t), atol=1e-6)
+    bad = x1.copy()
+    bad[:60] = rng.uniform([0, 0], [640, 480], (60, 2))
+    noisy = est.estimate(x0, bad, K)
+    ransac = make_estimator("MAGSAC++").estimate(x0, bad, K)
+    assert ransac.ok and rre_deg(ransac.R, R) < 0.1
+    assert not noisy.ok or rre_deg(noisy.R, R) > 10 * rre_deg(ransac.R, R)
+    assert not est.estimate(x0[:7], x1[:7], K).ok

@@ -16,3 +16,4 @@ dfm_ckpt_out: outputs/ci/04_train_graph_svd/dfm.pt
 max_steps_per_epoch: 3
 eval_root: outputs/ci/data/kitti
 eval_frames: 4
+refiner_ckpt: outputs/ci/03_train_ddpm/ddpm.pt

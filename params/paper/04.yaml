@@ -14,3 +14,4 @@ dsac_ckpt_out: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper/04_train_graph_svd/dfm.pt
 eval_root: /data/kitti
 eval_seq: "09"
+refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt

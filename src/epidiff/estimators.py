@@ -448,3 +448,41 @@ def make_estimator(name: str, **cfg: Any) -> Estimator:
         raise ConfigError(f"estimator: unknown name {name!r}; known estimators are {sorted(ESTIMATORS)}")
     cls = ESTIMATORS[name]
     return cls(from_dict(cls.config_cls, cfg))
+
+
+@dataclass(frozen=True)
+class EightPointConfig:
+    """Configuration of the unweighted least-squares 8-point reference (no robustness)."""
+
+    min_flow_px: float = 0.3  #: median flow below this: zero motion, flagged failure
+
+
+@register_estimator("8-point")
+class EightPointEstimator:
+    """Unweighted Hartley-normalised 8-point on ALL correspondences (H&Z Alg. 11.1), then the
+    chirality test: the non-robust reference that learned weighting must beat (issue 5)."""
+
+    name = "8-point"
+    config_cls: type = EightPointConfig
+
+    def __init__(self, cfg: EightPointConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else EightPointConfig()
+
+    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
+                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
+        """See :class:`Estimator`; every correspondence counts as an inlier."""
+        from .geometry.epipolar import normalize_with_K
+        from .geometry.solvers import recover_pose, weighted_eight_point
+
+        a, b, Km = check_correspondences(x0, x1, K, "8-point")
+        reason = precheck_motion(a, b, self.cfg.min_flow_px, min_points=8)
+        if reason is not None:
+            return EstimatorResult.failure(len(a), reason)
+        E = weighted_eight_point(a, b, None, Km, Km)
+        if not np.all(np.isfinite(E)):
+            return EstimatorResult.failure(len(a), "8-point: non-finite essential matrix")
+        R, t, n_front = recover_pose(E, normalize_with_K(a, Km), normalize_with_K(b, Km))
+        if n_front == 0:
+            return EstimatorResult.failure(len(a), "8-point: no decomposition puts points in front of both cameras")
+        return EstimatorResult(E=E, R=R, t=t, inliers=np.ones(len(a), bool), ok=True, status="ok",
+                               n_in_front=int(n_front))
