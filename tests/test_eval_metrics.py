@@ -187,3 +187,15 @@ class TestSampson:
         assert abs(got - float(ref.mean())) < 1e-9 * max(1.0, got)
         assert 0.3 < got < 3.0  # ~ sigma^2 of the noise component across the lines
         assert np.isnan(sampson_mean(np.zeros((0, 2)), np.zeros((0, 2)), F))
+
+
+def test_ate_is_nan_not_an_exception_for_a_degenerate_estimate():
+    """A row whose every pair failed stays at the identity: evo cannot align it (ATE NaN), the
+    unaligned APE is still defined."""
+    from epidiff.eval.metrics import absolute_metrics
+
+    T_gt = np.tile(np.eye(4), (5, 1, 1))
+    T_gt[:, 0, 3] = np.arange(5.0)
+    T_gt[:, 2, 3] = np.arange(5.0) ** 2
+    m = absolute_metrics(T_gt, np.tile(np.eye(4), (5, 1, 1)))
+    assert np.isnan(m["ATE_m"]) and m["APE_m"] > 0

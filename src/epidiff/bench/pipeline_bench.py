@@ -99,7 +99,22 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         t0 = time.perf_counter()
         refined = [ddpm.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
         res["stages"]["refiner: DDPM"] = {"pairs_per_s": pairs / (time.perf_counter() - t0), "peak_rss_mb": _peak_rss_mb()}
-    for name in ("RANSAC", "MAGSAC", "MAGSAC++", "DSAC", "DFM", "GraphDiffSVD"):
+    if ddpm is not None:  # DDIM with few steps against full ancestral DDPM sampling (issue 4)
+        from ..eval.datacheck import gt_fundamental
+        from ..geometry.epipolar import sampson_distance
+        from ..refiners.ddpm_refiner import DDPMRefiner
+
+        cmp = {"input": {"mean_gt_sampson_px2": float(np.mean([
+            np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(base_corr)]))}}
+        for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
+            r = DDPMRefiner(ck["ddpm_ckpt"], device=device, **kw)
+            t0 = time.perf_counter()
+            out_c = [r.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
+            dt = time.perf_counter() - t0
+            cmp[label] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
+                np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
+        res["ddim_vs_ddpm"] = cmp
+    for name in ("8-point", "RANSAC", "MAGSAC", "MAGSAC++", "DSAC", "DFM", "GraphDiffSVD"):
         est = build("estimator", name)
         if est is None:
             continue
@@ -210,8 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     res = run(out, args.pairs, args.threads, resolve(args.outputs), args.device, args.ks, args.lengths)
     atomic_save_json(out / "bench.json", res)
     plot(res, out / "bench")
-    print(json.dumps({k: res[k] for k in ("stages", "end_to_end_pairs_per_s", "time_vs_K_loglog_slope",
-                                          "time_vs_length_fit", "peak_rss_mb", "missing")}, indent=1, default=str))
+    print(json.dumps({k: res.get(k) for k in ("stages", "end_to_end_pairs_per_s", "ddim_vs_ddpm", "time_vs_K_loglog_slope",
+                                              "time_vs_length_fit", "peak_rss_mb", "missing")}, indent=1, default=str))
     if "ratio_full_over_baseline" in res:
         print(f"full pipeline / {BASELINE} throughput ratio: {res['ratio_full_over_baseline']:.3f}")
     return 0

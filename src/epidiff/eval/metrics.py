@@ -205,6 +205,7 @@ def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
 
     - ``ATE_m``: evo APE translation RMSE after SE(3) Umeyama alignment (no scale correction),
       what ``evo_ape kitti gt.txt est.txt -a`` prints as rmse.
+      NaN when evo cannot align (a stationary or exactly collinear estimate).
     - ``APE_m``: evo APE translation RMSE without alignment.
     - ``APE_R_deg``: evo APE rotation angle (deg) mean without alignment.
 
@@ -228,11 +229,19 @@ def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
         ape.process_data((r, e))
         return float(ape.get_statistic(kind))
 
+    from evo.core.geometry import GeometryException
+
     PR, ST = evo_metrics.PoseRelation, evo_metrics.StatisticsType
     aligned = copy.deepcopy(est)
-    aligned.align(ref, correct_scale=False)
+    try:
+        aligned.align(ref, correct_scale=False)
+        ate = stat(ref, aligned, PR.translation_part, ST.rmse)
+    except GeometryException:
+        # Umeyama needs a non-degenerate covariance: a stationary or exactly straight estimate
+        # (e.g. every pair failed) cannot be aligned; evo_ape -a fails on it too.
+        ate = float("nan")
     return {
-        "ATE_m": stat(ref, aligned, PR.translation_part, ST.rmse),
+        "ATE_m": ate,
         "APE_m": stat(ref, est, PR.translation_part, ST.rmse),
         "APE_R_deg": stat(ref, est, PR.rotation_angle_deg, ST.mean),
     }
