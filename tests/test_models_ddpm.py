@@ -138,3 +138,12 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     assert not np.allclose(a.x1, corr.x1)
     other = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu", seed=1).refine(img, img, corr, r.K0)
     assert not np.array_equal(other.x1, a.x1)
+
+
+def test_consensus_features_are_zero_for_a_degenerate_match_set():
+    """OpenCV's USAC asserts on degenerate input (identical points); the features then say 'no
+    estimate' (zeros), as documented, instead of stopping the dataset build."""
+    from epidiff.models.ddpm import DDPMConfig, consensus_features
+
+    x = np.tile(np.array([[100.0, 50.0]]), (20, 1))
+    assert not consensus_features(x, x.copy(), DDPMConfig()).any()

@@ -208,8 +208,11 @@ def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig) -> np.nd
     out = np.zeros((len(x0), 5), np.float32)
     if len(x0) < 8:
         return out
-    F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
-                                      float(cfg.geo_threshold_px), 0.999, 1000)
+    try:
+        F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
+                                          float(cfg.geo_threshold_px), 0.999, 1000)
+    except cv2.error:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
+        return out
     if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
         return out
     out[:, :4] = offset_targets(x0, x1, F_est, cfg.target) / cfg.patch_size
