@@ -121,7 +121,7 @@ class TestPairData:
 class TestMatcherTask:
     def _params(self, root, **kw):
         p = dict(roots=[root_spec("render", str(root))], image_hw=list(NET_HW), max_baseline=2,
-                 val_fraction=0.34, model=TINY_MODEL, loss=dict(supervised_weight=0.5))
+                 val_fraction=0.34, model=TINY_MODEL, loss=dict(supervised_weight=0.5), precise_bn_pairs=4)
         p.update(kw)
         return p
 
@@ -150,8 +150,8 @@ class TestMatcherTask:
             MatcherTask(self._params(tiny_root, lr_typo=1))
 
     def test_train_checkpoint_wrapper(self, tiny_root, tmp_path):
-        task = MatcherTask(self._params(tiny_root))
-        assert len(task.train_dataset()) == 10 and len(task.val_dataset()) == 5  # 2 + 1 sequences
+        task = MatcherTask(self._params(tiny_root, max_val_pairs=2))
+        assert len(task.train_dataset()) == 10 and len(task.val_dataset()) == 2  # 2 x 5 pairs; 2 of the held-out 5
         cfg = from_dict(TrainConfig, dict(epochs=1, batch_size=2, lr=1e-3, ckpt_out=str(tmp_path / "m.pt"),
                                           max_steps_per_epoch=2))
         result = train(task, cfg, progress=False)

@@ -6,3 +6,4 @@ matcher_ckpt: outputs/default/02_train_matcher/matcher.pt
 ckpt_out: outputs/default/03_train_ddpm/ddpm.pt
 eval_root: data/rendered/kitti
 eval_seq: "10"
+max_pairs: 160

@@ -9,3 +9,4 @@ dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt
 eval_root: data/rendered/kitti
 eval_seq: "10"
 refiner_ckpt: outputs/default/03_train_ddpm/ddpm.pt
+max_pairs: 160

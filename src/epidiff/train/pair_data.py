@@ -121,13 +121,14 @@ def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str
         root: the folder.
         seqs: KITTI / render: sequence ids separated by ``;`` (or a list); ``""``: 00-08 present.
             TartanAir: ``""`` when ``root`` is a trajectory folder, else ``"env/difficulty/traj"``.
-        depth, depth_cache, n_frames: as in :class:`RootSpec` (``n_frames`` 0 or -1: all).
+        depth, depth_cache, n_frames: as in :class:`RootSpec` (``depth_cache`` is kept only for
+            ``depth="sgbm"``; ``n_frames`` 0 or -1: all).
 
     Returns:
         A dict of :class:`RootSpec` fields.
     """
     d: dict[str, Any] = {"layout": layout, "root": str(root), "depth": depth}
-    if depth_cache:
+    if depth_cache and depth == "sgbm":
         d["depth_cache"] = str(depth_cache)
     if n_frames not in (None, 0, -1):
         d["n_frames"] = int(n_frames)  # type: ignore[arg-type]

@@ -168,6 +168,7 @@ class MatcherTask(TaskBase):
         self.loss_fn = SparseEpiMatcherLoss(dict(self.cfg.loss), self.model_cfg)
         self._data: tuple[PairDataset, PairDataset] | None = None
         self._bn_stale = False  # set by training-mode loss calls, cleared by recalibrate_bn
+        self._desc: dict | None = None
 
     # ------------------------------------------------------------------------------ model
     def build_model(self) -> torch.nn.Module:
@@ -269,11 +270,14 @@ class MatcherTask(TaskBase):
 
     def describe_data(self) -> dict:
         """Roots, split and the :meth:`PairDataset.describe` of both splits."""
-        tr, va = self._build_data()
-        c = self.cfg
-        return {"kind": "frame pairs for the Sparse Epi Matcher", "roots": [dict(r) for r in self.params["roots"]],
-                "max_baseline": c.max_baseline, "stride": c.stride, "val_fraction": c.val_fraction,
-                "split_seed": c.split_seed, "train": tr.describe(), "val": va.describe()}
+        if self._desc is None:  # the data never change: describe (hash) them once
+            tr, va = self._build_data()
+            c = self.cfg
+            self._desc = {"kind": "frame pairs for the Sparse Epi Matcher",
+                          "roots": [dict(r) for r in self.params["roots"]], "max_baseline": c.max_baseline,
+                          "stride": c.stride, "val_fraction": c.val_fraction, "split_seed": c.split_seed,
+                          "train": tr.describe(), "val": va.describe()}
+        return json.loads(json.dumps(self._desc))
 
 
 @register_task("matcher")
