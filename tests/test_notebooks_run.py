@@ -1,0 +1,100 @@
+"""`make reproduce PROFILE=ci`: all seven notebooks through papermill with params/ci, then checks
+on what they wrote (issue 6): complete tables without NaN, figures, evo-readable trajectories,
+ATE equal to evo's on the written files, the report."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS, slugify
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "outputs" / "ci"
+COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
+
+
+@pytest.fixture(scope="module")
+def ci_run():
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "ci", "--force"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    return proc.stdout
+
+
+def _metrics(name: str) -> dict:
+    return json.loads((OUT / name / "metrics.json").read_text())
+
+
+def test_every_notebook_ran_and_was_saved(ci_run):
+    for nb in sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+        assert (OUT / "executed" / nb.name).is_file(), nb.name
+        assert f"[done] {nb.name}" in ci_run
+
+
+def test_data_prep(ci_run):
+    m = _metrics("01_data_prep")
+    assert m["frames"] == 12 and m["image_size"] == [160, 512]
+    assert m["baseline_m"] == pytest.approx(0.54, abs=1e-9)
+    assert m["gt_sampson_median_px2"] < 1.0  # exact rendered poses: sub-pixel epipolar residuals
+    assert (OUT / "01_data_prep" / "data_check.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("nb,rows", [("05_eval_kitti", TABLE_I_ROWS), ("06_eval_tartanair", TABLE_II_ROWS)])
+def test_tables_have_every_row_and_column(ci_run, nb, rows):
+    m = _metrics(nb)
+    names = [r["method"] for r in m["table"]]
+    assert set(rows) | set(REFERENCE_ROWS) <= set(names), set(rows) - set(names)
+    assert m["not_implemented"] == []
+    for r in m["table"]:
+        for k in COLUMNS:
+            assert r[k] is not None and math.isfinite(r[k]), (nb, r["method"], k)
+        assert r["pairs"] == m["dataset"]["pairs"] and r["failures"] < r["pairs"]
+    for suffix in (".csv", ".md", ".tex"):
+        assert Path(m["files"][suffix]).stat().st_size > 0
+    assert (OUT / nb / "trajectories.png").is_file() and (OUT / nb / "per_pair_errors.png").is_file()
+
+
+@pytest.mark.parametrize("nb", ["05_eval_kitti", "06_eval_tartanair"])
+def test_ate_equals_evo_on_written_trajectories(ci_run, nb):
+    from evo.core import metrics as evo_metrics
+    from evo.tools import file_interface
+
+    m = _metrics(nb)
+    tdir = OUT / nb / "trajectories"
+    gt = file_interface.read_kitti_poses_file(str(tdir / "gt.kitti.txt"))
+    for row in m["table"]:
+        est = file_interface.read_kitti_poses_file(str(tdir / f"{slugify(row['method'])}.kitti.txt"))
+        est.align(gt, correct_scale=False)
+        ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+        ape.process_data((gt, est))
+        assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(row["ATE_m"], abs=1e-6)
+        tum = np.loadtxt(tdir / f"{slugify(row['method'])}.tum.txt")
+        assert tum.shape == (row["pairs"] + 1, 8)
+
+
+def test_training_notebooks_wrote_checkpoints_and_curves(ci_run):
+    for nb, ckpts in (("02_train_matcher", ["matcher.pt"]), ("03_train_ddpm", ["ddpm.pt"]),
+                      ("04_train_graph_svd", ["graph.pt", "dsac.pt", "dfm.pt"])):
+        for c in ckpts:
+            assert (OUT / nb / c).is_file() and (OUT / nb / c.replace(".pt", ".last.pt")).is_file()
+        assert list((OUT / nb).glob("loss_curves*.png")), nb
+        assert not list((OUT / nb).glob(".*.tmp")), "half-written file left behind"
+    m03 = _metrics("03_train_ddpm")
+    assert len(m03["initial_sampson_px2"]) == len(m03["refined_sampson_px2"]) > 0
+
+
+def test_figures_and_report(ci_run):
+    figs = OUT / "figures"
+    for stem in ("fig_sampson_per_frame", "fig_matches_sparse", "fig_matches_realigned",
+                 "fig_trajectories_tartanair", "fig_trajectories_kitti", "fig_block_diagram", "fig_noise"):
+        assert (figs / f"{stem}.png").stat().st_size > 5_000 and (figs / f"{stem}.pdf").is_file(), stem
+    report = (figs / "REPORT.md").read_text()
+    assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report and "Not available" not in report
+    assert "Sparse Epi Matcher + DDPM + GraphDiffSVD" in report
