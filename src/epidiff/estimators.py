@@ -235,8 +235,21 @@ def _check_common(
 
 
 @dataclass(frozen=True)
-class RansacConfig:
-    """OpenCV RANSAC on the five-point solver.
+class _OpenCVEssentialConfig:
+    """Fields shared by the two ``cv2.findEssentialMat`` estimators (see the subclasses)."""
+
+    prob: float = 0.999
+    threshold_px: float = 1.0
+    max_iters: int = 1000
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        _check_common(type(self).__name__, self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
+
+
+@dataclass(frozen=True)
+class RansacConfig(_OpenCVEssentialConfig):
+    """OpenCV RANSAC on the five-point solver (``cv2.RANSAC``).
 
     Attributes:
         prob: required confidence.
@@ -245,17 +258,9 @@ class RansacConfig:
         min_flow_px: below this median flow ``|x1 - x0|`` (px) the pair is degenerate (ok=False).
     """
 
-    prob: float = 0.999
-    threshold_px: float = 1.0
-    max_iters: int = 1000
-    min_flow_px: float = 0.3
-
-    def __post_init__(self) -> None:
-        _check_common("RansacConfig", self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
-
 
 @dataclass(frozen=True)
-class MagsacPPConfig:
+class MagsacPPConfig(_OpenCVEssentialConfig):
     """OpenCV USAC MAGSAC++ (``cv2.USAC_MAGSAC``).
 
     Attributes:
@@ -264,14 +269,6 @@ class MagsacPPConfig:
         max_iters: iteration limit.
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
     """
-
-    prob: float = 0.999
-    threshold_px: float = 1.0
-    max_iters: int = 1000
-    min_flow_px: float = 0.3
-
-    def __post_init__(self) -> None:
-        _check_common("MagsacPPConfig", self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
 
 
 @dataclass(frozen=True)
