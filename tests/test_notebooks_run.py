@@ -98,3 +98,16 @@ def test_figures_and_report(ci_run):
     report = (figs / "REPORT.md").read_text()
     assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report and "Not available" not in report
     assert "Sparse Epi Matcher + DDPM + GraphDiffSVD" in report
+
+
+def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):
+    """scripts/eval_kitti_sequences.py: notebook 05 once per sequence, two worker processes."""
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "eval_kitti_sequences.py"), "--seqs", "9", "10",
+                           "--workers", "2", "--profile", "ci", "--out", str(tmp_path), "-p", "n_frames", "4",
+                           "-p", "methods", "SIFT + MAGSAC++"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["tables"]) == {"09", "10"} and not summary["failures"]
+    for rows in summary["tables"].values():
+        assert rows[0]["method"] == "SIFT + MAGSAC++" and rows[0]["pairs"] == 3
+    assert (tmp_path / "summary.md").read_text().count("SIFT + MAGSAC++") == 2
