@@ -90,6 +90,34 @@ def _missing(key: str) -> str:
     return f"_Not available: run `notebooks/{NOTEBOOK_OF[key]}.ipynb` (or `make reproduce`) first._"
 
 
+def _fmt(v) -> str:
+    return "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+
+
+def _training_summary(key: str, m: dict) -> list[str]:
+    """Markdown lines summarising a training notebook's metrics.json (held-out evaluation)."""
+    held = m.get("held_out") or {}
+    if key == "02":
+        out = [f"Held-out `{held.get('sequence')}`, {len(held.get('pairs', []))} pairs, training "
+               f"{_fmt(m.get('train_seconds'))} s, best epoch {m.get('best_epoch')}.", "",
+               "| matcher | matches/pair | inlier ratio | median GT-F Sampson (px^2) |", "|---|---|---|---|"]
+        for name, r in held.get("matchers", {}).items():
+            out.append(f"| {name} | {_fmt(r.get('matches_per_pair'))} | {_fmt(r.get('inlier_ratio'))} | "
+                       f"{_fmt(r.get('median_gt_sampson_px2'))} |")
+        return out
+    if key == "03":
+        return [f"Held-out `{held.get('sequence')}` ({held.get('pairs')} pairs, noise {held.get('noise_px')} px): mean "
+                f"GT-F Sampson {_fmt(held.get('mean_initial_sampson_px2'))} -> {_fmt(held.get('mean_refined_sampson_px2'))} "
+                f"px^2 ({_fmt(held.get('reduction_pct'))} %), {held.get('pairs_improved')} pairs improved; training "
+                f"{_fmt(m.get('train_seconds'))} s."]
+    out = [f"Held-out `{held.get('sequence')}`, {held.get('frames')} frames, scale {held.get('scale')}.", "",
+           "| row | RRE (deg) | RTE (m) | ATE (m) | failures / pairs |", "|---|---|---|---|---|"]
+    for r in held.get("rows", []):
+        out.append(f"| {r['method']} | {_fmt(r['RRE_deg'])} | {_fmt(r['RTE_m'])} | {_fmt(r['ATE_m'])} | "
+                   f"{r['failures']} / {r['pairs']} |")
+    return out
+
+
 def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], figures: Mapping[str, list[Path]],
                  readme: Path, commands: list[str]) -> Path:
     """Write ``REPORT.md``: data, both tables beside the paper, training summaries, figures, commands."""
@@ -128,8 +156,7 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
         if not m:
             lines += [_missing(key), ""]
             continue
-        held = m.get("held_out") or m.get("evaluation") or {}
-        lines += ["```json", json.dumps(held, indent=1, default=str)[:3000], "```", ""]
+        lines += _training_summary(key, m) + [""]
     lines += ["## Figures", ""]
     for name, paths in figures.items():
         pngs = [p for p in paths if p.suffix == ".png"]
