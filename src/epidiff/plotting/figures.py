@@ -22,7 +22,9 @@ def save_figure(fig: plt.Figure, path: str | Path, formats: Sequence[str] = ("pn
     for fmt in formats:
         p = base.with_suffix(f".{fmt}")
         with atomic_write(p, mode="wb") as fh:
-            fig.savefig(fh, format=fmt, dpi=dpi, bbox_inches="tight")
+            # no creation date in PDF metadata: the same figure gives the same bytes on a rerun
+            meta = {"CreationDate": None} if fmt == "pdf" else None
+            fig.savefig(fh, format=fmt, dpi=dpi, bbox_inches="tight", metadata=meta)
         out.append(p)
     plt.close(fig)
     return out
