@@ -35,3 +35,15 @@ def from_dict(cls: type[C], values: Mapping[str, Any] | None = None, **overrides
 def to_dict(cfg: Any) -> dict[str, Any]:
     """The fields of a configuration dataclass as a plain dict (for checkpoints and JSON)."""
     return dataclasses.asdict(cfg)
+
+
+def config_or_default(cfg: Any, cls: type[C], owner: str) -> C:
+    """``cfg`` if it is a ``cls`` instance, ``cls()`` if it is None, else ConfigError naming ``owner``.
+
+    The one constructor check of every configurable part (matchers, estimators, models).
+    """
+    if cfg is None:
+        return cls()
+    if not isinstance(cfg, cls):
+        raise ConfigError(f"{owner}: expected a {cls.__name__}, got {type(cfg).__name__}")
+    return cfg

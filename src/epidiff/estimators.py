@@ -24,7 +24,7 @@ from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
 import cv2
 import numpy as np
 
-from .config import from_dict
+from .config import config_or_default, from_dict
 from .errors import ConfigError, EpidiffError
 from .geometry.epipolar import fundamental_from_essential, sampson_distance
 
@@ -338,12 +338,7 @@ class _OpenCVEssential:
     config_cls: type = RansacConfig
 
     def __init__(self, cfg: Any = None) -> None:
-        self.cfg = cfg if cfg is not None else self.config_cls()
-        if not isinstance(self.cfg, self.config_cls):
-            raise ConfigError(
-                f"{type(self).__name__}: expected a {self.config_cls.__name__}, "
-                f"got {type(self.cfg).__name__}"
-            )
+        self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
 
     def estimate(
         self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
@@ -397,9 +392,7 @@ class MagsacEstimator:
     config_cls = MagsacConfig
 
     def __init__(self, cfg: MagsacConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else MagsacConfig()
-        if not isinstance(self.cfg, MagsacConfig):
-            raise ConfigError(f"MagsacEstimator: expected a MagsacConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, MagsacConfig, "MagsacEstimator")
         try:
             import pymagsac
         except ImportError as exc:  # pragma: no cover - pymagsac is a declared dependency

@@ -20,6 +20,7 @@ from epidiff.estimators import EstimatorResult, check_correspondences, precheck_
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, weighted_count
 
 from .dsac_estimator import MIN_POINTS, finish, load_baseline_model, to_batch
+from ..config import config_or_default
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -55,9 +56,7 @@ class DFMEstimator:
     config_cls = DFMEstimatorConfig
 
     def __init__(self, cfg: DFMEstimatorConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else DFMEstimatorConfig()
-        if not isinstance(self.cfg, DFMEstimatorConfig):
-            raise ConfigError(f"DFMEstimator: expected a DFMEstimatorConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, DFMEstimatorConfig, "DFMEstimator")
         over = {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
         self.model: DeepFundamentalMatrix = load_baseline_model(
             self.cfg.checkpoint, "dfm", DeepFundamentalMatrix, DFMConfig, self.cfg.device, over)  # type: ignore[assignment]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from epidiff.config import from_dict
+from epidiff.config import config_or_default, from_dict
 from epidiff.errors import CheckpointError, ConfigError
 from epidiff.estimators import (EstimatorResult, check_correspondences, precheck_motion, recover_pose_cv2,
                                 register_estimator)
@@ -116,9 +116,7 @@ class DSACEstimator:
     config_cls = DSACEstimatorConfig
 
     def __init__(self, cfg: DSACEstimatorConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else DSACEstimatorConfig()
-        if not isinstance(self.cfg, DSACEstimatorConfig):
-            raise ConfigError(f"DSACEstimator: expected a DSACEstimatorConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, DSACEstimatorConfig, "DSACEstimator")
         self.model: DSAC = load_baseline_model(self.cfg.checkpoint, "dsac", DSAC, DSACConfig, self.cfg.device,
                                                {"seed": self.cfg.seed})  # type: ignore[assignment]
         self.device = torch.device(self.cfg.device)

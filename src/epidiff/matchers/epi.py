@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..config import from_dict
+from ..config import config_or_default, from_dict
 from ..data.resize import keypoints_to_original, resize_image_and_K
 from ..errors import CheckpointError, ConfigError
 from ..paths import resolve
@@ -166,9 +166,7 @@ class SparseEpiMatcherRunner:
     config_cls = EpiMatcherConfig
 
     def __init__(self, cfg: EpiMatcherConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else EpiMatcherConfig()
-        if not isinstance(self.cfg, EpiMatcherConfig):
-            raise ConfigError(f"SparseEpiMatcherRunner: expected an EpiMatcherConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, EpiMatcherConfig, "SparseEpiMatcherRunner")
         self.device = torch.device(self.cfg.device)
         self.model = load_sparse_epi_matcher(self.cfg.checkpoint, self.cfg.model, self.cfg.seed).to(self.device)
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .base import Correspondences, check_image, register_matcher
+from ..config import config_or_default
 
 __all__ = ["SiftConfig", "SiftFeatures", "SiftMatcher", "ratio_mutual_match"]
 
@@ -153,9 +154,7 @@ class SiftMatcher:
     config_cls = SiftConfig
 
     def __init__(self, cfg: SiftConfig | None = None) -> None:
-        self.cfg = cfg if cfg is not None else SiftConfig()
-        if not isinstance(self.cfg, SiftConfig):
-            raise ConfigError(f"SiftMatcher: expected a SiftConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, SiftConfig, "SiftMatcher")
         self._sift = cv2.SIFT_create(
             nfeatures=self.cfg.n_features,
             nOctaveLayers=self.cfg.n_octave_layers,

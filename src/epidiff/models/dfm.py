@@ -40,6 +40,7 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from_essential, normalize_with_K
 from epidiff.geometry.epipolar import sampson_distance
 from epidiff.geometry.solvers import weighted_eight_point_torch
+from epidiff.config import config_or_default
 
 __all__ = ["DFMConfig", "DeepFundamentalMatrix", "WeightNet", "masked_context_norm", "essential_distance",
            "pixel_sampson", "virtual_loss", "check_batch", "weighted_count"]
@@ -221,9 +222,7 @@ class DeepFundamentalMatrix(nn.Module):
 
     def __init__(self, cfg: DFMConfig | None = None) -> None:
         super().__init__()
-        self.cfg = cfg if cfg is not None else DFMConfig()
-        if not isinstance(self.cfg, DFMConfig):
-            raise ConfigError(f"DeepFundamentalMatrix: expected a DFMConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, DFMConfig, "DeepFundamentalMatrix")
         c = self.cfg
         # network 0: points only; networks 1..D-1: points + previous weight + log residual
         self.nets = nn.ModuleList([WeightNet(4 if d == 0 else 6, c.hidden, c.blocks) for d in range(c.iterations)])

@@ -43,6 +43,7 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
 from .dfm import WeightNet, _pos_int, _pos_num, check_batch, essential_distance, pixel_sampson, point_features
+from ..config import config_or_default
 
 __all__ = ["DSACConfig", "DSAC", "sample_minimal_sets"]
 
@@ -135,9 +136,7 @@ class DSAC(nn.Module):
 
     def __init__(self, cfg: DSACConfig | None = None) -> None:
         super().__init__()
-        self.cfg = cfg if cfg is not None else DSACConfig()
-        if not isinstance(self.cfg, DSACConfig):
-            raise ConfigError(f"DSAC: expected a DSACConfig, got {type(self.cfg).__name__}")
+        self.cfg = config_or_default(cfg, DSACConfig, "DSAC")
         c = self.cfg
         self.net = WeightNet(4, c.hidden, c.blocks)
         la = torch.tensor(math.log(c.alpha_init), dtype=torch.float32)
