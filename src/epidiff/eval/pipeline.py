@@ -141,6 +141,10 @@ def evaluate_sequence(
     refiners = {s.refiner: build_refiner(s.refiner) for s in specs if s.refiner}
     estimators = {s.estimator: build_estimator(s.estimator) for s in specs}
     results = [RowResult(s) for s in specs]
+    # depth of frame i is needed only for the stereo scale and by estimators that lift points;
+    # otherwise (oracle scale, classical rows) no SGBM runs at all
+    needs_depth = depth is not None and (
+        cfg.scale == "stereo" or any(getattr(e, "uses_depth", False) for e in estimators.values()))
 
     K = np.ascontiguousarray(seq.K, dtype=np.float64)
     pairs = [(i, i + cfg.stride) for i in range(0, len(seq) - cfg.stride, cfg.stride)]
@@ -158,7 +162,7 @@ def evaluate_sequence(
         T_i_j_gt = seq.T_i_j(i, j)
         R_gt, t_gt = point_transform(T_i_j_gt)
         F_gt = fundamental_from_essential(essential_from_Rt(R_gt, t_gt), K)
-        depth_i = depth(i) if depth is not None else None
+        depth_i = depth(i) if needs_depth else None
         # (matcher, refiner) -> (correspondences, seconds it took including the matching)
         corr_cache: dict[tuple[str, str | None], tuple[Correspondences, float]] = {}
         for res in results:
