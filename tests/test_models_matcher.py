@@ -23,6 +23,7 @@ from epidiff.models.matcher import (
 )
 from epidiff.models.matcher_loss import (
     SparseEpiMatcherLoss,
+    SparseEpiMatcherLossConfig,
     gt_geometry,
     huber_sampson,
     project_with_depth,
@@ -371,3 +372,31 @@ def test_wrapper_loads_training_checkpoint(tmp_path):
     assert loaded.cfg.tau == 0.3 and loaded.cfg.fine_dim == SMALL["fine_dim"]
     for k, v in m.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
+
+
+def test_far_depth_is_unknown_for_mask_and_supervision():
+    """Depth beyond max_depth_m (sky) gives no true position: no radius mask, dustbin target."""
+    batch = _scene()
+    out, ok = _hand_output(batch)
+    far = batch["depth0"].clone()
+    far[:, :48] = 1000.0  # the top half of the image is "sky"
+    batch_far = {**batch, "depth0": far}
+    x0 = out["coarse_keypoints0"]
+    top = (x0[0, :, 1] < 47.5)
+    cfg = {"supervised_weight": 1.0, "max_depth_m": 100.0}
+    L = SparseEpiMatcherLoss(cfg, SparseEpiMatcherConfig(**SMALL))(out, batch_far)
+    expect = (ok[0] & ~top).double().mean().item()
+    assert 0 < expect < ok.double().mean().item()
+    assert L["mask_fraction"].item() == pytest.approx(expect)
+    # without the limit the same sky tokens count as valid (1000 m is a finite depth)
+    L_inf = SparseEpiMatcherLoss({"supervised_weight": 1.0}, SparseEpiMatcherConfig(**SMALL))(out, batch_far)
+    assert L_inf["mask_fraction"].item() > L["mask_fraction"].item()
+    # with a dustbin the far tokens' NLL target is the dustbin column
+    M = 16
+    logA = torch.full((1, M + 1, M + 1), -30.0, dtype=torch.float64)
+    logA[0, torch.arange(M), M] = 0.0  # every token fully in the dustbin
+    L_bin = SparseEpiMatcherLoss(cfg, SparseEpiMatcherConfig(**SMALL))({**out, "log_assignment": logA}, batch_far)
+    invalid = (~ok[0] | top).double()
+    assert L_bin["supervised_nll"].item() == pytest.approx(30.0 * (1 - invalid.mean().item()))
+    with pytest.raises(ConfigError, match="max_depth_m"):
+        SparseEpiMatcherLossConfig(max_depth_m=0.0)

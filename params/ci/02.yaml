@@ -21,3 +21,5 @@ eval_root: outputs/ci/data/kitti
 eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 3
+dustbin: true
+max_depth_m: 100.0

@@ -28,3 +28,5 @@ eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 10
 eval_baseline: 1
+dustbin: true
+max_depth_m: 100.0

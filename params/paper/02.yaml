@@ -28,3 +28,4 @@ eval_root: /data/kitti
 eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 100
+max_depth_m: 100.0

@@ -7,7 +7,9 @@ distance of every match (px^2 of the ORIGINAL resolution, SPEC 1 and 4) and the 
 error of every match against its true position ``x1* = K (R z K^-1 x0 + t) / z'`` (original
 pixels), which a Sampson distance alone cannot give: a match anywhere on the epipolar line,
 e.g. ``x1 = x0`` under a nearly pure translation, has zero Sampson distance. The median flow
-``|x1 - x0|`` is reported for the same reason.
+``|x1 - x0|`` is reported for the same reason, and ``far_fraction``, the share of matches
+whose frame-i depth is beyond ``far_depth_m`` (sky and far points: they constrain the rotation
+only, so a matcher that puts its matches there starves the translation).
 """
 
 from __future__ import annotations
@@ -78,7 +80,8 @@ def consecutive_pairs(seq: StereoSequence, n_pairs: int, baseline: int = 1, star
 
 
 def _pair_record(seq: StereoSequence, i: int, j: int, corr: Correspondences, seconds: float,
-                 estimator: Any, depth0: np.ndarray | None, true_error_px: float) -> dict[str, Any]:
+                 estimator: Any, depth0: np.ndarray | None, true_error_px: float,
+                 far_depth_m: float) -> dict[str, Any]:
     n = len(corr)
     rec: dict[str, Any] = {"seq": seq.name, "i": int(i), "j": int(j), "matches": n, "seconds": float(seconds)}
     rec["median_flow_px"] = float(np.median(np.linalg.norm(corr.x1 - corr.x0, axis=1))) if n else float("nan")
@@ -86,6 +89,10 @@ def _pair_record(seq: StereoSequence, i: int, j: int, corr: Correspondences, sec
     if depth0 is not None and n:
         x1_true, ok = true_positions(corr.x0, depth0, seq.K, seq.T_i_j(i, j))
         rec["true_error_px"] = np.linalg.norm(corr.x1[ok] - x1_true[ok], axis=1)
+        H, W = depth0.shape
+        u = np.clip(np.floor(corr.x0[:, 0] + 0.5).astype(int), 0, W - 1)
+        v = np.clip(np.floor(corr.x0[:, 1] + 0.5).astype(int), 0, H - 1)
+        rec["far"] = int(np.sum(depth0[v, u] > far_depth_m))
     if depth0 is not None:
         e = rec["true_error_px"]
         rec["median_true_error_px"] = float(np.median(e)) if e.size else float("nan")
@@ -125,6 +132,8 @@ def summarise_pairs(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "estimator_failures": int(sum(not r["estimator_ok"] for r in records)),
         "median_flow_px": float(np.nanmedian([r["median_flow_px"] for r in records])),
     }
+    if any("far" in r for r in records):
+        out["far_fraction"] = float(sum(r.get("far", 0) for r in records) / max(matches.sum(), 1.0))
     if any("median_true_error_px" in r for r in records):
         err = np.concatenate([np.asarray(r["true_error_px"], float) for r in records])
         out["median_true_error_px"] = float(np.median(err)) if err.size else float("nan")
@@ -136,7 +145,8 @@ def summarise_pairs(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 def evaluate_matchers(seqs_pairs: SeqPairs, matchers: Mapping[str, Matcher], estimator: str = "MAGSAC++",
                       estimator_cfg: Mapping[str, Any] | None = None, warmup: bool = True,
-                      true_error_px: float = 5.0, progress: bool = True) -> dict[str, dict[str, Any]]:
+                      true_error_px: float = 5.0, far_depth_m: float = 100.0,
+                      progress: bool = True) -> dict[str, dict[str, Any]]:
     """Run every matcher on the same pairs and summarise matches, inliers and GT-F Sampson.
 
     Args:
@@ -150,6 +160,7 @@ def evaluate_matchers(seqs_pairs: SeqPairs, matchers: Mapping[str, Matcher], est
         estimator_cfg: its configuration fields.
         warmup: run each matcher once on the first pair before timing (first-call overheads).
         true_error_px: threshold of the ``precision_<t>px`` summary (original pixels).
+        far_depth_m: depth (metres) beyond which a match counts in ``far_fraction``.
         progress: tqdm bar over pairs.
 
     Returns:
@@ -159,7 +170,8 @@ def evaluate_matchers(seqs_pairs: SeqPairs, matchers: Mapping[str, Matcher], est
         per-pair median GT-F Sampson distance, px^2, original resolution),
         ``pooled_median_gt_sampson_px2`` (median over all matches of all pairs),
         ``fraction_below_1px2``, ``seconds_per_pair`` (mean wall time of ``match``),
-        ``estimator_failures`` and ``per_pair`` (one dict per pair: ``seq, i, j, matches,
+        ``estimator_failures``, where depth is known ``median_true_error_px``,
+        ``precision_<t>px`` and ``far_fraction``, and ``per_pair`` (one dict per pair: ``seq, i, j, matches,
         seconds, median_gt_sampson_px2, mean_gt_sampson_px2, inliers, inlier_ratio,
         estimator_ok, estimator_status``).
 
@@ -193,5 +205,5 @@ def evaluate_matchers(seqs_pairs: SeqPairs, matchers: Mapping[str, Matcher], est
             t0 = time.perf_counter()
             corr = m.match(im0, im1)
             dt = time.perf_counter() - t0
-            records[name].append(_pair_record(seq, i, j, corr, dt, est, depth0, true_error_px))
+            records[name].append(_pair_record(seq, i, j, corr, dt, est, depth0, true_error_px, far_depth_m))
     return {name: summarise_pairs(recs) for name, recs in records.items()}

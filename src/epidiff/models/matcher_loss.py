@@ -17,7 +17,8 @@ Terms, each a per-sample ``(B,)`` tensor, all in NETWORK pixels:
   ``"radius"``: needs ``depth0``; the true position ``q*_i`` of ``p_i`` in image 1 is the
   depth-lifted point moved by ``(R, t)`` and projected by ``K1``; the mask keeps the tokens whose
   (soft, resp. fine) match lies within ``mask_radius_px`` of ``q*_i`` (tokens without a valid
-  ``q*`` - no depth, behind camera 1, outside image 1 - are masked out);
+  ``q*`` - no depth, depth beyond ``max_depth_m``, behind camera 1, outside image 1 - are
+  masked out);
   ``"sampson"``: no depth needed; keeps the tokens whose Sampson distance is below
   ``mask_sampson_px2`` (detached);
   ``"none"``: no mask; ``"auto"``: ``"radius"`` when the batch has ``depth0``, else ``"sampson"``.
@@ -34,6 +35,13 @@ Batch keys (network resolution): ``K0``, ``K1`` ``[B x 3 x 3]``; ``T_0_1`` ``[B 
 the relative pose ``T_i_j = inv(T_w_ci) T_w_cj`` of SPEC 1 (camera 1 in camera 0; the point
 transform is ``(R, t) = inv(T_0_1)``); optional ``depth0`` ``[B x H x W]`` metres (NaN or <= 0:
 invalid).
+
+Far points (``max_depth_m``): depth beyond it counts as unknown. Sky and very distant points
+(the renderer writes ``sky_depth_m`` = 1000 m for the sky, TartanAir stores thousands of metres
+there) move with the rotation only, so a match between two sky pixels passes the radius mask
+for any translation and teaches nothing about it; treated as correct, they dominate a trained
+matcher's matches (low-texture, low-flow, easy). With ``max_depth_m`` such tokens get no radius
+mask and no supervised target; with a dustbin the supervised term sends them to it.
 """
 
 from __future__ import annotations
@@ -71,6 +79,7 @@ class SparseEpiMatcherLossConfig:
     mask_sampson_px2: float = 400.0  # "sampson": keep matches with Sampson below this, px^2
     supervised_weight: float = 0.0  # weight of the depth-supervised terms (0 = paper profile)
     supervised_fine_weight: float = 0.01  # fine L2 (px^2, Huber) relative to the NLL term
+    max_depth_m: float = float("inf")  # depth beyond this is unknown (sky, far points; module docstring)
 
     def __post_init__(self) -> None:
         if self.mask_mode not in _MASK_MODES:
@@ -80,7 +89,7 @@ class SparseEpiMatcherLossConfig:
         for name in ("coarse_weight", "fine_weight", "supervised_weight", "supervised_fine_weight"):
             if float(getattr(self, name)) < 0:
                 raise ConfigError(f"SparseEpiMatcherLossConfig.{name}: expected >= 0, got {getattr(self, name)}")
-        for name in ("huber_px", "mask_radius_px", "mask_sampson_px2"):
+        for name in ("huber_px", "mask_radius_px", "mask_sampson_px2", "max_depth_m"):
             if not float(getattr(self, name)) > 0:
                 raise ConfigError(f"SparseEpiMatcherLossConfig.{name}: expected > 0, got {getattr(self, name)}")
 
@@ -128,7 +137,7 @@ def gt_geometry(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.
 
 def project_with_depth(
     x0: torch.Tensor, depth0: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
-    R: torch.Tensor, t: torch.Tensor, image_hw: tuple[int, int],
+    R: torch.Tensor, t: torch.Tensor, image_hw: tuple[int, int], max_depth: float = float("inf"),
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """True positions in image 1 of image-0 pixels, from image-0 depth (``P = z K0^-1 x``).
 
@@ -137,16 +146,17 @@ def project_with_depth(
         depth0: ``(B, H, W)`` metres (NaN / <= 0 invalid), at the same resolution as ``x0``.
         K0, K1: ``(B, 3, 3)``. R, t: ``(B, 3, 3)``, ``(B, 3)`` with ``X_1 = R X_0 + t``.
         image_hw: size of image 1 (for the in-view test).
+        max_depth: depth (metres) beyond which a pixel counts as unknown.
 
     Returns:
-        ``x1 (B, N, 2)`` (0 where invalid) and ``valid (B, N)`` bool: finite positive depth,
-        in front of camera 1 and inside image 1.
+        ``x1 (B, N, 2)`` (0 where invalid) and ``valid (B, N)`` bool: finite positive depth
+        not beyond ``max_depth``, in front of camera 1 and inside image 1.
     """
     B, H, W = depth0.shape
     u = torch.floor(x0[..., 0] + 0.5).long().clamp(0, W - 1)
     v = torch.floor(x0[..., 1] + 0.5).long().clamp(0, H - 1)
     z = depth0.reshape(B, -1).gather(1, v * W + u).to(x0.dtype)
-    ok = torch.isfinite(z) & (z > 0)
+    ok = torch.isfinite(z) & (z > 0) & (z <= max_depth)
     z = torch.where(ok, z, torch.ones_like(z))
     xh = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     X0 = z[..., None] * (xh @ torch.linalg.inv(K0).transpose(1, 2))
@@ -204,7 +214,7 @@ class SparseEpiMatcherLoss:
         if need_true:
             H, W = self.grid_hw[0] * self.cell_hw[0], self.grid_hw[1] * self.cell_hw[1]
             q_true, valid = project_with_depth(p0.detach(), batch["depth0"], batch["K0"].to(dt), batch["K1"].to(dt),
-                                               R, t, (H, W))
+                                               R, t, (H, W), cfg.max_depth_m)
         if mode == "radius":
             mask_c = valid & ((soft1.detach() - q_true).norm(dim=-1) < cfg.mask_radius_px)
             mask_f = valid & ((fine1.detach() - q_true).norm(dim=-1) < cfg.mask_radius_px)
