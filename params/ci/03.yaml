@@ -16,3 +16,4 @@ ckpt_out: outputs/ci/03_train_ddpm/ddpm.pt
 max_steps_per_epoch: 4
 eval_root: outputs/ci/data/kitti
 eval_pairs: 3
+match_cache: outputs/ci/cache/matches

@@ -17,3 +17,4 @@ max_steps_per_epoch: 3
 eval_root: outputs/ci/data/kitti
 eval_frames: 4
 refiner_ckpt: outputs/ci/03_train_ddpm/ddpm.pt
+match_cache: outputs/ci/cache/matches

@@ -9,3 +9,4 @@ max_pairs: 100000
 ckpt_out: outputs/paper/03_train_ddpm/ddpm.pt
 eval_root: /data/kitti
 eval_seq: "09"
+match_cache: outputs/paper/cache/matches

@@ -15,3 +15,4 @@ dfm_ckpt_out: outputs/paper/04_train_graph_svd/dfm.pt
 eval_root: /data/kitti
 eval_seq: "09"
 refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
+match_cache: outputs/paper/cache/matches

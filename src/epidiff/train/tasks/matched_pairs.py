@@ -14,6 +14,15 @@ the refiner's default DDIM sampling and seed) BEFORE they are cached, so a task 
 sees the outputs of Stage 2 exactly as the evaluation pipeline ``matcher -> DDPM -> estimator``
 produces them. Descriptors and lifted points are then taken at the refined positions.
 
+Match cache (``match_cache``, a folder): the kept correspondences of every pair are stored
+there as one ``.npz`` per configuration, keyed by a SHA-256 of everything that determines them
+(matcher name and parameters, the matcher checkpoint's bytes, the sequences' identity, the
+pair index; for refined matches also the refiner checkpoint's bytes, ``max_corr`` and
+``min_corr``). Raw entries hold every match of the matcher (best score first) and are cut to
+``max_corr`` / ``min_corr`` on loading, so notebook 03 (raw Stage-1 matches) and the three tasks
+of notebook 04 (the same matches, other ``max_corr``, refined) match each pair once; a changed
+checkpoint or parameter gives a new key, never a stale entry. Files are written atomically.
+
 Ground truth from the poses (SPEC 1): ``T_i_j`` maps points of camera j to camera i,
 ``(R, t) = inv(T_i_j)`` (``X_j = R X_i + t``), ``F = K^-T [t]x R K^-1``.
 
@@ -39,7 +48,7 @@ from epidiff.geometry.stereo import lift_keypoints
 
 __all__ = ["DATA", "KITTI_TRAIN_SEQS", "MatchedPairsConfig", "MatchedPair", "build_matched_pairs",
            "depth_sequences", "gt_fundamental", "split_records", "item_rng", "corrupt", "synthetic_two_view",
-           "matches_sha256"]
+           "matches_sha256", "match_cache_key"]
 
 DATA = ("synthetic", "render", "kitti", "tartanair")
 KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
@@ -61,6 +70,7 @@ class MatchedPairsConfig:
             matcher_ckpt: checkpoint of a learned matcher (passed as ``checkpoint``).
         refiner_ckpt: ``"ddpm"`` checkpoint; when set the matches are realigned by the DDPM
             refiner before caching (module docstring); None = raw matches.
+        match_cache: folder of the match cache (module docstring); None = no cache.
         max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (a
             seeded random subset), None = all.
         max_corr: correspondences kept per pair (top by score); min_corr: pairs with fewer are
@@ -85,6 +95,7 @@ class MatchedPairsConfig:
     matcher_params: dict = field(default_factory=dict)
     matcher_ckpt: str | None = None
     refiner_ckpt: str | None = None
+    match_cache: str | None = None
     max_baseline: int = 3
     stride: int = 1
     max_pairs: int | None = 400
@@ -104,6 +115,8 @@ class MatchedPairsConfig:
             raise ConfigError(f"{lab} root: required for data={self.data!r}")
         if self.refiner_ckpt is not None and (not isinstance(self.refiner_ckpt, str) or not self.refiner_ckpt):
             raise ConfigError(f"{lab} refiner_ckpt: expected None or a checkpoint path, got {self.refiner_ckpt!r}")
+        if self.match_cache is not None and (not isinstance(self.match_cache, str) or not self.match_cache):
+            raise ConfigError(f"{lab} match_cache: expected None or a folder path, got {self.match_cache!r}")
         for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -199,6 +212,129 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     return out
 
 
+#: Raw or refined kept matches: ``[(seq_index, i, j, x0, x1, scores)]``.
+_Kept = list[tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray]]
+_CACHE_VERSION = 1
+
+
+def _file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                h.update(block)
+    except OSError as e:
+        raise ConfigError(f"match cache: cannot read checkpoint {path!r} to key the cache ({e})") from e
+    return h.hexdigest()
+
+
+def _sequence_identity(s: Any) -> dict[str, Any]:
+    """What identifies a sequence's content cheaply: path, length, size, K, poses, first image."""
+    h = hashlib.sha256(np.ascontiguousarray(s.K, np.float64).tobytes())
+    if s.T_w_c is not None:
+        h.update(np.ascontiguousarray(s.T_w_c, np.float64).tobytes())
+    first = Path(s.left_paths[0])
+    st = first.stat()
+    return {"root": str(Path(s.root).resolve()), "name": s.name, "frames": len(s),
+            "image_size": list(s.image_size), "geometry_sha256": h.hexdigest(),
+            "first_image": [first.name, st.st_size, st.st_mtime_ns]}
+
+
+def match_cache_key(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray,
+                    refined: bool) -> str:
+    """SHA-256 (hex) naming the cache entry of these matches (module docstring)."""
+    import json
+
+    key = {
+        "version": _CACHE_VERSION, "matcher": cfg.matcher, "matcher_params": cfg.matcher_params,
+        "matcher_ckpt": _file_sha256(cfg.matcher_ckpt) if cfg.matcher_ckpt else None,
+        "refiner_ckpt": _file_sha256(cfg.refiner_ckpt) if refined and cfg.refiner_ckpt else None,
+        "sequences": [_sequence_identity(s) for s, _ in sequences],
+        "index_sha256": hashlib.sha256(np.ascontiguousarray(index, np.int64).tobytes()).hexdigest(),
+    }
+    if refined:
+        key.update(max_corr=cfg.max_corr, min_corr=cfg.min_corr)
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _load_kept(path: Path) -> _Kept:
+    with np.load(path) as z:
+        pairs, off = z["pairs"], z["offsets"]
+        x0, x1, sc = z["x0"], z["x1"], z["scores"]
+    return [(int(p[0]), int(p[1]), int(p[2]), x0[a:b].copy(), x1[a:b].copy(), sc[a:b].copy())
+            for p, a, b in zip(pairs, off[:-1], off[1:])]
+
+
+def _save_kept(path: Path, kept: _Kept) -> None:
+    from epidiff.io.atomic import atomic_write
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = np.array([len(k[3]) for k in kept], np.int64)
+    cat = (lambda a, w: np.concatenate(a) if a else np.zeros((0, w)))
+    with atomic_write(path, "wb") as fh:
+        np.savez(fh, pairs=np.array([k[:3] for k in kept], np.int64).reshape(-1, 3),
+                 offsets=np.concatenate([[0], np.cumsum(n)]),
+                 x0=cat([k[3] for k in kept], 2), x1=cat([k[4] for k in kept], 2),
+                 scores=np.concatenate([k[5] for k in kept]) if kept else np.zeros(0))
+
+
+def _cached(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray, refined: bool,
+            compute: Callable[[], _Kept]) -> _Kept:
+    if cfg.match_cache is None:
+        return compute()
+    path = Path(cfg.match_cache) / f"{match_cache_key(cfg, sequences, index, refined)}.npz"
+    if path.is_file():
+        return _load_kept(path)
+    kept = compute()
+    _save_kept(path, kept)
+    return kept
+
+
+def _match_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray,
+                 desc: str) -> _Kept:
+    """Run the configured matcher on every indexed pair: all its matches, best score first (stable)."""
+    from epidiff.matchers import make_matcher
+
+    kw = dict(cfg.matcher_params)
+    if cfg.matcher_ckpt:
+        kw["checkpoint"] = cfg.matcher_ckpt
+    matcher = make_matcher(cfg.matcher, **kw)
+    split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
+    feats: dict[tuple[int, int], Any] = {}
+    kept: _Kept = []
+    for si, i, j in tqdm(index.tolist(), desc=desc, dynamic_ncols=True):
+        s = sequences[si][0]
+        if split:
+            for k in (i, j):
+                if (si, k) not in feats:
+                    feats[(si, k)] = matcher.detect(s.load_left(k))
+            for key in [key for key in feats if key[0] != si or key[1] < i]:
+                del feats[key]
+            corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
+        else:
+            corr = matcher.match(s.load_left(i), s.load_left(j))
+        scores = np.asarray(corr.scores, np.float64)
+        top = np.argsort(-scores, kind="stable")
+        kept.append((si, i, j, np.asarray(corr.x0, np.float64)[top], np.asarray(corr.x1, np.float64)[top],
+                     scores[top]))
+    return kept
+
+
+def _refine_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], raw: _Kept, desc: str) -> _Kept:
+    """Move every kept pair's correspondences with the DDPM refiner of ``refiner_ckpt``."""
+    from epidiff.matchers.base import Correspondences
+    from epidiff.refiners.ddpm_refiner import DDPMRefiner
+
+    refiner = DDPMRefiner(cfg.refiner_ckpt, "cpu")
+    out: _Kept = []
+    for si, i, j, x0, x1, scores in tqdm(raw, desc=desc, dynamic_ncols=True):
+        s = sequences[si][0]
+        ref = refiner.refine(s.load_left(i), s.load_left(j), Correspondences(x0=x0, x1=x1, scores=scores),
+                             np.asarray(s.K, np.float64))
+        out.append((si, i, j, np.asarray(ref.x0, np.float64), np.asarray(ref.x1, np.float64), scores))
+    return out
+
+
 def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: DescFn | None = None, *,
                         sequences: list[tuple[Any, Any]] | None = None,
                         label: str | None = None) -> tuple[list[MatchedPair], dict]:
@@ -217,8 +353,6 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         ``{"sequences": [{"name", "root", "frames"}]}`` (plus ``refiner_ckpt`` when used).
     """
     from epidiff.data.pairs import build_pair_index
-    from epidiff.matchers import make_matcher
-    from epidiff.matchers.base import Correspondences
 
     if cfg.data == "synthetic":
         raise ConfigError(f"{cfg.label}: build_matched_pairs needs real data, got data='synthetic'")
@@ -234,58 +368,33 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
     if cfg.max_pairs is not None and len(index) > cfg.max_pairs:
         rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
         index = index[rows]
-    kw = dict(cfg.matcher_params)
-    if cfg.matcher_ckpt:
-        kw["checkpoint"] = cfg.matcher_ckpt
-    matcher = make_matcher(cfg.matcher, **kw)
-    refiner = None
+    prefix = label or cfg.label.split()[0]
+    every = _cached(cfg, sequences, index, False,
+                    lambda: _match_pairs(cfg, sequences, index, f"{prefix}: matching pairs ({cfg.matcher})"))
+    kept = [(si, i, j, x0[: cfg.max_corr], x1[: cfg.max_corr], sc[: cfg.max_corr])
+            for si, i, j, x0, x1, sc in every if len(x0) >= cfg.min_corr]
     if cfg.refiner_ckpt:
-        from epidiff.refiners.ddpm_refiner import DDPMRefiner
-
-        refiner = DDPMRefiner(cfg.refiner_ckpt, "cpu")
-    split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
-    feats: dict[tuple[int, int], Any] = {}
+        raw = kept
+        kept = _cached(cfg, sequences, index, True,
+                       lambda: _refine_pairs(cfg, sequences, raw, f"{prefix}: DDPM refinement"))
     recs: list[MatchedPair] = []
-    desc = f"{label or cfg.label.split()[0]}: matching pairs ({cfg.matcher})"
-    for si, i, j in tqdm(index.tolist(), desc=desc, dynamic_ncols=True):
+    for si, i, j, x0, x1, scores in kept:
         s, depth = sequences[si]
-        imgs: dict[int, np.ndarray] = {}
-
-        def img(k: int) -> np.ndarray:
-            if k not in imgs:
-                imgs[k] = s.load_left(k)
-            return imgs[k]
-
-        if split:
-            for k in (i, j):
-                if (si, k) not in feats:
-                    feats[(si, k)] = matcher.detect(img(k))
-            for key in [key for key in feats if key[0] != si or key[1] < i]:
-                del feats[key]
-            corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
-        else:
-            corr = matcher.match(img(i), img(j))
-        if len(corr) < cfg.min_corr:
-            continue
-        scores = np.asarray(corr.scores, np.float64)
-        top = np.argsort(-scores, kind="stable")[: cfg.max_corr]
-        x0, x1, scores = np.asarray(corr.x0, np.float64)[top], np.asarray(corr.x1, np.float64)[top], scores[top]
         K = np.asarray(s.K, np.float64)
-        if refiner is not None:
-            ref = refiner.refine(img(i), img(j), Correspondences(x0=x0, x1=x1, scores=scores), K)
-            x0, x1 = ref.x0, ref.x1
         T = np.asarray(s.T_i_j(i, j), np.float64)
         rec = MatchedPair(x0, x1, scores, K, T, gt_fundamental(T, K, K),
                           tuple(int(v) for v in s.image_size), s.name, int(i), int(j))
         if need_depth:
             rec.P, rec.valid = lift_keypoints(x0, depth(i), K)
         if desc_fn is not None:
-            rec.desc = desc_fn(img(i), img(j), x0, x1)
+            rec.desc = desc_fn(s.load_left(i), s.load_left(j), x0, x1)
         recs.append(rec)
     description: dict[str, Any] = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)}
                                                  for s, _ in sequences]}
     if cfg.refiner_ckpt:
         description["refiner_ckpt"] = cfg.refiner_ckpt
+    if cfg.match_cache:
+        description["match_cache"] = cfg.match_cache
     return recs, description
 
 

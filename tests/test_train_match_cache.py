@@ -1,0 +1,80 @@
+"""The match cache of the matched-pair tasks (epidiff.train.tasks.matched_pairs): one matcher
+run per configuration, shared across ``max_corr`` values and tasks, keyed by content."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import epidiff.matchers as matchers_mod
+from epidiff.config import from_dict
+from epidiff.data.render import RenderConfig, render_kitti_layout
+from epidiff.errors import ConfigError
+from epidiff.train.tasks.matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = tmp_path_factory.mktemp("mc")  # a notebook-01 root: kitti/ inside
+    render_kitti_layout(r / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5),
+                        progress=False)
+    return r
+
+
+def _count_matcher_builds(monkeypatch) -> list[str]:
+    calls: list[str] = []
+    real = matchers_mod.make_matcher
+
+    def counting(name, **kw):
+        calls.append(name)
+        return real(name, **kw)
+
+    monkeypatch.setattr(matchers_mod, "make_matcher", counting)
+    return calls
+
+
+def _cfg(root, cache, **kw) -> MatchedPairsConfig:
+    return from_dict(MatchedPairsConfig, dict(data="render", root=str(root), matcher="SIFT", max_baseline=2,
+                                              max_pairs=None, min_corr=8, match_cache=str(cache), **kw))
+
+
+def test_second_build_reads_the_cache_and_gives_identical_records(root, tmp_path, monkeypatch):
+    calls = _count_matcher_builds(monkeypatch)
+    cache = tmp_path / "cache"
+    a, desc_a = build_matched_pairs(_cfg(root, cache, max_corr=64), need_depth=False)
+    assert calls == ["SIFT"] and len(list(cache.glob("*.npz"))) == 1 and desc_a["match_cache"] == str(cache)
+    # other max_corr, and the depth-lifting path of the graph task: no new matcher run
+    b, _ = build_matched_pairs(_cfg(root, cache, max_corr=32), need_depth=True)
+    assert calls == ["SIFT"] and len(list(cache.glob("*.npz"))) == 1
+    nocache = from_dict(MatchedPairsConfig, {**_cfg(root, cache, max_corr=64).__dict__, "match_cache": None})
+    ref, _ = build_matched_pairs(nocache, need_depth=False)
+    assert calls == ["SIFT", "SIFT"]
+    assert [r.name for r in a] == [r.name for r in ref] == [r.name for r in b] and len(a) == 7
+    for ra, rr, rb in zip(a, ref, b):
+        np.testing.assert_array_equal(ra.x0, rr.x0)
+        np.testing.assert_array_equal(ra.x1, rr.x1)
+        np.testing.assert_array_equal(ra.scores, rr.scores)
+        assert len(ra.x0) <= 64 and len(rb.x0) <= 32
+        np.testing.assert_array_equal(rb.x0, rr.x0[:32])
+        assert rb.P is not None and rb.valid.any()
+
+
+def test_key_changes_with_matcher_parameters_and_sequence_content(root, tmp_path, monkeypatch):
+    calls = _count_matcher_builds(monkeypatch)
+    cache = tmp_path / "cache"
+    build_matched_pairs(_cfg(root, cache), need_depth=False)
+    build_matched_pairs(_cfg(root, cache, matcher_params={"ratio": 0.7}), need_depth=False)
+    assert calls == ["SIFT", "SIFT"] and len(list(cache.glob("*.npz"))) == 2
+    # a re-rendered sequence (other seed: other poses) at the same path is a new entry
+    other = tmp_path / "other"
+    render_kitti_layout(other / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5, seed=9),
+                        progress=False)
+    seqs = depth_sequences(_cfg(other, cache))
+    build_matched_pairs(_cfg(other, cache), need_depth=False, sequences=seqs)
+    assert len(list(cache.glob("*.npz"))) == 3
+    assert not list(cache.glob(".*.tmp"))  # atomic writes leave nothing half-written
+
+
+def test_bad_cache_parameter_is_named(root):
+    with pytest.raises(ConfigError, match="match_cache"):
+        _cfg(root, "")
