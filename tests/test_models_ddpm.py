@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import sampson_distance
 from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, beta_schedule, offset_targets
 from epidiff.train import TrainConfig, make_task, registered_tasks, seed_everything, train
@@ -109,12 +110,30 @@ def test_training_lowers_gt_sampson_on_synthetic_scene():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    rows = evaluate_refinement(m.eval(), va)
+    rows = evaluate_refinement(m.eval(), va)  # the refiner's default: mean of refine_samples draws
+    single = evaluate_refinement(m, va, n_samples=1)
     torch.set_num_threads(threads)
     before = np.mean([r["initial_sampson_px2"] for r in rows])
     after = np.mean([r["refined_sampson_px2"] for r in rows])
-    print(f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % lower)")
+    after1 = np.mean([r["refined_sampson_px2"] for r in single])
+    print(f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % "
+          f"lower); one draw {after1:.3f}")
     assert after < 0.85 * before
+    assert after < after1  # the posterior mean has less error than one draw
+
+
+def test_sample_mean_is_the_mean_of_the_batched_draws():
+    m = _model()
+    cond = torch.randn(2, 7, m.cfg.cond_dim, generator=torch.Generator().manual_seed(1))
+    mask = torch.ones(2, 7, dtype=torch.bool)
+    one = m.sample_mean(cond, mask, 1, steps=3, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(one, m.sample(cond, mask, steps=3, generator=torch.Generator().manual_seed(4)))
+    draws = m.sample(cond.repeat(3, 1, 1), mask.repeat(3, 1), steps=3, generator=torch.Generator().manual_seed(4))
+    mean3 = m.sample_mean(cond, mask, 3, steps=3, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(mean3, draws.view(3, 2, 7, 4).mean(0))
+    assert m.cfg.refine_samples == 8
+    with pytest.raises(ConfigError, match="n_samples"):
+        m.sample_mean(cond, mask, 0)
 
 
 def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):

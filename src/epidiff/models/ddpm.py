@@ -85,6 +85,11 @@ class DDPMConfig:
             noise on the strided steps). Default 1: with the short trainings measured here
             eta = 0 amplified the eps errors (the refined Sampson got worse) while eta = 1 with
             10 steps matched full DDPM ancestral sampling; the result is still fixed by the seed.
+        refine_samples: S, samples averaged by the refiner (:meth:`KeypointDiffusion.sample_mean`):
+            the mean of S draws estimates the posterior mean of the offset, the estimate with the
+            least expected squared error, where one draw carries the posterior's full spread
+            (measured on the default profile: one draw made the held-out Sampson worse, the
+            mean of 8 lowered it). 1 = a single draw, as in plain DDPM sampling.
     """
 
     num_steps: int = 50
@@ -108,9 +113,10 @@ class DDPMConfig:
     clip_sample: float = 1.0
     ddim_steps: int = 10
     ddim_eta: float = 1.0
+    refine_samples: int = 8
 
     def __post_init__(self) -> None:
-        for f in ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps"):
+        for f in ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"):
             v = getattr(self, f)
             _req(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f, "an integer >= 1", v)
         _req(self.schedule in SCHEDULES, "schedule", f"one of {SCHEDULES}", self.schedule)
@@ -420,3 +426,23 @@ class KeypointDiffusion(nn.Module):
             sigma = eta * ((1 - ap) / (1 - a)).sqrt() * (1 - a / ap).clamp_min(0).sqrt()
             x = ap.sqrt() * x0 + (1 - ap - sigma ** 2).clamp_min(0).sqrt() * eps + sigma * self._noise((B, N, 4), cond, generator)
         return x * mask[..., None]
+
+    @torch.no_grad()
+    def sample_mean(self, cond: torch.Tensor, mask: torch.Tensor, n_samples: int | None = None,
+                    sampler: str = "ddim", steps: int | None = None, eta: float | None = None,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """Mean of ``n_samples`` (default ``cfg.refine_samples``) draws of :meth:`sample`, run as
+        one batch of ``n_samples * B`` sets (the same noise stream as one :meth:`sample` call on
+        that batch, so a seeded generator gives the same result).
+
+        Returns:
+            ``(B, N, 4)`` (zero at padded entries).
+        """
+        S = self.cfg.refine_samples if n_samples is None else int(n_samples)
+        if S < 1:
+            raise ConfigError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
+        B, N = mask.shape
+        rep = self.sample(cond.repeat(S, 1, 1), mask.repeat(S, 1), sampler=sampler, steps=steps, eta=eta,
+                          generator=generator)
+        return rep.view(S, B, N, 4).mean(0)
+

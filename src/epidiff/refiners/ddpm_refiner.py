@@ -19,7 +19,8 @@ __all__ = ["DDPMRefiner", "make_ddpm_refiner"]
 
 
 class DDPMRefiner:
-    """Moves both keypoints of every correspondence by the sampled offsets ``k0 * patch_size``.
+    """Moves both keypoints of every correspondence by the offsets ``k0 * patch_size``, the mean of
+    ``n_samples`` seeded draws of the reverse process (posterior mean, :meth:`KeypointDiffusion.sample_mean`).
 
     Args:
         checkpoint: a checkpoint of the ``"ddpm"`` task.
@@ -28,19 +29,24 @@ class DDPMRefiner:
         steps: DDIM steps; default the checkpoint's ``ddim_steps``.
         eta: DDIM stochasticity; default the checkpoint's ``ddim_eta``.
         seed: seed of the sampling noise (same seed, same refined keypoints).
+        n_samples: draws averaged into the offset (posterior mean); default the checkpoint's
+            ``refine_samples``.
     """
 
     name = "DDPM"
 
     def __init__(self, checkpoint: str, device: str = "cpu", sampler: str = "ddim", steps: int | None = None,
-                 eta: float | None = None, seed: int = 0) -> None:
+                 eta: float | None = None, seed: int = 0, n_samples: int | None = None) -> None:
         if sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
         self.device = torch.device(device)
         model = load_model_from_checkpoint(checkpoint, task_factory=make_ddpm_task, map_location=self.device)
         if not isinstance(model, KeypointDiffusion):
             raise ConfigError(f"{checkpoint}: not a DDPM checkpoint (model is {type(model).__name__})")
+        if n_samples is not None and (isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1):
+            raise ConfigError(f"DDPM refiner n_samples: expected None or an integer >= 1, got {n_samples!r}")
         self.model, self.sampler, self.steps, self.eta, self.seed = model, sampler, steps, eta, int(seed)
+        self.n_samples = model.cfg.refine_samples if n_samples is None else int(n_samples)
 
     def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
         """Realign ``corr`` (ORIGINAL pixels) of images i (``img0``) and j (``img1``), intrinsics ``K (3, 3)``.
@@ -58,7 +64,8 @@ class DDPMRefiner:
         mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=self.device)
         g = torch.Generator().manual_seed(self.seed)
         with torch.inference_mode():
-            k0 = self.model.sample(cond, mask, sampler=self.sampler, steps=self.steps, eta=self.eta, generator=g)
+            k0 = self.model.sample_mean(cond, mask, self.n_samples, sampler=self.sampler, steps=self.steps,
+                                        eta=self.eta, generator=g)
         d = k0[0].double().cpu().numpy() * cfg.patch_size
         return Correspondences(x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores,
                                desc0=corr.desc0, desc1=corr.desc1)

@@ -181,8 +181,10 @@ class DDPMTask(TaskBase):
 
 @torch.no_grad()
 def evaluate_refinement(model: KeypointDiffusion, dataset: DDPMPairDataset, sampler: str = "ddim",
-                        steps: int | None = None, seed: int = 0) -> list[dict[str, float]]:
-    """Mean ground-truth-F Sampson distance (px^2) per pair before and after refinement.
+                        steps: int | None = None, seed: int = 0,
+                        n_samples: int | None = None) -> list[dict[str, float]]:
+    """Mean ground-truth-F Sampson distance (px^2) per pair before and after refinement (offset =
+    mean of ``n_samples`` draws, default ``refine_samples``, as the refiner does).
 
     Returns:
         One dict per pair: ``pair``, ``initial_sampson_px2``, ``refined_sampson_px2``.
@@ -193,7 +195,8 @@ def evaluate_refinement(model: KeypointDiffusion, dataset: DDPMPairDataset, samp
         it = dataset[k]
         cond, mask = it["cond"][None].to(dev), torch.ones(1, it["cond"].shape[0], dtype=torch.bool, device=dev)
         g = torch.Generator().manual_seed(seed)
-        k0 = model.sample(cond, mask, sampler=sampler, steps=steps, generator=g)[0].double().cpu() * model.cfg.patch_size
+        k0 = model.sample_mean(cond, mask, n_samples, sampler=sampler, steps=steps,
+                               generator=g)[0].double().cpu() * model.cfg.patch_size
         d0 = sampson_distance(it["x0"], it["x1"], it["F"]).mean()
         d1 = sampson_distance(it["x0"] + k0[:, :2], it["x1"] + k0[:, 2:], it["F"]).mean()
         rows.append({"pair": dataset.records[k].name, "initial_sampson_px2": float(d0), "refined_sampson_px2": float(d1)})
