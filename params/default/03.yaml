@@ -6,4 +6,5 @@ matcher_ckpt: outputs/default/02_train_matcher/matcher.pt
 ckpt_out: outputs/default/03_train_ddpm/ddpm.pt
 eval_root: data/rendered/kitti
 eval_seq: "10"
-max_pairs: 160
+max_pairs: 400
+epochs: 300

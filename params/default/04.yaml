@@ -9,4 +9,6 @@ dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt
 eval_root: data/rendered/kitti
 eval_seq: "10"
 refiner_ckpt: outputs/default/03_train_ddpm/ddpm.pt
-max_pairs: 160
+max_pairs: 400
+epochs: 4
+epochs_baselines: 3
