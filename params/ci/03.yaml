@@ -17,3 +17,4 @@ max_steps_per_epoch: 4
 eval_root: outputs/ci/data/kitti
 eval_pairs: 3
 match_cache: outputs/ci/cache/matches
+other_matchers: SIFT

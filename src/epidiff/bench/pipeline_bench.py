@@ -106,7 +106,11 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
 
         cmp = {"input": {"mean_gt_sampson_px2": float(np.mean([
             np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(base_corr)]))}}
+        variants = []
         for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
+            S = DDPMRefiner(ck["ddpm_ckpt"], device=device).n_samples
+            variants += [(f"{label}, mean of {S} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
+        for label, kw in variants:
             r = DDPMRefiner(ck["ddpm_ckpt"], device=device, **kw)
             t0 = time.perf_counter()
             out_c = [r.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
@@ -114,6 +118,26 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             cmp[label] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
                 np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
         res["ddim_vs_ddpm"] = cmp
+    # SIFT nearest neighbours: the library's vectorised numpy search against cv2.BFMatcher (the
+    # same ratio test and mutual check) on the same frame features
+    from ..matchers.sift import SiftMatcher, ratio_mutual_match
+
+    sm = SiftMatcher()
+    sf = [sm.detect(im) for im in imgs]
+    t0 = time.perf_counter()
+    n_np = [len(ratio_mutual_match(sf[i].desc, sf[i + 1].desc, 0.8, True)[0]) for i in range(pairs)]
+    t_np = time.perf_counter() - t0
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    t0 = time.perf_counter()
+    n_bf = []
+    for i in range(pairs):
+        knn = bf.knnMatch(sf[i].desc, sf[i + 1].desc, k=2)
+        back = {m.queryIdx: m.trainIdx for m in bf.match(sf[i + 1].desc, sf[i].desc)}
+        n_bf.append(sum(1 for a, b in knn if a.distance < 0.8 * b.distance and back.get(a.trainIdx) == a.queryIdx))
+    t_bf = time.perf_counter() - t0
+    res["sift_nn"] = {"numpy_pairs_per_s": pairs / t_np, "cv2_bfmatcher_pairs_per_s": pairs / t_bf,
+                      "numpy_matches": float(np.mean(n_np)), "cv2_bfmatcher_matches": float(np.mean(n_bf)),
+                      "keypoints_per_frame": float(np.mean([len(f) for f in sf]))}
     for name in ("8-point", "RANSAC", "MAGSAC", "MAGSAC++", "DSAC", "DFM", "GraphDiffSVD"):
         est = build("estimator", name)
         if est is None:
@@ -225,8 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     res = run(out, args.pairs, args.threads, resolve(args.outputs), args.device, args.ks, args.lengths)
     atomic_save_json(out / "bench.json", res)
     plot(res, out / "bench")
-    print(json.dumps({k: res.get(k) for k in ("stages", "end_to_end_pairs_per_s", "ddim_vs_ddpm", "time_vs_K_loglog_slope",
-                                              "time_vs_length_fit", "peak_rss_mb", "missing")}, indent=1, default=str))
+    keys = ("stages", "end_to_end_pairs_per_s", "ddim_vs_ddpm", "sift_nn", "time_vs_K_loglog_slope",
+            "time_vs_length_fit", "peak_rss_mb", "missing")
+    print(json.dumps({k: res.get(k) for k in keys}, indent=1, default=str))
     if "ratio_full_over_baseline" in res:
         print(f"full pipeline / {BASELINE} throughput ratio: {res['ratio_full_over_baseline']:.3f}")
     return 0
