@@ -15,10 +15,12 @@ from .datacheck import gt_fundamental
 
 
 def refinement_per_pair(seq: StereoSequence, pairs: Sequence[tuple[int, int]], matcher, refiner,
-                        noise_px: float = 0.0, seed: int = 0, progress: bool = True) -> list[dict]:
+                        noise_px: float = 0.0, seed: int = 0, progress: bool = True,
+                        max_corr: int | None = None) -> list[dict]:
     """Per pair: mean and median GT-F Sampson (px^2, original pixels) of the matcher's
     correspondences (plus optional isotropic noise of ``noise_px``, the paper's noise model)
-    and of the same after ``refiner.refine``.
+    and of the same after ``refiner.refine``. ``max_corr``: keep the best that many by score
+    first (as the training pairs do); ``None`` keeps all.
 
     Returns:
         One dict per pair with ``i, j, n, initial_sampson_px2, refined_sampson_px2,
@@ -30,6 +32,9 @@ def refinement_per_pair(seq: StereoSequence, pairs: Sequence[tuple[int, int]], m
     for i, j in tqdm(list(pairs), desc=f"{seq.name}: refinement", disable=not progress):
         img0, img1 = seq.load_left(i), seq.load_left(j)
         corr = matcher.match(img0, img1)
+        if max_corr is not None and len(corr) > max_corr:
+            top = np.argsort(-np.asarray(corr.scores), kind="stable")[:max_corr]
+            corr = type(corr)(x0=corr.x0[top], x1=corr.x1[top], scores=corr.scores[top])
         if noise_px > 0:
             corr = type(corr)(x0=corr.x0 + rng.normal(0, noise_px, corr.x0.shape),
                               x1=corr.x1 + rng.normal(0, noise_px, corr.x1.shape), scores=corr.scores)
