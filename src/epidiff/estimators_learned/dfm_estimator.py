@@ -19,14 +19,14 @@ from epidiff.errors import ConfigError
 from epidiff.estimators import EstimatorResult, check_correspondences, precheck_motion, register_estimator
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, weighted_count
 
-from .dsac_estimator import MIN_POINTS, finish, load_baseline_model, to_batch
+from .dsac_estimator import MIN_POINTS, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
 from ..config import config_or_default
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
 
 @dataclass(frozen=True)
-class DFMEstimatorConfig:
+class DFMEstimatorConfig(BaselineEstimatorConfig):
     """Configuration of the ``"DFM"`` estimator.
 
     Attributes:
@@ -36,16 +36,12 @@ class DFMEstimatorConfig:
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
     """
 
-    checkpoint: str | None = None
-    device: str = "cpu"
     inlier_px: float | None = None
-    min_flow_px: float = 0.3
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.inlier_px is not None and (not isinstance(self.inlier_px, (int, float)) or self.inlier_px <= 0):
             raise ConfigError(f"DFMEstimatorConfig.inlier_px: expected None or a number > 0, got {self.inlier_px!r}")
-        if not isinstance(self.min_flow_px, (int, float)) or self.min_flow_px < 0:
-            raise ConfigError(f"DFMEstimatorConfig.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
 
 
 @register_estimator("DFM")

@@ -26,7 +26,7 @@ from epidiff.estimators import (EstimatorResult, check_correspondences, precheck
                                 register_estimator)
 from epidiff.models.dsac import DSAC, DSACConfig
 
-__all__ = ["DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
+__all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
 
 #: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
 MIN_POINTS = 8
@@ -84,7 +84,26 @@ def finish(name: str, E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarr
 
 
 @dataclass(frozen=True)
-class DSACEstimatorConfig:
+class BaselineEstimatorConfig:
+    """Fields shared by the trained-baseline estimators (DSAC, DFM).
+
+    Attributes:
+        checkpoint: training checkpoint of the baseline's task (required).
+        device: torch device of the model (``"cpu"``, ``"cuda"``).
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+    checkpoint: str | None = None
+    device: str = "cpu"
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.min_flow_px, (int, float)) or self.min_flow_px < 0:
+            raise ConfigError(f"{type(self).__name__}.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
+
+
+@dataclass(frozen=True)
+class DSACEstimatorConfig(BaselineEstimatorConfig):
     """Configuration of the ``"DSAC"`` estimator.
 
     Attributes:
@@ -95,17 +114,13 @@ class DSACEstimatorConfig:
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
     """
 
-    checkpoint: str | None = None
-    device: str = "cpu"
     hypotheses: int | None = None
     seed: int = 0
-    min_flow_px: float = 0.3
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.hypotheses is not None and (not isinstance(self.hypotheses, int) or self.hypotheses < 1):
             raise ConfigError(f"DSACEstimatorConfig.hypotheses: expected None or an integer >= 1, got {self.hypotheses!r}")
-        if not isinstance(self.min_flow_px, (int, float)) or self.min_flow_px < 0:
-            raise ConfigError(f"DSACEstimatorConfig.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
 
 
 @register_estimator("DSAC")
