@@ -166,3 +166,22 @@ def test_consensus_features_are_zero_for_a_degenerate_match_set():
 
     x = np.tile(np.array([[100.0, 50.0]]), (20, 1))
     assert not consensus_features(x, x.copy(), DDPMConfig()).any()
+
+
+def test_validation_loss_uses_the_same_draws_every_epoch():
+    task = DDPMTask({"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 24, "val_draws": 3,
+                     "model": SMALL})
+    m = task.build_model()
+    batch = collate_pairs([task.val_dataset()[i] for i in range(len(task.val_dataset()))])
+    m.eval()
+    a, b = task.loss(m, batch), task.loss(m, batch)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    m.train()
+    torch.manual_seed(0)
+    c = task.loss(m, batch)
+    torch.manual_seed(1)
+    d = task.loss(m, batch)
+    assert not torch.equal(c["ddpm"], d["ddpm"])  # training keeps fresh draws
+    with pytest.raises(ConfigError, match="val_draws"):
+        DDPMTask({"data": "synthetic", "val_draws": 0})

@@ -337,13 +337,16 @@ class KeypointDiffusion(nn.Module):
         c = float(self.cfg.clip_sample)
         return c * torch.tanh(k / c)
 
-    def loss(self, batch: dict[str, torch.Tensor], net: nn.Module | None = None) -> dict[str, torch.Tensor]:
+    def loss(self, batch: dict[str, torch.Tensor], net: nn.Module | None = None,
+             generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Per-pair losses ``(B,)``: ``total = w1 L_samp + w2 L_ddpm + w3 L_rec`` (SPEC 3.3).
 
         Args:
             batch: ``cond (B, N, C)``, ``k0 (B, N, 4)`` target offsets / patch_size, ``mask (B, N)``,
                 ``x0, x1 (B, N, 2)`` matched pixels (ORIGINAL resolution), ``F (B, 3, 3)`` ground truth.
             net: the module whose call runs the forward pass (a DDP wrapper of ``self``); default self.
+            generator: CPU generator of the timesteps and the noise (validation: fixed draws, so
+                that epochs are compared on the same draws); ``None``: torch's global RNG.
 
         L_rec and L_samp of a pair are weighted by its ``abar_t`` (``k0_hat`` from a nearly pure
         noise ``k_t`` is meaningless and would dominate); t is uniform in ``[0, T)``.
@@ -354,8 +357,12 @@ class KeypointDiffusion(nn.Module):
         """
         cfg, k0, mask = self.cfg, batch["k0"], batch["mask"]
         B = k0.shape[0]
-        t = torch.randint(0, cfg.num_steps, (B,), device=k0.device)
-        eps = torch.randn_like(k0)
+        if generator is None:
+            t = torch.randint(0, cfg.num_steps, (B,), device=k0.device)
+            eps = torch.randn_like(k0)
+        else:
+            t = torch.randint(0, cfg.num_steps, (B,), generator=generator).to(k0.device)
+            eps = torch.randn(k0.shape, generator=generator, dtype=k0.dtype).to(k0.device)
         k_t = self.q_sample(k0, t, eps)
         eps_hat = (self if net is None else net)(k_t, t, batch["cond"], mask)
         a = self.abar[t].view(B, 1, 1)

@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import Dataset
 
 from epidiff.config import from_dict, to_dict
+from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
 from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, offset_targets, pair_condition
 
@@ -47,12 +48,22 @@ class DDPMTaskConfig(MatchedPairsConfig):
     Attributes:
         model: :class:`epidiff.models.ddpm.DDPMConfig` fields.
         sigma_px: std of the isotropic Gaussian noise added to both keypoints (pixels).
+        val_draws: validation loss = mean over this many (timestep, noise) draws per pair, the
+            same draws at every epoch (a fixed seed): with one fresh draw per pair the validation
+            loss of a few dozen pairs is dominated by the draw, and the best-epoch selection
+            picked noise (measured: best epoch 155 of 300, val 0.27 against 0.44 at the end).
     """
 
     label = "ddpm task"
 
     model: dict = field(default_factory=dict)
     sigma_px: float = 1.0
+    val_draws: int = 8
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if isinstance(self.val_draws, bool) or not isinstance(self.val_draws, int) or self.val_draws < 1:
+            raise ConfigError(f"{self.label} val_draws: expected an integer >= 1, got {self.val_draws!r}")
 
 
 @dataclass
@@ -166,9 +177,14 @@ class DDPMTask(TaskBase):
         return collate_pairs(items)
 
     def loss(self, model: torch.nn.Module, batch: Any) -> dict[str, torch.Tensor]:
-        """Per-pair losses of :meth:`KeypointDiffusion.loss` (forward run through ``model(...)``)."""
+        """Per-pair losses of :meth:`KeypointDiffusion.loss` (forward run through ``model(...)``);
+        in eval mode the mean over ``val_draws`` fixed (timestep, noise) draws."""
         inner = model.module if hasattr(model, "module") else model
-        return inner.loss(batch, net=model)
+        if model.training:
+            return inner.loss(batch, net=model)
+        g = torch.Generator().manual_seed(self.cfg.data_seed + 7919)
+        outs = [inner.loss(batch, net=model, generator=g) for _ in range(self.cfg.val_draws)]
+        return {k: torch.stack([o[k] for o in outs]).mean(0) for k in outs[0]}
 
     def describe_data(self) -> dict:
         """Data source, matcher, pair names of both splits and a SHA-256 of the matches."""
