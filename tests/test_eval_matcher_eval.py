@@ -64,3 +64,18 @@ def test_bad_inputs_are_named(seq):
         evaluate_matchers([(seq, [])], {"all": _DepthMatcher(seq, "all")})
     with pytest.raises(ConfigError, match="matchers"):
         evaluate_matchers([(seq, [(0, 1)])], {})
+
+
+def test_refinement_summary_closed_form():
+    from epidiff.eval.refine_eval import summarise_refinement
+
+    rows = [{"initial_sampson_px2": 4.0, "refined_sampson_px2": 2.0, "initial_median_px2": 1.0, "refined_median_px2": 0.5},
+            {"initial_sampson_px2": 2.0, "refined_sampson_px2": 3.0, "initial_median_px2": 1.0, "refined_median_px2": 1.5},
+            {"initial_sampson_px2": float("nan"), "refined_sampson_px2": 1.0, "initial_median_px2": 9.0,
+             "refined_median_px2": 9.0}]
+    s = summarise_refinement(rows)
+    assert s["pairs"] == 2 and s["pairs_improved"] == 1
+    assert s["mean_initial_sampson_px2"] == 3.0 and s["mean_refined_sampson_px2"] == 2.5
+    assert s["reduction_pct"] == pytest.approx(100 / 6)
+    assert s["median_initial_sampson_px2"] == 1.0 and s["median_refined_sampson_px2"] == 1.0
+    assert s["median_reduction_pct"] == 0.0

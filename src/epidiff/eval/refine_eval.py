@@ -55,11 +55,16 @@ def refinement_per_pair(seq: StereoSequence, pairs: Sequence[tuple[int, int]], m
 
 
 def summarise_refinement(rows: Sequence[dict]) -> dict:
-    """Mean over pairs and the relative reduction of the mean GT-F Sampson distance."""
+    """Mean over pairs and the relative reduction of the mean GT-F Sampson distance; the same
+    for the per-pair medians (``median_*``), which gross outliers do not dominate."""
     ini = np.array([r["initial_sampson_px2"] for r in rows], float)
     ref = np.array([r["refined_sampson_px2"] for r in rows], float)
     ok = np.isfinite(ini) & np.isfinite(ref)
     mi, mr = float(ini[ok].mean()), float(ref[ok].mean())
+    med_i = float(np.mean([r["initial_median_px2"] for r, k in zip(rows, ok) if k]))
+    med_r = float(np.mean([r["refined_median_px2"] for r, k in zip(rows, ok) if k]))
     return {"pairs": int(ok.sum()), "mean_initial_sampson_px2": mi, "mean_refined_sampson_px2": mr,
             "reduction_pct": 100.0 * (1.0 - mr / mi) if mi > 0 else float("nan"),
-            "pairs_improved": int(np.sum(ref[ok] < ini[ok]))}
+            "pairs_improved": int(np.sum(ref[ok] < ini[ok])),
+            "median_initial_sampson_px2": med_i, "median_refined_sampson_px2": med_r,
+            "median_reduction_pct": 100.0 * (1.0 - med_r / med_i) if med_i > 0 else float("nan")}
