@@ -61,3 +61,13 @@ def test_params_files_name_only_defined_parameters(nb_path, profile):
     values = yaml.safe_load(pfile.read_text()) or {}
     unknown = set(values) - set(parameters_of(nb_path))
     assert not unknown, f"{pfile}: names parameters the notebook does not define: {sorted(unknown)}"
+
+
+@pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)
+def test_every_code_cell_compiles(nb_path):
+    """A syntax error in a late cell would otherwise only show after the training cells ran."""
+    nb = nbformat.read(nb_path, as_version=4)
+    for k, cell in enumerate(nb.cells):
+        if cell.cell_type == "code":
+            src = "\n".join(line for line in cell.source.splitlines() if not line.lstrip().startswith(("%", "!")))
+            compile(src, f"{nb_path.name} cell {k}", "exec")
