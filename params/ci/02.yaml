@@ -21,5 +21,6 @@ eval_root: outputs/ci/data/kitti
 eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 3
-dustbin: true
+# no dustbin here: 8 training steps leave a dustbin model with almost no match above tau
+dustbin: false
 max_depth_m: 100.0
