@@ -9,7 +9,7 @@ import pytest
 import epidiff.matchers as matchers_mod
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout
-from epidiff.errors import ConfigError
+from epidiff.errors import ConfigError, DatasetError
 from epidiff.train.tasks.matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences
 
 
@@ -75,6 +75,12 @@ def test_key_changes_with_matcher_parameters_and_sequence_content(root, tmp_path
     assert not list(cache.glob(".*.tmp"))  # atomic writes leave nothing half-written
 
 
-def test_bad_cache_parameter_is_named(root):
+def test_bad_cache_parameter_and_corrupt_entry_are_named(root, tmp_path):
     with pytest.raises(ConfigError, match="match_cache"):
         _cfg(root, "")
+    cache = tmp_path / "cache"
+    build_matched_pairs(_cfg(root, cache), need_depth=False)
+    entry = next(cache.glob("*.npz"))
+    entry.write_bytes(b"not an npz file")
+    with pytest.raises(DatasetError, match=entry.name):
+        build_matched_pairs(_cfg(root, cache), need_depth=False)

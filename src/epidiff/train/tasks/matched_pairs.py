@@ -258,9 +258,13 @@ def match_cache_key(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]
 
 
 def _load_kept(path: Path) -> _Kept:
-    with np.load(path) as z:
-        pairs, off = z["pairs"], z["offsets"]
-        x0, x1, sc = z["x0"], z["x1"], z["scores"]
+    try:
+        with np.load(path) as z:
+            pairs, off = z["pairs"], z["offsets"]
+            x0, x1, sc = z["x0"], z["x1"], z["scores"]
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise DatasetError(f"{path}: unreadable match-cache entry ({type(e).__name__}: {e}); "
+                           "delete the file to recompute it") from e
     return [(int(p[0]), int(p[1]), int(p[2]), x0[a:b].copy(), x1[a:b].copy(), sc[a:b].copy())
             for p, a, b in zip(pairs, off[:-1], off[1:])]
 
