@@ -108,8 +108,7 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(base_corr)]))}}
         variants = []
         for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
-            S = DDPMRefiner(ck["ddpm_ckpt"], device=device).n_samples
-            variants += [(f"{label}, mean of {S} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
+            variants += [(f"{label}, mean of {ddpm.n_samples} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
         for label, kw in variants:
             r = DDPMRefiner(ck["ddpm_ckpt"], device=device, **kw)
             t0 = time.perf_counter()

@@ -35,6 +35,14 @@ SeqPairs = Sequence[tuple]
 float32 (H, W)`` metres of left frame ``i`` (NaN unknown), e.g. ``StereoSequence.load_depth``."""
 
 
+def _depth_at_nearest(x: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """``(N,)`` float64 depth at the nearest pixel of each ``(N, 2)`` point (clipped to the image)."""
+    H, W = depth.shape
+    u = np.clip(np.floor(x[:, 0] + 0.5).astype(int), 0, W - 1)
+    v = np.clip(np.floor(x[:, 1] + 0.5).astype(int), 0, H - 1)
+    return depth[v, u].astype(np.float64)
+
+
 def true_positions(x0: np.ndarray, depth0: np.ndarray, K: np.ndarray, T_i_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact positions in frame j of frame-i pixels from frame i's depth (``P = z K^-1 x``, SPEC 3.4).
 
@@ -50,10 +58,7 @@ def true_positions(x0: np.ndarray, depth0: np.ndarray, K: np.ndarray, T_i_j: np.
     from ..geometry.se3 import point_transform
 
     x0 = np.asarray(x0, np.float64).reshape(-1, 2)
-    H, W = depth0.shape
-    u = np.clip(np.floor(x0[:, 0] + 0.5).astype(int), 0, W - 1)
-    v = np.clip(np.floor(x0[:, 1] + 0.5).astype(int), 0, H - 1)
-    z = depth0[v, u].astype(np.float64)
+    z = _depth_at_nearest(x0, depth0)
     ok = np.isfinite(z) & (z > 0)
     X = np.where(ok, z, 1.0)[:, None] * (np.c_[x0, np.ones(len(x0))] @ np.linalg.inv(K).T)
     R, t = point_transform(np.asarray(T_i_j, np.float64))
@@ -89,10 +94,7 @@ def _pair_record(seq: StereoSequence, i: int, j: int, corr: Correspondences, sec
     if depth0 is not None and n:
         x1_true, ok = true_positions(corr.x0, depth0, seq.K, seq.T_i_j(i, j))
         rec["true_error_px"] = np.linalg.norm(corr.x1[ok] - x1_true[ok], axis=1)
-        H, W = depth0.shape
-        u = np.clip(np.floor(corr.x0[:, 0] + 0.5).astype(int), 0, W - 1)
-        v = np.clip(np.floor(corr.x0[:, 1] + 0.5).astype(int), 0, H - 1)
-        rec["far"] = int(np.sum(depth0[v, u] > far_depth_m))
+        rec["far"] = int(np.sum(_depth_at_nearest(corr.x0, depth0) > far_depth_m))
     if depth0 is not None:
         e = rec["true_error_px"]
         rec["median_true_error_px"] = float(np.median(e)) if e.size else float("nan")

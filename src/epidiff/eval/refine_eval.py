@@ -33,8 +33,7 @@ def refinement_per_pair(seq: StereoSequence, pairs: Sequence[tuple[int, int]], m
         img0, img1 = seq.load_left(i), seq.load_left(j)
         corr = matcher.match(img0, img1)
         if max_corr is not None and len(corr) > max_corr:
-            top = np.argsort(-np.asarray(corr.scores), kind="stable")[:max_corr]
-            corr = type(corr)(x0=corr.x0[top], x1=corr.x1[top], scores=corr.scores[top])
+            corr = corr.subset(np.argsort(-corr.scores, kind="stable")[:max_corr])
         if noise_px > 0:
             corr = type(corr)(x0=corr.x0 + rng.normal(0, noise_px, corr.x0.shape),
                               x1=corr.x1 + rng.normal(0, noise_px, corr.x1.shape), scores=corr.scores)

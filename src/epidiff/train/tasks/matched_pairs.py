@@ -48,7 +48,7 @@ from epidiff.geometry.stereo import lift_keypoints
 
 __all__ = ["DATA", "KITTI_TRAIN_SEQS", "MatchedPairsConfig", "MatchedPair", "build_matched_pairs",
            "depth_sequences", "gt_fundamental", "split_records", "item_rng", "corrupt", "synthetic_two_view",
-           "matches_sha256", "match_cache_key"]
+           "matches_sha256", "match_cache_key", "refined_cache_key"]
 
 DATA = ("synthetic", "render", "kitti", "tartanair")
 KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
@@ -240,21 +240,26 @@ def _sequence_identity(s: Any) -> dict[str, Any]:
             "first_image": [first.name, st.st_size, st.st_mtime_ns]}
 
 
-def match_cache_key(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray,
-                    refined: bool) -> str:
-    """SHA-256 (hex) naming the cache entry of these matches (module docstring)."""
+def _sha256_json(obj: Any) -> str:
     import json
 
-    key = {
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def match_cache_key(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray) -> str:
+    """SHA-256 (hex) naming the cache entry of the raw matches (module docstring)."""
+    return _sha256_json({
         "version": _CACHE_VERSION, "matcher": cfg.matcher, "matcher_params": cfg.matcher_params,
         "matcher_ckpt": _file_sha256(cfg.matcher_ckpt) if cfg.matcher_ckpt else None,
-        "refiner_ckpt": _file_sha256(cfg.refiner_ckpt) if refined and cfg.refiner_ckpt else None,
         "sequences": [_sequence_identity(s) for s, _ in sequences],
         "index_sha256": hashlib.sha256(np.ascontiguousarray(index, np.int64).tobytes()).hexdigest(),
-    }
-    if refined:
-        key.update(max_corr=cfg.max_corr, min_corr=cfg.min_corr)
-    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+    })
+
+
+def refined_cache_key(cfg: MatchedPairsConfig, raw_key: str) -> str:
+    """SHA-256 (hex) naming the refined entry: the raw key plus the refiner's bytes and the cut."""
+    return _sha256_json({"raw": raw_key, "refiner_ckpt": _file_sha256(cfg.refiner_ckpt),
+                         "max_corr": cfg.max_corr, "min_corr": cfg.min_corr})
 
 
 def _load_kept(path: Path) -> _Kept:
@@ -282,11 +287,11 @@ def _save_kept(path: Path, kept: _Kept) -> None:
                  scores=np.concatenate([k[5] for k in kept]) if kept else np.zeros(0))
 
 
-def _cached(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray, refined: bool,
-            compute: Callable[[], _Kept]) -> _Kept:
-    if cfg.match_cache is None:
+def _cached(cfg: MatchedPairsConfig, key: str | None, compute: Callable[[], _Kept]) -> _Kept:
+    """The entry ``key`` of the match cache, computed and stored when absent (no cache: ``key`` None)."""
+    if key is None:
         return compute()
-    path = Path(cfg.match_cache) / f"{match_cache_key(cfg, sequences, index, refined)}.npz"
+    path = Path(cfg.match_cache) / f"{key}.npz"
     if path.is_file():
         return _load_kept(path)
     kept = compute()
@@ -317,10 +322,8 @@ def _match_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], 
             corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
         else:
             corr = matcher.match(s.load_left(i), s.load_left(j))
-        scores = np.asarray(corr.scores, np.float64)
-        top = np.argsort(-scores, kind="stable")
-        kept.append((si, i, j, np.asarray(corr.x0, np.float64)[top], np.asarray(corr.x1, np.float64)[top],
-                     scores[top]))
+        c = corr.subset(np.argsort(-corr.scores, kind="stable"))
+        kept.append((si, i, j, c.x0, c.x1, c.scores))
     return kept
 
 
@@ -373,13 +376,14 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
         index = index[rows]
     prefix = label or cfg.label.split()[0]
-    every = _cached(cfg, sequences, index, False,
+    raw_key = match_cache_key(cfg, sequences, index) if cfg.match_cache is not None else None
+    every = _cached(cfg, raw_key,
                     lambda: _match_pairs(cfg, sequences, index, f"{prefix}: matching pairs ({cfg.matcher})"))
     kept = [(si, i, j, x0[: cfg.max_corr], x1[: cfg.max_corr], sc[: cfg.max_corr])
             for si, i, j, x0, x1, sc in every if len(x0) >= cfg.min_corr]
     if cfg.refiner_ckpt:
         raw = kept
-        kept = _cached(cfg, sequences, index, True,
+        kept = _cached(cfg, None if raw_key is None else refined_cache_key(cfg, raw_key),
                        lambda: _refine_pairs(cfg, sequences, raw, f"{prefix}: DDPM refinement"))
     recs: list[MatchedPair] = []
     for si, i, j, x0, x1, scores in kept:
