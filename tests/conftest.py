@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("EPIDIFF_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -30,3 +31,23 @@ def kitti_root() -> Path:
 def tartanair_root() -> Path:
     """The real TartanAir v1 excerpt: one trajectory folder (10 frames, no right images)."""
     return _require(SHARED_DATA / "tartanair_mini" / "P000")
+
+
+def _torch_threads(n: int):
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: the test machine is shared (oversubscribed OpenMP stalls), and the
+    torchrun subprocesses run with OMP_NUM_THREADS=1, so in-process runs match them."""
+    yield from _torch_threads(1)
+
+
+@pytest.fixture
+def two_threads():
+    """Two intra-op threads (the CI machine's cores), whatever the caller had set."""
+    yield from _torch_threads(2)

@@ -29,13 +29,6 @@ import epidiff.estimators_learned  # noqa: F401  (registers "GraphDiffSVD")
 SMALL = {"d_model": 32, "n_layers": 2, "n_heads": 4}
 
 
-@pytest.fixture()
-def one_thread():
-    """The test machine is shared: one intra-op thread avoids oversubscription stalls."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _batch(recs):

@@ -32,12 +32,7 @@ from epidiff.models.matcher_loss import (
 SMALL = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20)
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("two_threads")
 
 
 def _model(seed: int = 0, **kw) -> SparseEpiMatcher:

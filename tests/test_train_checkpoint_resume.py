@@ -24,13 +24,6 @@ TASK = {"n_train": 40, "n_val": 12, "hidden": 8, "dropout": 0.2, "data_seed": 1}
 TRAIN = {"epochs": 3, "batch_size": 8, "lr": 0.01, "weight_decay": 0.01, "grad_clip": 1.0, "seed": 7}
 
 
-@pytest.fixture
-def one_thread():
-    """The subprocess runs with OMP_NUM_THREADS=1; run the in-process training alike."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _env() -> dict[str, str]:

@@ -26,12 +26,7 @@ NET_HW = (96, 128)
 TINY_MODEL = dict(feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=10, top_k=16, tau=0.0)
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("two_threads")
 
 
 @pytest.fixture(scope="module")
