@@ -64,7 +64,7 @@ def test_forward_process_closed_form(schedule):
 
 
 def test_ddim_all_steps_eta1_equals_ddpm_and_steps_respected():
-    m = _model()
+    m = _model(prior="zero")  # the samplers' maths; the prior's shift is tested on its own below
     cond = torch.randn(2, 12, m.cfg.cond_dim, generator=torch.Generator().manual_seed(3))
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[1, 8:] = False
@@ -185,3 +185,62 @@ def test_validation_loss_uses_the_same_draws_every_epoch():
     assert not torch.equal(c["ddpm"], d["ddpm"])  # training keeps fresh draws
     with pytest.raises(ConfigError, match="val_draws"):
         DDPMTask({"data": "synthetic", "val_draws": 0})
+
+
+def test_consensus_prior_shifts_the_chain_end_by_the_clamped_consensus_offsets():
+    """The chain runs on the residual k0 - mu: with the same weights and noise, the consensus-prior
+    sample is the zero-prior sample plus mu = clamp(consensus offsets of the tokens)."""
+    zero = _model(prior="zero")
+    cons = KeypointDiffusion(DDPMConfig(**{**SMALL, "prior": "consensus"})).eval()
+    cons.load_state_dict(zero.state_dict())
+    cond = 2 * torch.randn(2, 9, cons.cfg.cond_dim, generator=torch.Generator().manual_seed(2))
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 6:] = False
+    mu = cond[..., 4:8].clamp(-1, 1)  # pair_condition: [K0^-1 x0, K1^-1 x1, consensus offsets, log1p d]
+    for sampler in ("ddim", "ddpm"):
+        a = zero.sample(cond, mask, sampler, generator=torch.Generator().manual_seed(5))
+        b = cons.sample(cond, mask, sampler, generator=torch.Generator().manual_seed(5))
+        torch.testing.assert_close(b, (a + mu) * mask[..., None])
+    # the loss: the network sees the forward process of k0 - mu, so the eps and rec terms of the
+    # consensus prior on k0 equal those of the zero prior on k0 - mu
+    k0 = 0.3 * torch.randn(2, 9, 4, generator=torch.Generator().manual_seed(6))
+    x = torch.rand(2, 9, 2, dtype=torch.float64) * 400
+    batch = {"cond": cond, "mask": mask, "x0": x, "x1": x + 3, "F": torch.eye(3, dtype=torch.float64)[None].repeat(2, 1, 1)}
+    la = cons.loss({**batch, "k0": k0}, generator=torch.Generator().manual_seed(8))
+    lb = zero.loss({**batch, "k0": k0 - mu}, generator=torch.Generator().manual_seed(8))
+    torch.testing.assert_close(la["ddpm"], lb["ddpm"])
+    torch.testing.assert_close(la["rec"], lb["rec"])
+    with pytest.raises(ConfigError, match="prior"):
+        DDPMConfig(prior="consensus", geo_features=False)
+    with pytest.raises(ConfigError, match="prior"):
+        DDPMConfig(prior="gaussian")
+
+
+def test_consensus_refiner_against_opencv_and_the_ground_truth():
+    """The DDPM's prior alone: on 200 exact two-view projections with 1 px noise, the step towards
+    OpenCV's MAGSAC F puts the matches on that F (first order) and, F having 7 degrees of freedom
+    fitted to 200 noisy matches, removes most of the ground-truth Sampson distance."""
+    import cv2
+
+    import epidiff.refiners  # noqa: F401
+    from epidiff.eval.parts import REFINERS
+    from epidiff.matchers.base import Correspondences
+
+    r = synthetic_records(1, 200, seed=3, desc_dim=0)[0]
+    rng = np.random.default_rng(1)
+    corr = Correspondences(x0=r.x0 + rng.normal(0, 1, r.x0.shape), x1=r.x1 + rng.normal(0, 1, r.x1.shape),
+                           scores=np.ones(200))
+    ref = REFINERS["Consensus"](clip_px=50.0).refine(None, None, corr, r.K0)
+    F_cv, _ = cv2.findFundamentalMat(corr.x0, corr.x1, cv2.USAC_MAGSAC, 2.0, 0.999, 1000)
+    before = sampson_distance(corr.x0, corr.x1, F_cv)
+    assert sampson_distance(ref.x0, ref.x1, F_cv).mean() < 1e-3 * before.mean()
+    gt_before, gt_after = sampson_distance(corr.x0, corr.x1, r.F).mean(), sampson_distance(ref.x0, ref.x1, r.F).mean()
+    assert gt_after < 0.3 * gt_before, (gt_before, gt_after)
+    clipped = REFINERS["Consensus"]().refine(None, None, corr, r.K0)  # default bound: the DDPM prior's 2 px
+    assert np.abs(np.concatenate([clipped.x0 - corr.x0, clipped.x1 - corr.x1], 1)).max() <= 2.0 + 1e-12
+    few = corr.subset(np.arange(7))
+    assert REFINERS["Consensus"]().refine(None, None, few, r.K0) is few  # no estimate: unmoved
+    with pytest.raises(ConfigError, match="checkpoint"):
+        REFINERS["Consensus"](checkpoint="x.pt")
+    with pytest.raises(ConfigError, match="clip_px"):
+        REFINERS["Consensus"](clip_px=0)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from ..errors import ConfigError
 
-REFINERS = ("DDPM",)
+REFINERS = ("DDPM", "Consensus")
 
 #: Rows whose label is not the parts joined by " + " (SPEC section 3).
 ALIASES: dict[str, tuple[str, str | None, str]] = {
@@ -25,8 +25,10 @@ TABLE_I_ROWS: tuple[str, ...] = tuple(
     + ["Deep Fundamental Matrix", "Sparse Epi Matcher + DDPM + GraphDiffSVD"]
 )
 TABLE_II_ROWS: tuple[str, ...] = tuple(r for r in TABLE_I_ROWS if r != "Deep Fundamental Matrix")
-#: Classical reference rows beyond the paper (need no trained checkpoint).
-REFERENCE_ROWS: tuple[str, ...] = ("SIFT + RANSAC", "SIFT + MAGSAC", "SIFT + MAGSAC++")
+#: Reference rows beyond the paper: classical SIFT rows (no trained checkpoint), and the DDPM's
+#: non-learned prior alone ("Consensus", :mod:`epidiff.refiners.consensus_refiner`) before MAGSAC++.
+REFERENCE_ROWS: tuple[str, ...] = ("SIFT + RANSAC", "SIFT + MAGSAC", "SIFT + MAGSAC++",
+                                   "Sparse Epi Matcher + Consensus + MAGSAC++")
 
 
 @dataclass(frozen=True)
@@ -35,7 +37,7 @@ class MethodSpec:
 
     name: str  #: the row label, exactly as in the paper's table
     matcher: str  #: a key of ``epidiff.matchers.MATCHERS``
-    refiner: str | None  #: ``"DDPM"`` or ``None``
+    refiner: str | None  #: ``"DDPM"``, ``"Consensus"`` (the DDPM's prior alone) or ``None``
     estimator: str  #: a key of ``epidiff.estimators.ESTIMATORS`` or a learned estimator
 
     @property

@@ -51,7 +51,7 @@ class PartsConfig:
 def _registries():
     from .. import matchers  # noqa: F401  (importing the package registers its matchers)
     from .. import estimators_learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
-    from .. import refiners  # noqa: F401  (registers REFINERS["DDPM"])
+    from .. import refiners  # noqa: F401  (registers REFINERS["DDPM"], REFINERS["Consensus"])
     from ..estimators import ESTIMATORS
     from ..matchers.base import MATCHERS
 
@@ -76,7 +76,8 @@ def split_available(rows: Iterable[str]) -> tuple[list[str], list[str]]:
     return ok, missing
 
 
-#: Refiner constructors, filled by the refiner modules (``name -> factory(ckpt, device)``).
+#: Refiner constructors, filled by the refiner modules (``name -> factory(checkpoint=, device=)``;
+#: parts not in :data:`LEARNED` take no checkpoint).
 REFINERS: dict = {}
 
 
@@ -98,7 +99,9 @@ class Parts:
     def refiner(self, name: str):
         if name not in REFINERS:
             raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
-        return REFINERS[name](checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+        if name in LEARNED:
+            return REFINERS[name](checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+        return REFINERS[name](device=self.cfg.device)
 
     def estimator(self, name: str):
         if name not in self._estimators:

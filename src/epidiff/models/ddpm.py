@@ -19,7 +19,16 @@ epipolar-consistent pair):
 - ``"paper"``: both paper equations at once (the literal reading; not consistent, kept for
   comparison).
 
-Forward process (Ho et al. 2020, eq. 4): ``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``.
+Forward process (Ho et al. 2020, eq. 4) around a data-dependent prior mean ``mu``
+(``DDPMConfig.prior``; PriorGrad, Lee et al. 2022):
+``k_t = mu + sqrt(abar_t) (k0 - mu) + sqrt(1 - abar_t) eps``, so the chain ends at ``N(mu, I)``
+and the network denoises the residual ``k0 - mu``. ``prior="consensus"`` (default): ``mu`` is the
+consensus correction of :func:`consensus_features` (the same pseudo-ground-truth step towards a
+robust F of the matches themselves, clamped to ``+-clip_sample``); ``prior="zero"``: ``mu = 0``,
+the plain process ``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why: measured on held-out
+matches, the consensus step alone lowers the ground-truth Sampson distance by 23-58 %, while the
+zero-prior DDPM trained here on CPU, with the same step among its inputs, lowered it by 18 % on
+rendered pairs and raised it by 27 % on the real KITTI excerpt (README, Interpretations).
 The denoiser is a transformer over the whole SET of correspondences of a pair (self-attention
 across correspondences, key padding mask for variable N) whose tokens carry both keypoints
 normalised by K (``K^-1 x``, resolution independent), ``k_t``, optional local descriptors (grey
@@ -43,11 +52,13 @@ from torch import nn
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, normalize_with_K, sampson_distance
 
-__all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_features",
-           "patch_descriptors", "pair_condition", "TARGETS"]
+__all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
+           "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS"]
 
 TARGETS = ("half", "x1", "sampson", "paper")
 SCHEDULES = ("linear", "cosine")
+PRIORS = ("consensus", "zero")
+GEO_OFFSETS = slice(4, 8)  # where pair_condition puts the consensus offsets (/ patch_size) in a token
 
 
 def _req(cond: bool, field: str, expected: str, got: object) -> None:
@@ -85,6 +96,8 @@ class DDPMConfig:
             noise on the strided steps). Default 1: with the short trainings measured here
             eta = 0 amplified the eps errors (the refined Sampson got worse) while eta = 1 with
             10 steps matched full DDPM ancestral sampling; the result is still fixed by the seed.
+        prior: mean of the chain's end, one of ``PRIORS`` (module docstring); ``"consensus"``
+            needs ``geo_features``.
         refine_samples: S, samples averaged by the refiner (:meth:`KeypointDiffusion.sample_mean`):
             the mean of S draws estimates the posterior mean of the offset, the estimate with the
             least expected squared error, where one draw carries the posterior's full spread
@@ -114,6 +127,7 @@ class DDPMConfig:
     ddim_steps: int = 10
     ddim_eta: float = 1.0
     refine_samples: int = 8
+    prior: str = "consensus"
 
     def __post_init__(self) -> None:
         for f in ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"):
@@ -134,6 +148,9 @@ class DDPMConfig:
             _req(float(getattr(self, f)) >= 0, f, "a weight >= 0", getattr(self, f))
         _req(self.samp_robust in ("log1p", "none"), "samp_robust", "'log1p' or 'none'", self.samp_robust)
         _req(0 <= float(self.ddim_eta) <= 1, "ddim_eta", "a number in [0, 1]", self.ddim_eta)
+        _req(self.prior in PRIORS, "prior", f"one of {PRIORS}", self.prior)
+        _req(self.prior != "consensus" or self.geo_features, "prior",
+             "'zero' when geo_features is false (the consensus prior is read from those features)", self.prior)
         _req(self.ddim_steps <= self.num_steps, "ddim_steps", f"<= num_steps={self.num_steps}", self.ddim_steps)
 
     @property
@@ -199,30 +216,44 @@ def offset_targets(x0: np.ndarray, x1: np.ndarray, Fm: np.ndarray, target: str =
     return d
 
 
+def consensus_offsets(x0: np.ndarray, x1: np.ndarray, threshold_px: float = 2.0,
+                      target: str = "half") -> tuple[np.ndarray, np.ndarray] | None:
+    """The pseudo-ground-truth step towards a robust F of the matches themselves (no ground truth).
+
+    ``F_est`` = OpenCV ``findFundamentalMat(USAC_MAGSAC, threshold_px)`` on all matches.
+
+    Returns:
+        ``(offsets (N, 4) px, sampson (N,) px^2)``: :func:`offset_targets` and the Sampson
+        distance under ``F_est``; ``None`` when fewer than 8 matches or no estimate.
+    """
+    x0, x1 = _check_pts("x0", x0), _check_pts("x1", x1)
+    if len(x0) < 8:
+        return None
+    try:
+        F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
+                                          float(threshold_px), 0.999, 1000)
+    except cv2.error:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
+        return None
+    if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
+        return None
+    return offset_targets(x0, x1, F_est, target), sampson_distance(x0, x1, F_est)
+
+
 def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig) -> np.ndarray:
     """Per-match geometry w.r.t. a robust F estimated from the matches (no ground truth used).
 
-    ``F_est`` = OpenCV ``findFundamentalMat(USAC_MAGSAC, geo_threshold_px)`` on all matches;
-    the features are :func:`offset_targets` under ``F_est`` divided by ``patch_size`` (4) and
-    ``log(1 + d_S)`` of the Sampson distance under ``F_est`` (1). Zeros when fewer than 8
-    matches or no estimate.
+    :func:`consensus_offsets` (threshold ``geo_threshold_px``, ``cfg.target``) divided by
+    ``patch_size`` (4) and ``log(1 + d_S)`` of the Sampson distance under ``F_est`` (1). Zeros
+    when fewer than 8 matches or no estimate.
 
     Returns:
         ``(N, 5)`` float32.
     """
-    x0, x1 = _check_pts("x0", x0), _check_pts("x1", x1)
-    out = np.zeros((len(x0), 5), np.float32)
-    if len(x0) < 8:
-        return out
-    try:
-        F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
-                                          float(cfg.geo_threshold_px), 0.999, 1000)
-    except cv2.error:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
-        return out
-    if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
-        return out
-    out[:, :4] = offset_targets(x0, x1, F_est, cfg.target) / cfg.patch_size
-    out[:, 4] = np.log1p(sampson_distance(x0, x1, F_est))
+    out = np.zeros((len(_check_pts("x0", x0)), 5), np.float32)
+    est = consensus_offsets(x0, x1, cfg.geo_threshold_px, cfg.target)
+    if est is not None:
+        out[:, :4] = est[0] / cfg.patch_size
+        out[:, 4] = np.log1p(est[1])
     return out
 
 
@@ -328,6 +359,14 @@ class KeypointDiffusion(nn.Module):
         h = self.encoder(h, src_key_padding_mask=~mask)
         return self.out(h) * mask[..., None]
 
+    def prior_mean(self, cond: torch.Tensor) -> torch.Tensor:
+        """``mu (B, N, 4)``, the mean the chain ends at (``DDPMConfig.prior``): the consensus offsets
+        of the tokens clamped to ``+-clip_sample``, or zeros."""
+        if self.cfg.prior == "zero":
+            return cond.new_zeros(*cond.shape[:-1], 4)
+        c = float(self.cfg.clip_sample)
+        return cond[..., GEO_OFFSETS].clamp(-c, c)
+
     def q_sample(self, k0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """Forward process ``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps`` (Ho et al. eq. 4); t ``(B,)``."""
         a = self.abar[t].view(-1, *([1] * (k0.ndim - 1))).to(k0.dtype)
@@ -348,7 +387,8 @@ class KeypointDiffusion(nn.Module):
             generator: CPU generator of the timesteps and the noise (validation: fixed draws, so
                 that epochs are compared on the same draws); ``None``: torch's global RNG.
 
-        L_rec and L_samp of a pair are weighted by its ``abar_t`` (``k0_hat`` from a nearly pure
+        The network sees ``k_t`` of the residual ``k0 - mu`` (:meth:`prior_mean`); ``k0_hat`` adds
+        ``mu`` back. L_rec and L_samp of a pair are weighted by its ``abar_t`` (``k0_hat`` from a nearly pure
         noise ``k_t`` is meaningless and would dominate); t is uniform in ``[0, T)``.
 
         Returns:
@@ -363,10 +403,11 @@ class KeypointDiffusion(nn.Module):
         else:
             t = torch.randint(0, cfg.num_steps, (B,), generator=generator).to(k0.device)
             eps = torch.randn(k0.shape, generator=generator, dtype=k0.dtype).to(k0.device)
-        k_t = self.q_sample(k0, t, eps)
+        mu = self.prior_mean(batch["cond"])
+        k_t = self.q_sample(k0 - mu, t, eps)  # the chain runs on the residual k0 - mu
         eps_hat = (self if net is None else net)(k_t, t, batch["cond"], mask)
         a = self.abar[t].view(B, 1, 1)
-        k0_hat = self._soft_clip((k_t - (1 - a).sqrt() * eps_hat) / a.sqrt())
+        k0_hat = mu + self._soft_clip((k_t - (1 - a).sqrt() * eps_hat) / a.sqrt())
         m = mask.to(k0.dtype)
         n = m.sum(1).clamp_min(1)
         l_ddpm = ((eps_hat - eps) ** 2).sum(-1).mul(m).sum(1) / n
@@ -401,7 +442,8 @@ class KeypointDiffusion(nn.Module):
         Song et al. eq. 12 over ``steps`` (default ``cfg.ddim_steps``) evenly spaced timesteps,
         stochasticity ``eta`` (default ``cfg.ddim_eta``; 0 = deterministic; 1 with all T steps
         equals ``"ddpm"``).
-        ``k0_hat`` is clamped to ``+-clip_sample`` at every step. The noise comes from
+        The chain runs on the residual ``k0 - mu`` (:meth:`prior_mean`), whose estimate is clamped
+        to ``+-clip_sample`` at every step; ``mu`` is added at the end. The noise comes from
         ``generator`` (x_T first, then one draw per step), so a seeded generator gives the same
         result.
 
@@ -418,7 +460,7 @@ class KeypointDiffusion(nn.Module):
                 mean = ap.sqrt() * beta / (1 - a) * x0 + (1 - beta).sqrt() * (1 - ap) / (1 - a) * x
                 var = beta * (1 - ap) / (1 - a)
                 x = mean + var.sqrt() * self._noise((B, N, 4), cond, generator)
-            return x * mask[..., None]
+            return (x + self.prior_mean(cond)) * mask[..., None]
         if sampler != "ddim":
             raise ConfigError(f"sampler: expected 'ddpm' or 'ddim', got {sampler!r}")
         steps = self.cfg.ddim_steps if steps is None else int(steps)
@@ -432,7 +474,7 @@ class KeypointDiffusion(nn.Module):
             ap = self.abar[ts[i + 1]] if i + 1 < len(ts) else self.abar.new_tensor(1.0)
             sigma = eta * ((1 - ap) / (1 - a)).sqrt() * (1 - a / ap).clamp_min(0).sqrt()
             x = ap.sqrt() * x0 + (1 - ap - sigma ** 2).clamp_min(0).sqrt() * eps + sigma * self._noise((B, N, 4), cond, generator)
-        return x * mask[..., None]
+        return (x + self.prior_mean(cond)) * mask[..., None]
 
     @torch.no_grad()
     def sample_mean(self, cond: torch.Tensor, mask: torch.Tensor, n_samples: int | None = None,

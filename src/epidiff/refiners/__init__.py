@@ -5,6 +5,7 @@ Importing this package registers every refiner in :data:`epidiff.eval.parts.REFI
 returns moved :class:`epidiff.matchers.Correspondences`).
 """
 
+from .consensus_refiner import ConsensusRefiner, make_consensus_refiner
 from .ddpm_refiner import DDPMRefiner, make_ddpm_refiner
 
-__all__ = ["DDPMRefiner", "make_ddpm_refiner"]
+__all__ = ["ConsensusRefiner", "DDPMRefiner", "make_consensus_refiner", "make_ddpm_refiner"]

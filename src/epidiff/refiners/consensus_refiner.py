@@ -1,0 +1,68 @@
+"""The "Consensus" refiner: the non-learned step the DDPM starts from (a reference beyond the paper).
+
+Every correspondence moves by the pseudo-ground-truth step (:func:`epidiff.models.ddpm.offset_targets`)
+towards a robust fundamental matrix estimated from the matches themselves
+(:func:`epidiff.models.ddpm.consensus_offsets`, OpenCV USAC_MAGSAC), clamped per coordinate.
+With the defaults this is exactly the prior mean of the default DDPM (``DDPMConfig.prior``), so a
+row "X + Consensus + E" beside "X + DDPM + E" shows what the learned denoiser adds to its prior.
+
+Registered at import as ``REFINERS["Consensus"]`` of :mod:`epidiff.eval.parts`; it needs no checkpoint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from epidiff.errors import ConfigError
+from epidiff.eval.parts import REFINERS
+from epidiff.matchers.base import Correspondences
+from epidiff.models.ddpm import TARGETS, DDPMConfig, consensus_offsets
+
+__all__ = ["ConsensusRefiner", "make_consensus_refiner"]
+
+_D = DDPMConfig()
+
+
+class ConsensusRefiner:
+    """Moves both keypoints of every match by the consensus step, clamped to ``+-clip_px``.
+
+    Args:
+        threshold_px: inlier threshold of the robust F (default the DDPM's ``geo_threshold_px``).
+        clip_px: per-coordinate bound of the step in pixels (default the DDPM's
+            ``clip_sample * patch_size``, the bound of its prior mean).
+        target: pseudo ground truth, one of ``epidiff.models.ddpm.TARGETS``.
+
+    Fewer than 8 matches or no robust estimate: the matches are returned unmoved (the DDPM's
+    prior is zero there too).
+    """
+
+    name = "Consensus"
+
+    def __init__(self, threshold_px: float = _D.geo_threshold_px, clip_px: float = _D.clip_sample * _D.patch_size,
+                 target: str = _D.target) -> None:
+        if not float(threshold_px) > 0:
+            raise ConfigError(f"Consensus refiner threshold_px: expected a number > 0, got {threshold_px!r}")
+        if not float(clip_px) > 0:
+            raise ConfigError(f"Consensus refiner clip_px: expected a number > 0, got {clip_px!r}")
+        if target not in TARGETS:
+            raise ConfigError(f"Consensus refiner target: expected one of {TARGETS}, got {target!r}")
+        self.threshold_px, self.clip_px, self.target = float(threshold_px), float(clip_px), target
+
+    def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
+        """Move ``corr`` (pixels); the images and ``K`` are not needed (the interface of every refiner)."""
+        est = consensus_offsets(corr.x0, corr.x1, self.threshold_px, self.target) if len(corr) else None
+        if est is None:
+            return corr
+        d = np.clip(est[0], -self.clip_px, self.clip_px)
+        return Correspondences(x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores,
+                               desc0=corr.desc0, desc1=corr.desc1)
+
+
+def make_consensus_refiner(checkpoint: str | None = None, device: str = "cpu", **kwargs) -> ConsensusRefiner:
+    """Factory registered as ``REFINERS["Consensus"]`` (no checkpoint; ``device`` unused: it runs in OpenCV)."""
+    if checkpoint is not None:
+        raise ConfigError(f"Consensus refiner: takes no checkpoint, got {checkpoint!r}")
+    return ConsensusRefiner(**kwargs)
+
+
+REFINERS["Consensus"] = make_consensus_refiner
