@@ -21,7 +21,9 @@ from epidiff.train import checkpoint as ck
 
 # dropout > 0 makes the result depend on the restored torch RNG state, 40 / 8 = 5 steps per epoch
 TASK = {"n_train": 40, "n_val": 12, "hidden": 8, "dropout": 0.2, "data_seed": 1}
-TRAIN = {"epochs": 3, "batch_size": 8, "lr": 0.01, "weight_decay": 0.01, "grad_clip": 1.0, "seed": 7}
+# the cosine schedule: resuming must continue it (the lr is a function of the epoch)
+TRAIN = {"epochs": 3, "batch_size": 8, "lr": 0.01, "lr_schedule": "cosine", "weight_decay": 0.01, "grad_clip": 1.0,
+         "seed": 7}
 
 
 
@@ -81,6 +83,22 @@ def test_sigkill_then_resume_equals_uninterrupted(trained, tmp_path, one_thread)
     assert again.history == res.history and load_checkpoint(out.with_name("toy.last.pt"))["global_step"] == 15
     # no temporary files left by the kill or the resumed run
     assert sorted(p.name for p in out.parent.iterdir()) == ["toy.last.pt", "toy.pt"]
+
+
+def test_cosine_learning_rate_per_epoch(trained):
+    import math
+
+    from epidiff.train import epoch_lr
+
+    # Loshchilov & Hutter 2017 without restarts: lr (r + (1 - r) (1 + cos(pi (e - 1) / E)) / 2), r = 0.01
+    expected = [0.01 * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (e - 1) / 3))) for e in (1, 2, 3)]
+    assert [r["lr"] for r in trained.history] == pytest.approx(expected, rel=1e-12)
+    assert expected[0] == pytest.approx(0.01) and expected[2] == pytest.approx(0.01 * (0.01 + 0.99 * 0.25))
+    assert epoch_lr(TrainConfig(lr=1e-3, epochs=5), 5) == 1e-3  # constant by default
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ConfigError, match="lr_final_ratio"):
+        TrainConfig(lr_final_ratio=2.0)
 
 
 def test_checkpoint_provenance(trained):

@@ -50,7 +50,7 @@ from . import checkpoint as ck
 from .distributed import (DistInfo, all_gather_objects, barrier, broadcast_object, cleanup_distributed,
                           dist_info_from_env, init_distributed, reduce_sums, resolve_device)
 
-__all__ = ["Task", "TaskBase", "TrainConfig", "TrainResult", "register_task", "make_task",
+__all__ = ["Task", "TaskBase", "TrainConfig", "TrainResult", "epoch_lr", "register_task", "make_task",
            "registered_tasks", "seed_everything", "train", "to_device", "history_without_timing"]
 
 log = logging.getLogger("epidiff.train")
@@ -165,7 +165,11 @@ class TrainConfig:
         epochs: number of epochs (>= 1).
         batch_size: GLOBAL batch size; each of the ``WORLD_SIZE`` processes takes
             ``batch_size // WORLD_SIZE`` (must divide).
-        lr: AdamW learning rate (constant).
+        lr: AdamW learning rate (the peak of the schedule).
+        lr_schedule: ``"constant"``, or ``"cosine"``: epoch e of E runs at
+            ``lr (r + (1 - r) (1 + cos(pi (e - 1) / E)) / 2)``, r = ``lr_final_ratio`` (Loshchilov &
+            Hutter 2017, without restarts; a function of the epoch, so resuming continues it).
+        lr_final_ratio: r, the fraction of ``lr`` the cosine schedule approaches.
         weight_decay: AdamW decoupled weight decay.
         grad_clip: max global L2 norm of the gradients; None = no clipping.
         seed: seed of every RNG (model init, shuffling, workers).
@@ -184,6 +188,8 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 8
     lr: float = 1e-4
+    lr_schedule: str = "constant"
+    lr_final_ratio: float = 0.01
     weight_decay: float = 0.0
     grad_clip: float | None = None
     seed: int = 0
@@ -197,7 +203,7 @@ class TrainConfig:
     deterministic: bool = False
 
     def __post_init__(self) -> None:
-        for f in ("lr", "weight_decay", "grad_clip"):
+        for f in ("lr", "lr_final_ratio", "weight_decay", "grad_clip"):
             v = getattr(self, f)
             if _is_int(v) or (isinstance(v, str) and _FLOAT_RE.match(v.strip())):
                 # ints, and YAML 1.1 readers' strings such as "1e-4" (yaml.safe_load, papermill)
@@ -205,6 +211,9 @@ class TrainConfig:
         _check(_is_int(self.epochs) and self.epochs >= 1, "epochs", "an integer >= 1", self.epochs)
         _check(_is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1", self.batch_size)
         _check(isinstance(self.lr, float) and self.lr > 0 and math.isfinite(self.lr), "lr", "a number > 0", self.lr)
+        _check(self.lr_schedule in ("constant", "cosine"), "lr_schedule", "'constant' or 'cosine'", self.lr_schedule)
+        _check(isinstance(self.lr_final_ratio, float) and 0 <= self.lr_final_ratio <= 1, "lr_final_ratio",
+               "a number in [0, 1]", self.lr_final_ratio)
         _check(isinstance(self.weight_decay, float) and self.weight_decay >= 0, "weight_decay",
                "a number >= 0", self.weight_decay)
         _check(self.grad_clip is None or (isinstance(self.grad_clip, float) and self.grad_clip > 0),
@@ -245,6 +254,14 @@ class TrainResult:
     last_path: Path
     best_val: float
     best_epoch: int = 0
+
+
+def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of epoch ``epoch`` (1-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    r = cfg.lr_final_ratio
+    return cfg.lr * (r + (1 - r) * 0.5 * (1 + math.cos(math.pi * (epoch - 1) / cfg.epochs)))
 
 
 def _epoch_seed(seed: int, epoch: int, rank: int) -> int:
@@ -494,6 +511,8 @@ class _Loop:
         hook = getattr(self.task, "on_epoch_end", None)
         while self.epoch < self.cfg.epochs:
             epoch = self.epoch + 1
+            for group in self.opt.param_groups:
+                group["lr"] = epoch_lr(self.cfg, epoch)
             t0 = time.perf_counter()
             train_means, n_train, t_train = self._train_epoch(model, epoch)
             val_means = self._validate(epoch)

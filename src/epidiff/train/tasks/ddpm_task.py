@@ -111,7 +111,8 @@ class DDPMPairDataset(Dataset):
         cond = pair_condition(x0, x1, r.K0, r.K1, c)  # positions and geometry ...
         if c.desc_dim:
             cond[:, -c.desc_dim:] = r.desc  # ... descriptors sampled once at the matched positions
-        k0 = offset_targets(x0, x1, r.F, c.target) / c.patch_size
+        # clamped to the sampler's range: no refined keypoint moves more than clip_sample * patch_size
+        k0 = np.clip(offset_targets(x0, x1, r.F, c.target) / c.patch_size, -c.clip_sample, c.clip_sample)
         return {"cond": torch.from_numpy(cond), "k0": torch.from_numpy(k0.astype(np.float32)),
                 "x0": torch.from_numpy(x0), "x1": torch.from_numpy(x1), "F": torch.from_numpy(r.F.copy())}
 
