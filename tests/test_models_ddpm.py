@@ -244,3 +244,23 @@ def test_consensus_refiner_against_opencv_and_the_ground_truth():
         REFINERS["Consensus"](checkpoint="x.pt")
     with pytest.raises(ConfigError, match="clip_px"):
         REFINERS["Consensus"](clip_px=0)
+
+
+def test_pos_shift_moves_the_whole_set_in_training_only():
+    """The augmentation shifts K^-1 x of every correspondence of a pair (both images) by one
+    random vector; the geometry features, the targets and the validation items are untouched."""
+    params = {"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 24, "sigma_px": 0.0, "model": SMALL}
+    plain, shifted = DDPMTask({**params, "pos_shift": 0.0}), DDPMTask({**params, "pos_shift": 0.5})
+    torch.manual_seed(3)
+    a = plain.train_dataset()[0]
+    torch.manual_seed(3)
+    b = shifted.train_dataset()[0]
+    d = (b["cond"] - a["cond"])[:, :4]
+    assert d.abs().max() > 0.01 and d.abs().max() <= 0.5
+    torch.testing.assert_close(d, d[:1].expand_as(d))  # one shift for the whole set ...
+    torch.testing.assert_close(d[:, :2], d[:, 2:])  # ... and the same in both images
+    torch.testing.assert_close(b["cond"][:, 4:], a["cond"][:, 4:])
+    torch.testing.assert_close(b["k0"], a["k0"])
+    torch.testing.assert_close(shifted.val_dataset()[0]["cond"], plain.val_dataset()[0]["cond"])
+    with pytest.raises(ConfigError, match="pos_shift"):
+        DDPMTask({**params, "pos_shift": -1.0})

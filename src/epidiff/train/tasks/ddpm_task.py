@@ -48,6 +48,15 @@ class DDPMTaskConfig(MatchedPairsConfig):
     Attributes:
         model: :class:`epidiff.models.ddpm.DDPMConfig` fields.
         sigma_px: std of the isotropic Gaussian noise added to both keypoints (pixels).
+        pos_shift: training augmentation: one uniform shift in ``[-pos_shift, pos_shift]^2`` added to
+            the normalised positions ``K^-1 x`` of both keypoints of every correspondence of a pair
+            (validation and inference: none). The set's layout is kept, its place in the image is
+            not, so the denoiser cannot learn a correction per image location: with absolute
+            positions it learned the rendered scenes' typical epipolar geometry, which does not
+            hold on real KITTI. Measured (default profile, mean GT-F Sampson of the Stage-1 matches
+            of the real KITTI 06 excerpt, README): +35 % with 0, -12 % with 0.5, -16 % with 5
+            (default: the normalised positions span about +-1, so the image location is all but
+            gone). 0 = no augmentation.
         val_draws: validation loss = mean over this many (timestep, noise) draws per pair, the
             same draws at every epoch (a fixed seed): with one fresh draw per pair the validation
             loss of a few dozen pairs is dominated by the draw, and the best-epoch selection
@@ -58,12 +67,15 @@ class DDPMTaskConfig(MatchedPairsConfig):
 
     model: dict = field(default_factory=dict)
     sigma_px: float = 1.0
+    pos_shift: float = 5.0
     val_draws: int = 8
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if isinstance(self.val_draws, bool) or not isinstance(self.val_draws, int) or self.val_draws < 1:
             raise ConfigError(f"{self.label} val_draws: expected an integer >= 1, got {self.val_draws!r}")
+        if isinstance(self.pos_shift, bool) or not isinstance(self.pos_shift, (int, float)) or not self.pos_shift >= 0:
+            raise ConfigError(f"{self.label} pos_shift: expected a number >= 0, got {self.pos_shift!r}")
 
 
 @dataclass
@@ -97,8 +109,10 @@ def synthetic_records(n_pairs: int, n_points: int, seed: int, desc_dim: int) -> 
 class DDPMPairDataset(Dataset):
     """Items ``dict(cond (N, C) f32, k0 (N, 4) f32, x0, x1 (N, 2) f64 noisy pixels, F (3, 3) f64)``."""
 
-    def __init__(self, records: list[PairRecord], mcfg: DDPMConfig, sigma_px: float, train: bool, seed: int) -> None:
+    def __init__(self, records: list[PairRecord], mcfg: DDPMConfig, sigma_px: float, train: bool, seed: int,
+                 pos_shift: float = 0.0) -> None:
         self.records, self.mcfg, self.sigma, self.train, self.seed = records, mcfg, float(sigma_px), train, seed
+        self.pos_shift = float(pos_shift) if train else 0.0
 
     def __len__(self) -> int:
         return len(self.records)
@@ -111,6 +125,8 @@ class DDPMPairDataset(Dataset):
         cond = pair_condition(x0, x1, r.K0, r.K1, c)  # positions and geometry ...
         if c.desc_dim:
             cond[:, -c.desc_dim:] = r.desc  # ... descriptors sampled once at the matched positions
+        if self.pos_shift > 0:  # pair_condition starts with K0^-1 x0 (2), K1^-1 x1 (2)
+            cond[:, :4] += np.tile(rng.uniform(-self.pos_shift, self.pos_shift, 2), 2).astype(np.float32)
         # clamped to the sampler's range: no refined keypoint moves more than clip_sample * patch_size
         k0 = np.clip(offset_targets(x0, x1, r.F, c.target) / c.patch_size, -c.clip_sample, c.clip_sample)
         return {"cond": torch.from_numpy(cond), "k0": torch.from_numpy(k0.astype(np.float32)),
@@ -167,7 +183,8 @@ class DDPMTask(TaskBase):
 
     def train_dataset(self) -> Dataset:
         """Training pairs with fresh noise at every access."""
-        return DDPMPairDataset(self.split()[0], self.mcfg, self.cfg.sigma_px, True, self.cfg.data_seed)
+        return DDPMPairDataset(self.split()[0], self.mcfg, self.cfg.sigma_px, True, self.cfg.data_seed,
+                               float(self.cfg.pos_shift))
 
     def val_dataset(self) -> Dataset:
         """Held-out pairs with fixed noise."""
