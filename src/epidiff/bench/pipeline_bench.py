@@ -116,6 +116,12 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             dt = time.perf_counter() - t0
             cmp[label] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
                 np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
+        cons = build("refiner", "Consensus")  # the DDPM's non-learned prior alone, same matches
+        t0 = time.perf_counter()
+        out_c = [cons.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
+        dt = time.perf_counter() - t0
+        cmp["Consensus (the prior alone)"] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
+            np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
         res["ddim_vs_ddpm"] = cmp
     # SIFT nearest neighbours: the library's vectorised numpy search against cv2.BFMatcher (the
     # same ratio test and mutual check) on the same frame features
