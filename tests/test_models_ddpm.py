@@ -157,6 +157,17 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     assert not np.allclose(a.x1, corr.x1)
     other = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu", seed=1).refine(img, img, corr, r.K0)
     assert not np.array_equal(other.x1, a.x1)
+    # every model field is stored, so the checkpoint keeps its meaning if a default changes; one
+    # without "prior" predates the prior (plain process) and is read with prior="zero"
+    from epidiff.train import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(res.best_path)
+    assert ck["task_params"]["model"]["prior"] == "consensus" and ck["task_params"]["model"]["num_steps"] == 20
+    old = {k: v for k, v in ck.items() if k not in ("format", "format_version", "epidiff_version", "torch_version")}
+    old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"}}
+    save_checkpoint(tmp_path / "old.pt", old)
+    assert REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg.prior == "zero"
+    assert refiner.model.cfg.prior == "consensus"
 
 
 def test_consensus_features_are_zero_for_a_degenerate_match_set():

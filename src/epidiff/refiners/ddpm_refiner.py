@@ -13,7 +13,7 @@ from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import KeypointDiffusion, pair_condition
 from epidiff.train.checkpoint import load_model_from_checkpoint
-from epidiff.train.tasks.ddpm_task import make_ddpm_task
+from epidiff.train.tasks.ddpm_task import checkpoint_ddpm_task
 
 __all__ = ["DDPMRefiner", "make_ddpm_refiner"]
 
@@ -40,7 +40,7 @@ class DDPMRefiner:
         if sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
         self.device = torch.device(device)
-        model = load_model_from_checkpoint(checkpoint, task_factory=make_ddpm_task, map_location=self.device)
+        model = load_model_from_checkpoint(checkpoint, task_factory=checkpoint_ddpm_task, map_location=self.device)
         if not isinstance(model, KeypointDiffusion):
             raise ConfigError(f"{checkpoint}: not a DDPM checkpoint (model is {type(model).__name__})")
         if n_samples is not None and (isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1):

@@ -32,7 +32,7 @@ from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, item_rng, m
                             synthetic_two_view)
 
 __all__ = ["DDPMTaskConfig", "DDPMTask", "PairRecord", "DDPMPairDataset", "collate_pairs",
-           "synthetic_records", "evaluate_refinement", "make_ddpm_task"]
+           "synthetic_records", "evaluate_refinement", "make_ddpm_task", "checkpoint_ddpm_task"]
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,9 @@ class DDPMTask(TaskBase):
     def __init__(self, params: dict[str, Any] | None = None) -> None:
         self.cfg = from_dict(DDPMTaskConfig, params)
         self.mcfg = from_dict(DDPMConfig, self.cfg.model)
-        self.params = to_dict(self.cfg)
+        # every model field stored explicitly, so that a checkpoint keeps its meaning when a
+        # default changes (a checkpoint without "prior" predates it: see checkpoint_ddpm_task)
+        self.params = {**to_dict(self.cfg), "model": to_dict(self.mcfg)}
         self._split: tuple[list[PairRecord], list[PairRecord]] | None = None
         self._desc: dict = {}
 
@@ -241,3 +243,10 @@ def evaluate_refinement(model: KeypointDiffusion, dataset: DDPMPairDataset, samp
 def make_ddpm_task(params: dict[str, Any]) -> DDPMTask:
     """Factory registered as ``"ddpm"``."""
     return DDPMTask(params)
+
+
+def checkpoint_ddpm_task(params: dict[str, Any]) -> DDPMTask:
+    """The task of a stored checkpoint: one whose ``model`` has no ``prior`` was trained before
+    the prior existed, with the plain process, so it is rebuilt with ``prior="zero"``."""
+    model = dict(params.get("model") or {})
+    return DDPMTask({**params, "model": {"prior": "zero", **model}})
