@@ -21,8 +21,9 @@ epipolar-consistent pair):
 
 Forward process (Ho et al. 2020, eq. 4) around a data-dependent prior mean ``mu``
 (``DDPMConfig.prior``; PriorGrad, Lee et al. 2022):
-``k_t = mu + sqrt(abar_t) (k0 - mu) + sqrt(1 - abar_t) eps``, so the chain ends at ``N(mu, I)``
-and the network denoises the residual ``k0 - mu``. ``prior="consensus"`` (default): ``mu`` is the
+``k_t = mu + sqrt(abar_t) (k0 - mu) + sqrt(1 - abar_t) eps``, so the chain ends at ``N(mu, I)``;
+the network runs on the residual chain ``k_t - mu`` (the plain process of ``k0 - mu``) and the
+samplers add ``mu`` at the end. ``prior="consensus"`` (default): ``mu`` is the
 consensus correction of :func:`consensus_features` (the same pseudo-ground-truth step towards a
 robust F of the matches themselves, clamped to ``+-clip_sample``); ``prior="zero"``: ``mu = 0``,
 the plain process ``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why: measured on held-out
