@@ -101,6 +101,20 @@ def test_cosine_learning_rate_per_epoch(trained):
         TrainConfig(lr_final_ratio=2.0)
 
 
+def test_resume_reads_fields_added_later_as_their_defaults(tmp_path, one_thread):
+    """A checkpoint written before a TrainConfig field existed ran at that field's default."""
+    out = tmp_path / "toy.pt"
+    _run(out, epochs=1, lr_schedule="constant")
+    last = out.with_name("toy.last.pt")
+    ck_ = load_checkpoint(last)
+    old = {k: v for k, v in ck_.items() if k not in ("format", "format_version", "epidiff_version", "torch_version")}
+    old["train_config"] = {k: v for k, v in ck_["train_config"].items() if k not in ("lr_schedule", "lr_final_ratio")}
+    ck.save_checkpoint(last, old)
+    assert _run(out, epochs=1, lr_schedule="constant", resume=True).best_epoch == 1  # resumes (finished)
+    with pytest.raises(CheckpointError, match="lr_schedule"):
+        _run(out, epochs=1, lr_schedule="cosine", resume=True)
+
+
 def test_checkpoint_provenance(trained):
     c = load_checkpoint(trained.best_path)
     assert c["epoch"] == trained.best_epoch and c["best_val"] == trained.best_val

@@ -337,11 +337,13 @@ def _check_resume(ckpt: Mapping[str, Any], task_name: str, cfg: TrainConfig, par
         diff = sorted(k for k in set(old) | set(new) if _jsonable(old.get(k)) != _jsonable(new.get(k)))
         problems.append(f"task parameters differ in {diff}")
     new_cfg = to_dict(cfg)
-    diff = sorted(k for k in new_cfg if k not in _RESUME_FREE_FIELDS
-                  and _jsonable(ckpt["train_config"].get(k)) != _jsonable(new_cfg[k]))
+    # a field added after the checkpoint was written ran at its default there
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    old_cfg = {k: ckpt["train_config"].get(k, defaults.get(k)) for k in new_cfg}
+    diff = sorted(k for k in new_cfg if k not in _RESUME_FREE_FIELDS and _jsonable(old_cfg[k]) != _jsonable(new_cfg[k]))
     if diff:
         problems.append("TrainConfig differs in " + ", ".join(
-            f"{k} ({ckpt['train_config'].get(k)!r} -> {new_cfg[k]!r})" for k in diff))
+            f"{k} ({old_cfg[k]!r} -> {new_cfg[k]!r})" for k in diff))
     if problems:
         raise CheckpointError(f"{path}: cannot resume: {'; '.join(problems)} (resume=false starts afresh)")
 
