@@ -59,7 +59,9 @@ __all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets",
 TARGETS = ("half", "x1", "sampson", "paper")
 SCHEDULES = ("linear", "cosine")
 PRIORS = ("consensus", "zero")
-GEO_OFFSETS = slice(4, 8)  # where pair_condition puts the consensus offsets (/ patch_size) in a token
+# the layout of a pair_condition token: [K0^-1 x0, K1^-1 x1 | consensus offsets / patch_size | log1p d | desc]
+POSITIONS = slice(0, 4)
+GEO_OFFSETS = slice(4, 8)
 
 
 def _req(cond: bool, field: str, expected: str, got: object) -> None:

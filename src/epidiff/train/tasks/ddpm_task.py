@@ -25,7 +25,7 @@ from torch.utils.data import Dataset
 from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
-from epidiff.models.ddpm import DDPMConfig, KeypointDiffusion, offset_targets, pair_condition
+from epidiff.models.ddpm import POSITIONS, DDPMConfig, KeypointDiffusion, offset_targets, pair_condition
 
 from ..trainer import TaskBase, register_task
 from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, item_rng, matches_sha256, split_records,
@@ -125,8 +125,8 @@ class DDPMPairDataset(Dataset):
         cond = pair_condition(x0, x1, r.K0, r.K1, c)  # positions and geometry ...
         if c.desc_dim:
             cond[:, -c.desc_dim:] = r.desc  # ... descriptors sampled once at the matched positions
-        if self.pos_shift > 0:  # pair_condition starts with K0^-1 x0 (2), K1^-1 x1 (2)
-            cond[:, :4] += np.tile(rng.uniform(-self.pos_shift, self.pos_shift, 2), 2).astype(np.float32)
+        if self.pos_shift > 0:  # one shift of K0^-1 x0 and K1^-1 x1 alike
+            cond[:, POSITIONS] += np.tile(rng.uniform(-self.pos_shift, self.pos_shift, 2), 2).astype(np.float32)
         # clamped to the sampler's range: no refined keypoint moves more than clip_sample * patch_size
         k0 = np.clip(offset_targets(x0, x1, r.F, c.target) / c.patch_size, -c.clip_sample, c.clip_sample)
         return {"cond": torch.from_numpy(cond), "k0": torch.from_numpy(k0.astype(np.float32)),
