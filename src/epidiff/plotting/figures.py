@@ -79,20 +79,28 @@ def plot_data_check(left: np.ndarray, right: np.ndarray, depth: np.ndarray | Non
     return fig
 
 
+def row_colors(names: Sequence[str]) -> dict[str, tuple]:
+    """One distinct colour per table row (tab20: the default 10-colour cycle repeats beyond ten
+    rows, and Tables I / II have up to 14)."""
+    cmap = plt.get_cmap("tab20")
+    return {n: cmap(k % cmap.N) for k, n in enumerate(dict.fromkeys(names))}
+
+
 def plot_per_pair_errors(per_pair: Sequence[Mapping], keys: Sequence[str] = ("RRE_deg", "RTE_m", "Sampson_gt_px2"),
                          title: str = "") -> plt.Figure:
     """Per-pair error of every row (one panel per metric; failures marked with x)."""
     methods = list(dict.fromkeys(r["method"] for r in per_pair))
+    colors = row_colors(methods)
     fig, ax = plt.subplots(len(keys), 1, figsize=(11, 2.6 * len(keys)), sharex=True, squeeze=False)
     for m in methods:
         rs = [r for r in per_pair if r["method"] == m]
         i = np.array([r["i"] for r in rs])
         for a, k in zip(ax[:, 0], keys):
             v = np.array([np.nan if r[k] is None else r[k] for r in rs], float)
-            (line,) = a.plot(i, v, "-", lw=1, label=m)
+            a.plot(i, v, "-", lw=1, label=m, color=colors[m])
             bad = np.array([not r["ok"] for r in rs])
             if bad.any():
-                a.plot(i[bad], np.zeros(bad.sum()), "x", color=line.get_color())
+                a.plot(i[bad], np.zeros(bad.sum()), "x", color=colors[m])
     for a, k in zip(ax[:, 0], keys):
         a.set_ylabel(k)
         a.grid(alpha=0.3)
@@ -110,9 +118,10 @@ def plot_trajectories(T_gt: np.ndarray, trajs: Mapping[str, np.ndarray], title: 
     fig = plt.figure(figsize=(13, 5.5))
     a2 = fig.add_subplot(1, 2, 1)
     a3 = fig.add_subplot(1, 2, 2, projection="3d")
+    colors = row_colors(list(trajs))
     for name, T in [("ground truth", T_gt), *trajs.items()]:
         p = T[:, :3, 3]
-        style = dict(lw=2.2, color="k") if name == "ground truth" else dict(lw=1)
+        style = dict(lw=2.2, color="k") if name == "ground truth" else dict(lw=1, color=colors[name])
         a2.plot(p[:, 0], p[:, 2], label=name, **style)
         a3.plot(p[:, 0], p[:, 2], -p[:, 1], **style)
     a2.set_xlabel("x (m)")
