@@ -59,6 +59,15 @@ def test_tables_have_every_row_and_column(ci_run, nb, rows):
     for suffix in (".csv", ".md", ".tex"):
         assert Path(m["files"][suffix]).stat().st_size > 0
     assert (OUT / nb / "trajectories.png").is_file() and (OUT / nb / "per_pair_errors.png").is_file()
+    # every "Sparse Epi Matcher + DDPM + E" row is set beside "Sparse Epi Matcher + E" on the same pairs
+    effect = m["refiner_effect"]
+    assert [r["estimator"] for r in effect["DDPM"]] == ["RANSAC", "MAGSAC", "MAGSAC++", "DSAC"]
+    assert [r["estimator"] for r in effect["Consensus"]] == ["MAGSAC++"]
+    table = {r["method"]: r for r in m["table"]}
+    for r in effect["DDPM"] + effect["Consensus"]:
+        assert r["failures"] == [table[r["base"]]["failures"], table[r["refined"]]["failures"]]
+        assert r["RRE_deg"] == pytest.approx([table[r["base"]]["RRE_deg"], table[r["refined"]]["RRE_deg"]])
+        assert all(v is not None and math.isfinite(v) for v in r["RRE_all_deg"] + r["RTE_all_m"])
 
 
 @pytest.mark.parametrize("nb", ["05_eval_kitti", "06_eval_tartanair"])

@@ -18,7 +18,8 @@ from ..data.types import StereoSequence
 from ..errors import ConfigError
 from ..io.atomic import atomic_save_json
 from . import parts as parts_mod
-from .methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS
+from .compare import refiner_effect
+from .methods import REFERENCE_ROWS, REFINERS, TABLE_I_ROWS, TABLE_II_ROWS
 from .pipeline import EvalConfig, evaluate_sequence, per_pair_table, table_rows, write_trajectories
 from .tables import read_paper_table, write_table
 
@@ -83,6 +84,8 @@ def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str]
                    "machine": platform.processor() or platform.machine()},
         "per_pair": [{k: _finite_or_none(v) for k, v in rec.items()} for rec in per_pair_table(results)],
         "files": {k: str(v) for k, v in table_paths.items()},
+        # each "M + DDPM + E" (and "M + Consensus + E") row beside its "M + E" row on the same pairs
+        "refiner_effect": {ref: refiner_effect(results, T_gt, ref) for ref in REFINERS},
     }
     atomic_save_json(out / "metrics.json", metrics)
     metrics["results"] = results

@@ -1,0 +1,117 @@
+"""What a refiner does to the estimator rows: each ``M + R + E`` row beside its ``M + E`` row.
+
+A table row's RRE and RTE are means over the pairs *that row* did not fail (SPEC section 4), so a
+refiner that rescues hard pairs can raise them while every pair got better. This module puts the
+two rows of one estimator on the same pairs, three ways:
+
+- ``own``: the table's means, each row over its own successful pairs (as in the table);
+- ``common``: both rows over the pairs where both succeeded;
+- ``all``: both rows over every pair, a failed pair scored with the motion the row's trajectory
+  used there (the previous relative motion, identity at the start: :mod:`epidiff.eval.pipeline`),
+  i.e. the relative error of the trajectory each row actually reports.
+
+plus failures and ATE. Numbers are computed from the :class:`~epidiff.eval.pipeline.RowResult`
+objects of one run; nothing is re-estimated.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..geometry.se3 import invert_T, relative_pose
+from .methods import MethodSpec
+from .metrics import rre_deg, rte_m
+from .pipeline import RowResult, gt_relative
+
+__all__ = ["trajectory_relative_errors", "refiner_effect", "refiner_effect_markdown"]
+
+
+def trajectory_relative_errors(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per consecutive pose pair, RRE (deg) and RTE (m) of the point transform ``X_j = R X_i + t``.
+
+    Args:
+        T_gt: ``(N, 4, 4)`` ground-truth camera-to-world poses.
+        T_est: ``(N, 4, 4)`` estimated camera-to-world poses of the same frames.
+
+    Returns:
+        ``(N - 1,)`` rotation errors in degrees and ``(N - 1,)`` translation errors in metres.
+    """
+    T_gt, T_est = np.asarray(T_gt, np.float64), np.asarray(T_est, np.float64)
+    if T_gt.shape != T_est.shape or T_gt.ndim != 3 or T_gt.shape[1:] != (4, 4):
+        raise ValueError(f"trajectory_relative_errors: expected two (N, 4, 4) stacks, got {T_gt.shape} "
+                         f"and {T_est.shape}")
+    # point transform i -> j is inv(T_i_j) with T_i_j = inv(T_w_i) T_w_j
+    P_gt = invert_T(relative_pose(T_gt[:-1], T_gt[1:]))
+    P_est = invert_T(relative_pose(T_est[:-1], T_est[1:]))
+    return rre_deg(P_est[:, :3, :3], P_gt[:, :3, :3]), rte_m(P_est[:, :3, 3], P_gt[:, :3, 3])
+
+
+def _mean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else None
+
+
+def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str = "DDPM") -> list[dict]:
+    """One record per row ``M + refiner + E`` whose ``M + E`` row is among ``results``.
+
+    Args:
+        results: the rows of one :func:`~epidiff.eval.pipeline.evaluate_sequence` run (with their
+            trajectories; ``row`` summaries give ATE).
+        T_gt: ``(N, 4, 4)`` ground-truth poses of the evaluated frames (any origin).
+        refiner: the refiner part whose effect is reported.
+
+    Returns:
+        Records ``{"estimator", "base", "refined", "pairs", "common_pairs", "failures",
+        "RRE_deg", "RRE_common_deg", "RRE_all_deg", "RTE_m", "RTE_common_m", "RTE_all_m",
+        "ATE_m"}``; each metric is ``[base, refined]`` (None where undefined, e.g. no common pair).
+    """
+    by_parts = {(r.spec.matcher, r.spec.refiner, r.spec.estimator): r for r in results}
+    gt = gt_relative(np.asarray(T_gt, np.float64))
+    out = []
+    for r in results:
+        s: MethodSpec = r.spec
+        base = by_parts.get((s.matcher, None, s.estimator))
+        if s.refiner != refiner or base is None:
+            continue
+        if [(p.i, p.j) for p in base.pairs] != [(p.i, p.j) for p in r.pairs]:
+            raise ValueError(f"refiner_effect: rows {base.spec.name!r} and {s.name!r} cover different pairs")
+        ok_b = np.array([p.ok for p in base.pairs], bool)
+        ok_r = np.array([p.ok for p in r.pairs], bool)
+        both = ok_b & ok_r
+        rec = {"estimator": s.estimator, "base": base.spec.name, "refined": s.name, "pairs": len(r.pairs),
+               "common_pairs": int(both.sum()), "failures": [int((~ok_b).sum()), int((~ok_r).sum())]}
+        for key, attr, unit in (("RRE", "rre_deg", "deg"), ("RTE", "rte_m", "m")):
+            vb = np.array([getattr(p, attr) for p in base.pairs], float)
+            vr = np.array([getattr(p, attr) for p in r.pairs], float)
+            rec[f"{key}_{unit}"] = [_mean(vb[ok_b]), _mean(vr[ok_r])]
+            rec[f"{key}_common_{unit}"] = [_mean(vb[both]), _mean(vr[both])]
+        for name, row in (("base", base), ("refined", r)):
+            if row.T_w_c is None or len(row.T_w_c) != len(gt):
+                raise ValueError(f"refiner_effect: row {row.spec.name!r} has no trajectory of {len(gt)} poses")
+        errs = [trajectory_relative_errors(gt, row.T_w_c) for row in (base, r)]
+        rec["RRE_all_deg"] = [_mean(e[0]) for e in errs]
+        rec["RTE_all_m"] = [_mean(e[1]) for e in errs]
+        rec["ATE_m"] = [(row.row or {}).get("ATE_m") for row in (base, r)]
+        out.append(rec)
+    return out
+
+
+def _pair(v: list, digits: int) -> str:
+    f = lambda x: "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"  # noqa: E731
+    return f"{f(v[0])} -> {f(v[1])}"
+
+
+def refiner_effect_markdown(records: Sequence[dict]) -> str:
+    """A markdown table of :func:`refiner_effect` records (``base -> refined`` per cell)."""
+    head = ("| estimator | failures | RRE own (deg) | RRE common (deg) | RRE all (deg) | RTE own (m) "
+            "| RTE common (m) | RTE all (m) | ATE (m) | common pairs |")
+    lines = [head, "|" + "---|" * 10]
+    for r in records:
+        f = r["failures"]
+        lines.append(
+            f"| {r['estimator']} | {f[0]} -> {f[1]} | {_pair(r['RRE_deg'], 3)} | {_pair(r['RRE_common_deg'], 3)} "
+            f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r['RTE_m'], 3)} | {_pair(r['RTE_common_m'], 3)} "
+            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']} / {r['pairs']} |")
+    return "\n".join(lines)
