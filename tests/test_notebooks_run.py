@@ -107,6 +107,7 @@ def test_figures_and_report(ci_run):
     report = (figs / "REPORT.md").read_text()
     assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report and "Not available" not in report
     assert "Sparse Epi Matcher + DDPM + GraphDiffSVD" in report
+    assert report.count("**DDPM vs no refiner, same matcher and estimator**") == 2  # Tables I and II
 
 
 def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):

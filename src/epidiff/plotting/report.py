@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..data.kitti import read_kitti_poses
+from ..eval.compare import refiner_effect_markdown
 from ..eval.methods import slugify
 from ..io.atomic import atomic_write
 
@@ -149,6 +150,12 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
         if m.get("not_implemented"):
             lines += ["", f"Rows not built by this library version: {', '.join(m['not_implemented'])}."]
         lines += [""]
+        for ref, recs in (m.get("refiner_effect") or {}).items():
+            if recs:
+                lines += [f"**{ref} vs no refiner, same matcher and estimator** (own: each row over its own "
+                          "successful pairs, as in the table; common: the pairs both rows solved; all: every pair, "
+                          "a failure scored with the motion its trajectory repeats there):", "",
+                          refiner_effect_markdown(recs), ""]
     lines += ["## Training", ""]
     for key in ("02", "03", "04"):
         m = metrics.get(key)
