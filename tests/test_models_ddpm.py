@@ -93,14 +93,18 @@ def test_offset_targets_closed_forms():
         assert sampson_distance(x0 + dd[:, :2], x1 + dd[:, 2:], r.F).mean() < 1e-3 * d_init.mean()
 
 
-def test_training_lowers_gt_sampson_on_synthetic_scene():
+@pytest.mark.parametrize("consensus_model", ["E", "F"])
+def test_training_lowers_gt_sampson_on_synthetic_scene(consensus_model):
     """A short training on noisy synthetic two-view pairs; refinement (DDIM, 10 steps) must lower
-    the mean ground-truth-F Sampson distance of held-out pairs."""
+    the mean ground-truth-F Sampson distance of held-out pairs. With the looser F consensus the
+    draws spread and their mean must beat one draw; with E (measured: 2.29 -> 0.32 px^2, one draw
+    the same to 3 digits) the residual left to the network is small."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small tensors: one thread is fastest on a shared machine
     seed_everything(0)
     task = DDPMTask({"data": "synthetic", "synthetic_pairs": 40, "synthetic_points": 48, "sigma_px": 1.5,
-                     "model": {**SMALL, "d_model": 64, "num_steps": 50, "ddim_steps": 10}})
+                     "model": {**SMALL, "d_model": 64, "num_steps": 50, "ddim_steps": 10,
+                               "consensus_model": consensus_model}})
     m = task.build_model()
     tr, va = task.train_dataset(), task.val_dataset()
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
@@ -118,8 +122,9 @@ def test_training_lowers_gt_sampson_on_synthetic_scene():
     after1 = np.mean([r["refined_sampson_px2"] for r in single])
     print(f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % "
           f"lower); one draw {after1:.3f}")
-    assert after < 0.85 * before
-    assert after < after1  # the posterior mean has less error than one draw
+    assert after < (0.3 if consensus_model == "E" else 0.85) * before
+    if consensus_model == "F":
+        assert after < after1  # the posterior mean has less error than one draw
 
 
 def test_sample_mean_is_the_mean_of_the_batched_draws():
@@ -166,8 +171,15 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     old = {k: v for k, v in ck.items() if k not in ("format", "format_version", "epidiff_version", "torch_version")}
     old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"}}
     save_checkpoint(tmp_path / "old.pt", old)
-    assert REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg.prior == "zero"
+    old_model = REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg
+    assert old_model.prior == "zero"
     assert refiner.model.cfg.prior == "consensus"
+    # one without "consensus_model" predates the calibrated consensus: read with "F"
+    assert ck["task_params"]["model"]["consensus_model"] == "E"
+    old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items()
+                                                         if k != "consensus_model"}}
+    save_checkpoint(tmp_path / "old2.pt", old)
+    assert REFINERS["DDPM"](checkpoint=str(tmp_path / "old2.pt")).model.cfg.consensus_model == "F"
 
 
 def test_consensus_features_are_zero_for_a_degenerate_match_set():
@@ -176,7 +188,9 @@ def test_consensus_features_are_zero_for_a_degenerate_match_set():
     from epidiff.models.ddpm import DDPMConfig, consensus_features
 
     x = np.tile(np.array([[100.0, 50.0]]), (20, 1))
-    assert not consensus_features(x, x.copy(), DDPMConfig()).any()
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    for model in ("E", "F"):
+        assert not consensus_features(x, x.copy(), DDPMConfig(consensus_model=model), K, K).any()
 
 
 def test_validation_loss_uses_the_same_draws_every_epoch():
@@ -227,10 +241,11 @@ def test_consensus_prior_shifts_the_chain_end_by_the_clamped_consensus_offsets()
         DDPMConfig(prior="gaussian")
 
 
-def test_consensus_refiner_against_opencv_and_the_ground_truth():
+@pytest.mark.parametrize("model", ["E", "F"])
+def test_consensus_refiner_against_opencv_and_the_ground_truth(model):
     """The DDPM's prior alone: on 200 exact two-view projections with 1 px noise, the step towards
-    OpenCV's MAGSAC F puts the matches on that F (first order) and, F having 7 degrees of freedom
-    fitted to 200 noisy matches, removes most of the ground-truth Sampson distance."""
+    OpenCV's MAGSAC estimate (E with K, the default, or F) puts the matches on that model (first
+    order) and removes most of the ground-truth Sampson distance."""
     import cv2
 
     import epidiff.refiners  # noqa: F401
@@ -238,23 +253,51 @@ def test_consensus_refiner_against_opencv_and_the_ground_truth():
     from epidiff.matchers.base import Correspondences
 
     r = synthetic_records(1, 200, seed=3, desc_dim=0)[0]
+    np.testing.assert_array_equal(r.K0, r.K1)
     rng = np.random.default_rng(1)
     corr = Correspondences(x0=r.x0 + rng.normal(0, 1, r.x0.shape), x1=r.x1 + rng.normal(0, 1, r.x1.shape),
                            scores=np.ones(200))
-    ref = REFINERS["Consensus"](clip_px=50.0).refine(None, None, corr, r.K0)
-    F_cv, _ = cv2.findFundamentalMat(corr.x0, corr.x1, cv2.USAC_MAGSAC, 2.0, 0.999, 1000)
+    ref = REFINERS["Consensus"](clip_px=50.0, model=model).refine(None, None, corr, r.K0)
+    if model == "F":
+        F_cv, _ = cv2.findFundamentalMat(corr.x0, corr.x1, cv2.USAC_MAGSAC, 2.0, 0.999, 1000)
+    else:  # OpenCV's own pixel + K path (the library normalises by K itself)
+        E_cv, _ = cv2.findEssentialMat(corr.x0, corr.x1, r.K0, cv2.USAC_MAGSAC, 0.999, 2.0)
+        Ki = np.linalg.inv(r.K0)
+        F_cv = Ki.T @ E_cv[:3] @ Ki
     before = sampson_distance(corr.x0, corr.x1, F_cv)
-    assert sampson_distance(ref.x0, ref.x1, F_cv).mean() < 1e-3 * before.mean()
+    # F: the same OpenCV call; E: OpenCV's own K path, agreeing to within 1 % of the input residual
+    assert sampson_distance(ref.x0, ref.x1, F_cv).mean() < (1e-3 if model == "F" else 1e-2) * before.mean()
     gt_before, gt_after = sampson_distance(corr.x0, corr.x1, r.F).mean(), sampson_distance(ref.x0, ref.x1, r.F).mean()
     assert gt_after < 0.3 * gt_before, (gt_before, gt_after)
-    clipped = REFINERS["Consensus"]().refine(None, None, corr, r.K0)  # default bound: the DDPM prior's 2 px
+    clipped = REFINERS["Consensus"](model=model).refine(None, None, corr, r.K0)  # default bound: the prior's 2 px
     assert np.abs(np.concatenate([clipped.x0 - corr.x0, clipped.x1 - corr.x1], 1)).max() <= 2.0 + 1e-12
     few = corr.subset(np.arange(7))
-    assert REFINERS["Consensus"]().refine(None, None, few, r.K0) is few  # no estimate: unmoved
+    assert REFINERS["Consensus"](model=model).refine(None, None, few, r.K0) is few  # no estimate: unmoved
     with pytest.raises(ConfigError, match="checkpoint"):
         REFINERS["Consensus"](checkpoint="x.pt")
     with pytest.raises(ConfigError, match="clip_px"):
         REFINERS["Consensus"](clip_px=0)
+    with pytest.raises(ConfigError, match="model"):
+        REFINERS["Consensus"](model="H")
+
+
+def test_calibrated_consensus_is_closer_to_the_truth_than_the_fundamental_one():
+    """With K known, the 5-DOF essential matrix of 60 noisy matches is a tighter estimate than the
+    7-DOF F: over 20 seeded scenes the step towards E leaves less ground-truth Sampson distance
+    (the reason ``consensus_model="E"`` is the default)."""
+    from epidiff.models.ddpm import consensus_offsets
+
+    after = {"E": [], "F": []}
+    for seed in range(20):
+        r = synthetic_records(1, 60, seed=100 + seed, desc_dim=0)[0]
+        rng = np.random.default_rng(seed)
+        x0, x1 = r.x0 + rng.normal(0, 1.5, r.x0.shape), r.x1 + rng.normal(0, 1.5, r.x1.shape)
+        for model in after:
+            d, _ = consensus_offsets(x0, x1, 2.0, "half", r.K0, r.K1, model)
+            after[model].append(sampson_distance(x0 + d[:, :2], x1 + d[:, 2:], r.F).mean())
+    assert np.mean(after["E"]) < np.mean(after["F"]), after
+    with pytest.raises(ConfigError, match="intrinsics"):
+        consensus_offsets(x0, x1, 2.0, "half", None, None, "E")
 
 
 def test_pos_shift_moves_the_whole_set_in_training_only():

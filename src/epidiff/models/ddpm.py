@@ -54,11 +54,12 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, normalize_with_K, sampson_distance
 
 __all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
-           "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS"]
+           "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS", "CONSENSUS_MODELS"]
 
 TARGETS = ("half", "x1", "sampson", "paper")
 SCHEDULES = ("linear", "cosine")
 PRIORS = ("consensus", "zero")
+CONSENSUS_MODELS = ("E", "F")
 # the layout of a pair_condition token: [K0^-1 x0, K1^-1 x1 | consensus offsets / patch_size | log1p d | desc]
 POSITIONS = slice(0, 4)
 GEO_OFFSETS = slice(4, 8)
@@ -87,7 +88,14 @@ class DDPMConfig:
             zero-mean, divided by ``std + 1``) or ``"none"``.
         desc_patch: side of the patch descriptor in pixels (odd).
         geo_features: add :func:`consensus_features` to each token.
-        geo_threshold_px: inlier threshold of the robust F estimate (OpenCV USAC_MAGSAC).
+        geo_threshold_px: inlier threshold (px) of the robust consensus estimate (OpenCV USAC_MAGSAC).
+        consensus_model: the model the consensus is estimated with, one of ``CONSENSUS_MODELS``:
+            ``"E"`` (default) the calibrated essential matrix (5 DOF, ``findEssentialMat`` on the
+            K-normalised matches, ``F = K1^-T E K0^-1``), ``"F"`` the uncalibrated fundamental
+            matrix (7 DOF, ``findFundamentalMat``; checkpoints written before this field existed).
+            Why E: on Table I (rendered seq 09, 99 pairs) snapping ~50 matches towards the
+            looser F estimate raised the RRE of the RANSAC / MAGSAC++ rows by ~20-40 %, towards E
+            it lowered it by ~20-30 % (README, Interpretations).
         target: pseudo ground truth, one of ``TARGETS`` (module docstring).
         w1: weight of L_samp (robustified ground-truth-F Sampson distance of the moved keypoints).
         w2: weight of L_ddpm (``||eps_hat - eps||^2``).
@@ -121,6 +129,7 @@ class DDPMConfig:
     desc_patch: int = 5
     geo_features: bool = True
     geo_threshold_px: float = 2.0
+    consensus_model: str = "E"
     target: str = "half"
     w1: float = 0.1
     w2: float = 1.0
@@ -147,6 +156,8 @@ class DDPMConfig:
         _req(self.desc_patch % 2 == 1, "desc_patch", "an odd integer", self.desc_patch)
         _req(isinstance(self.geo_features, bool), "geo_features", "true or false", self.geo_features)
         _req(self.target in TARGETS, "target", f"one of {TARGETS}", self.target)
+        _req(self.consensus_model in CONSENSUS_MODELS, "consensus_model", f"one of {CONSENSUS_MODELS}",
+             self.consensus_model)
         for f in ("w1", "w2", "w3"):
             _req(float(getattr(self, f)) >= 0, f, "a weight >= 0", getattr(self, f))
         _req(self.samp_robust in ("log1p", "none"), "samp_robust", "'log1p' or 'none'", self.samp_robust)
@@ -219,33 +230,67 @@ def offset_targets(x0: np.ndarray, x1: np.ndarray, Fm: np.ndarray, target: str =
     return d
 
 
-def consensus_offsets(x0: np.ndarray, x1: np.ndarray, threshold_px: float = 2.0,
-                      target: str = "half") -> tuple[np.ndarray, np.ndarray] | None:
-    """The pseudo-ground-truth step towards a robust F of the matches themselves (no ground truth).
+def consensus_fundamental(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray | None = None, K1: np.ndarray | None = None,
+                          threshold_px: float = 2.0, model: str = "E") -> np.ndarray | None:
+    """A robust fundamental matrix of the matches themselves (OpenCV USAC_MAGSAC; no ground truth).
 
-    ``F_est`` = OpenCV ``findFundamentalMat(USAC_MAGSAC, threshold_px)`` on all matches.
+    ``model="E"``: ``findEssentialMat`` on ``K^-1 x`` (threshold ``threshold_px`` over the mean
+    focal length), ``F = K1^-T E K0^-1``; of several returned solutions the one with the most
+    inliers. ``model="F"``: ``findFundamentalMat(USAC_MAGSAC, threshold_px)`` on the pixels.
+
+    Returns:
+        ``(3, 3)`` F, or ``None`` when fewer than 8 matches or no estimate.
+    """
+    x0, x1 = _check_pts("x0", x0), _check_pts("x1", x1)
+    if model not in CONSENSUS_MODELS:
+        raise ConfigError(f"consensus_model: expected one of {CONSENSUS_MODELS}, got {model!r}")
+    if len(x0) < 8:
+        return None
+    try:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
+        if model == "F":
+            F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
+                                              float(threshold_px), 0.999, 1000)
+        else:
+            if K0 is None or K1 is None:
+                raise ConfigError("consensus_model 'E' needs the intrinsics K0 and K1")
+            K0, K1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
+            f = 0.25 * (K0[0, 0] + K0[1, 1] + K1[0, 0] + K1[1, 1])
+            n0, n1 = normalize_with_K(x0, K0), normalize_with_K(x1, K1)
+            E, _ = cv2.findEssentialMat(np.ascontiguousarray(n0), np.ascontiguousarray(n1), np.eye(3),
+                                        cv2.USAC_MAGSAC, 0.999, float(threshold_px) / f)
+            if E is None or E.ndim != 2 or E.shape[1] != 3 or E.shape[0] % 3 or not len(E):
+                return None
+            cands = [np.linalg.inv(K1).T @ e @ np.linalg.inv(K0) for e in E.reshape(-1, 3, 3)]
+            F_est = max(cands, key=lambda Fc: int((sampson_distance(x0, x1, Fc) <= threshold_px**2).sum()))
+    except cv2.error:
+        return None
+    if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
+        return None
+    return F_est
+
+
+def consensus_offsets(x0: np.ndarray, x1: np.ndarray, threshold_px: float = 2.0, target: str = "half",
+                      K0: np.ndarray | None = None, K1: np.ndarray | None = None,
+                      model: str = "E") -> tuple[np.ndarray, np.ndarray] | None:
+    """The pseudo-ground-truth step towards :func:`consensus_fundamental` of the matches.
 
     Returns:
         ``(offsets (N, 4) px, sampson (N,) px^2)``: :func:`offset_targets` and the Sampson
-        distance under ``F_est``; ``None`` when fewer than 8 matches or no estimate.
+        distance under the consensus F; ``None`` when fewer than 8 matches or no estimate.
     """
     x0, x1 = _check_pts("x0", x0), _check_pts("x1", x1)
-    if len(x0) < 8:
-        return None
-    try:
-        F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
-                                          float(threshold_px), 0.999, 1000)
-    except cv2.error:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
-        return None
-    if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
+    F_est = consensus_fundamental(x0, x1, K0, K1, threshold_px, model)
+    if F_est is None:
         return None
     return offset_targets(x0, x1, F_est, target), sampson_distance(x0, x1, F_est)
 
 
-def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig) -> np.ndarray:
+def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig, K0: np.ndarray | None = None,
+                       K1: np.ndarray | None = None) -> np.ndarray:
     """Per-match geometry w.r.t. a robust F estimated from the matches (no ground truth used).
 
-    :func:`consensus_offsets` (threshold ``geo_threshold_px``, ``cfg.target``) divided by
+    :func:`consensus_offsets` (threshold ``geo_threshold_px``, ``cfg.target``,
+    ``cfg.consensus_model``; ``K0``, ``K1`` needed for ``"E"``) divided by
     ``patch_size`` (4) and ``log(1 + d_S)`` of the Sampson distance under ``F_est`` (1). Zeros
     when fewer than 8 matches or no estimate.
 
@@ -253,7 +298,7 @@ def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig) -> np.nd
         ``(N, 5)`` float32.
     """
     out = np.zeros((len(_check_pts("x0", x0)), 5), np.float32)
-    est = consensus_offsets(x0, x1, cfg.geo_threshold_px, cfg.target)
+    est = consensus_offsets(x0, x1, cfg.geo_threshold_px, cfg.target, K0, K1, cfg.consensus_model)
     if est is not None:
         out[:, :4] = est[0] / cfg.patch_size
         out[:, 4] = np.log1p(est[1])
@@ -298,7 +343,7 @@ def pair_condition(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarra
     x0, x1 = _check_pts("x0", x0), _check_pts("x1", x1)
     parts = [normalize_with_K(x0, np.asarray(K0, np.float64)), normalize_with_K(x1, np.asarray(K1, np.float64))]
     if cfg.geo_features:
-        parts.append(consensus_features(x0, x1, cfg))
+        parts.append(consensus_features(x0, x1, cfg, K0, K1))
     if cfg.descriptor == "patch":
         parts += [patch_descriptors(img0, x0, cfg.desc_patch), patch_descriptors(img1, x1, cfg.desc_patch)]
     return np.concatenate([np.asarray(p, np.float32) for p in parts], 1)

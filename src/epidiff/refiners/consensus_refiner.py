@@ -1,8 +1,9 @@
 """The "Consensus" refiner: the non-learned step the DDPM starts from (a reference beyond the paper).
 
 Every correspondence moves by the pseudo-ground-truth step (:func:`epidiff.models.ddpm.offset_targets`)
-towards a robust fundamental matrix estimated from the matches themselves
-(:func:`epidiff.models.ddpm.consensus_offsets`, OpenCV USAC_MAGSAC), clamped per coordinate.
+towards a robust epipolar geometry estimated from the matches themselves
+(:func:`epidiff.models.ddpm.consensus_offsets`: OpenCV USAC_MAGSAC on the calibrated essential
+matrix by default, or on F), clamped per coordinate.
 With the defaults this is exactly the prior mean of the default DDPM (``DDPMConfig.prior``), so a
 row "X + Consensus + E" beside "X + DDPM + E" shows what the learned denoiser adds to its prior.
 
@@ -16,7 +17,7 @@ import numpy as np
 from epidiff.errors import ConfigError
 from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
-from epidiff.models.ddpm import TARGETS, DDPMConfig, consensus_offsets
+from epidiff.models.ddpm import CONSENSUS_MODELS, TARGETS, DDPMConfig, consensus_offsets
 
 __all__ = ["ConsensusRefiner", "make_consensus_refiner"]
 
@@ -31,6 +32,7 @@ class ConsensusRefiner:
         clip_px: per-coordinate bound of the step in pixels (default the DDPM's
             ``clip_sample * patch_size``, the bound of its prior mean).
         target: pseudo ground truth, one of ``epidiff.models.ddpm.TARGETS``.
+        model: ``"E"`` (calibrated, default) or ``"F"``: ``epidiff.models.ddpm.CONSENSUS_MODELS``.
 
     Fewer than 8 matches or no robust estimate: the matches are returned unmoved (the DDPM's
     prior is zero there too).
@@ -39,18 +41,24 @@ class ConsensusRefiner:
     name = "Consensus"
 
     def __init__(self, threshold_px: float = _D.geo_threshold_px, clip_px: float = _D.clip_sample * _D.patch_size,
-                 target: str = _D.target) -> None:
+                 target: str = _D.target, model: str = _D.consensus_model) -> None:
         if not float(threshold_px) > 0:
             raise ConfigError(f"Consensus refiner threshold_px: expected a number > 0, got {threshold_px!r}")
         if not float(clip_px) > 0:
             raise ConfigError(f"Consensus refiner clip_px: expected a number > 0, got {clip_px!r}")
         if target not in TARGETS:
             raise ConfigError(f"Consensus refiner target: expected one of {TARGETS}, got {target!r}")
-        self.threshold_px, self.clip_px, self.target = float(threshold_px), float(clip_px), target
+        if model not in CONSENSUS_MODELS:
+            raise ConfigError(f"Consensus refiner model: expected one of {CONSENSUS_MODELS}, got {model!r}")
+        self.threshold_px, self.clip_px, self.target, self.model = float(threshold_px), float(clip_px), target, model
 
     def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
-        """Move ``corr`` (pixels); the images and ``K`` are not needed (the interface of every refiner)."""
-        est = consensus_offsets(corr.x0, corr.x1, self.threshold_px, self.target) if len(corr) else None
+        """Move ``corr`` (pixels of images with intrinsics ``K (3, 3)``); the images are not needed."""
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K: expected shape (3, 3), got {K.shape}")
+        est = (consensus_offsets(corr.x0, corr.x1, self.threshold_px, self.target, K, K, self.model)
+               if len(corr) else None)
         if est is None:
             return corr
         d = np.clip(est[0], -self.clip_px, self.clip_px)

@@ -246,7 +246,8 @@ def make_ddpm_task(params: dict[str, Any]) -> DDPMTask:
 
 
 def checkpoint_ddpm_task(params: dict[str, Any]) -> DDPMTask:
-    """The task of a stored checkpoint: one whose ``model`` has no ``prior`` was trained before
-    the prior existed, with the plain process, so it is rebuilt with ``prior="zero"``."""
+    """The task of a stored checkpoint: a ``model`` field added after it was written ran at its old
+    behaviour there. No ``prior``: trained with the plain process (``prior="zero"``); no
+    ``consensus_model``: its consensus was the fundamental matrix (``"F"``)."""
     model = dict(params.get("model") or {})
-    return DDPMTask({**params, "model": {"prior": "zero", **model}})
+    return DDPMTask({**params, "model": {"prior": "zero", "consensus_model": "F", **model}})
