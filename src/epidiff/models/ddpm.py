@@ -25,9 +25,10 @@ Forward process (Ho et al. 2020, eq. 4) around a data-dependent prior mean ``mu`
 the network runs on the residual chain ``k_t - mu`` (the plain process of ``k0 - mu``) and the
 samplers add ``mu`` at the end. ``prior="consensus"`` (default): ``mu`` is the
 consensus correction of :func:`consensus_features` (the same pseudo-ground-truth step towards a
-robust F of the matches themselves, clamped to ``+-clip_sample``); ``prior="zero"``: ``mu = 0``,
-the plain process ``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why: measured on held-out
-matches, the consensus step alone lowers the ground-truth Sampson distance by 23-58 %, while the
+robust epipolar geometry of the matches themselves, ``DDPMConfig.consensus_model``, clamped to
+``+-clip_sample``); ``prior="zero"``: ``mu = 0``, the plain process
+``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why (session 3, consensus on F): measured on
+held-out matches, the consensus step alone lowered the ground-truth Sampson distance by 23-58 %, while the
 zero-prior DDPM trained here on CPU, with the same step among its inputs, lowered it by 18 % on
 rendered pairs and raised it by 27 % on the real KITTI excerpt (README, Interpretations).
 The denoiser is a transformer over the whole SET of correspondences of a pair (self-attention
