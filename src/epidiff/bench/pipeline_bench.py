@@ -104,8 +104,13 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         from ..geometry.epipolar import sampson_distance
         from ..refiners.ddpm_refiner import DDPMRefiner
 
-        cmp = {"input": {"mean_gt_sampson_px2": float(np.mean([
-            np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(base_corr)]))}}
+        def mean_gt_sampson(cs: list[Correspondences]) -> float:
+            """Mean over the pairs with matches of each pair's mean ground-truth-F Sampson distance."""
+            per = [np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(cs) if len(c)]
+            return float(np.mean(per)) if per else float("nan")
+
+        cmp = {"input": {"mean_gt_sampson_px2": mean_gt_sampson(base_corr),
+                         "pairs_with_matches": sum(1 for c in base_corr if len(c))}}
         variants = []
         for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
             variants += [(f"{label}, mean of {ddpm.n_samples} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
@@ -114,14 +119,12 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             t0 = time.perf_counter()
             out_c = [r.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
             dt = time.perf_counter() - t0
-            cmp[label] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
-                np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
+            cmp[label] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": mean_gt_sampson(out_c)}
         cons = build("refiner", "Consensus")  # the DDPM's non-learned prior alone, same matches
         t0 = time.perf_counter()
         out_c = [cons.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
         dt = time.perf_counter() - t0
-        cmp["Consensus (the prior alone)"] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": float(np.mean([
-            np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(out_c)]))}
+        cmp["Consensus (the prior alone)"] = {"pairs_per_s": pairs / dt, "mean_gt_sampson_px2": mean_gt_sampson(out_c)}
         res["ddim_vs_ddpm"] = cmp
     # SIFT nearest neighbours: the library's vectorised numpy search against cv2.BFMatcher (the
     # same ratio test and mutual check) on the same frame features
