@@ -88,6 +88,8 @@ def test_refiner_effect_on_own_common_and_all_pairs():
     md = refiner_effect_markdown([rec])
     assert "| RANSAC | 4 -> 2 |" in md and "3 / 8" in md
     assert refiner_effect([base, ref], T_gt, "Consensus") == []
+    ref.row = {"ATE_m": float("nan")}  # every pair failed: evo cannot align, metrics.json gets null
+    assert refiner_effect([base, ref], T_gt)[0]["ATE_m"] == [2.0, None]
 
 
 def test_refiner_effect_rejects_rows_over_different_pairs():

@@ -93,7 +93,8 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
         errs = [trajectory_relative_errors(gt, row.T_w_c) for row in (base, r)]
         rec["RRE_all_deg"] = [_mean(e[0]) for e in errs]
         rec["RTE_all_m"] = [_mean(e[1]) for e in errs]
-        rec["ATE_m"] = [(row.row or {}).get("ATE_m") for row in (base, r)]
+        ate = [(row.row or {}).get("ATE_m") for row in (base, r)]
+        rec["ATE_m"] = [float(a) if a is not None and np.isfinite(a) else None for a in ate]  # NaN: not alignable
         out.append(rec)
     return out
 

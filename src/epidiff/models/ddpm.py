@@ -55,7 +55,7 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, normalize_with_K, sampson_distance
 
 __all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
-           "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS", "CONSENSUS_MODELS"]
+           "consensus_fundamental", "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS", "CONSENSUS_MODELS"]
 
 TARGETS = ("half", "x1", "sampson", "paper")
 SCHEDULES = ("linear", "cosine")
@@ -95,8 +95,8 @@ class DDPMConfig:
             K-normalised matches, ``F = K1^-T E K0^-1``), ``"F"`` the uncalibrated fundamental
             matrix (7 DOF, ``findFundamentalMat``; checkpoints written before this field existed).
             Why E: on Table I (rendered seq 09, 99 pairs) snapping ~50 matches towards the
-            looser F estimate raised the RRE of the RANSAC / MAGSAC++ rows by ~20-40 %, towards E
-            it lowered it by ~20-30 % (README, Interpretations).
+            looser F estimate raised the RRE of the RANSAC / MAGSAC++ rows by 11 / 46 %, towards
+            E it lowered it by 32 / 21 % (README, Interpretations).
         target: pseudo ground truth, one of ``TARGETS`` (module docstring).
         w1: weight of L_samp (robustified ground-truth-F Sampson distance of the moved keypoints).
         w2: weight of L_ddpm (``||eps_hat - eps||^2``).
