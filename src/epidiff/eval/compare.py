@@ -87,7 +87,7 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
             vr = np.array([getattr(p, attr) for p in r.pairs], float)
             rec[f"{key}_{unit}"] = [_mean(vb[ok_b]), _mean(vr[ok_r])]
             rec[f"{key}_common_{unit}"] = [_mean(vb[both]), _mean(vr[both])]
-        for name, row in (("base", base), ("refined", r)):
+        for row in (base, r):
             if row.T_w_c is None or len(row.T_w_c) != len(gt):
                 raise ValueError(f"refiner_effect: row {row.spec.name!r} has no trajectory of {len(gt)} poses")
         errs = [trajectory_relative_errors(gt, row.T_w_c) for row in (base, r)]

@@ -52,7 +52,8 @@ import torch
 from torch import nn
 
 from epidiff.errors import ConfigError
-from epidiff.geometry.epipolar import epipolar_line_projection, normalize_with_K, sampson_distance
+from epidiff.geometry.epipolar import (epipolar_line_projection, fundamental_from_essential, normalize_with_K,
+                                       sampson_distance)
 
 __all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
            "consensus_fundamental", "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS", "CONSENSUS_MODELS"]
@@ -261,7 +262,7 @@ def consensus_fundamental(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray | None 
                                         cv2.USAC_MAGSAC, 0.999, float(threshold_px) / f)
             if E is None or E.ndim != 2 or E.shape[1] != 3 or E.shape[0] % 3 or not len(E):
                 return None
-            cands = [np.linalg.inv(K1).T @ e @ np.linalg.inv(K0) for e in E.reshape(-1, 3, 3)]
+            cands = [fundamental_from_essential(e, K0, K1) for e in E.reshape(-1, 3, 3)]
             F_est = max(cands, key=lambda Fc: int((sampson_distance(x0, x1, Fc) <= threshold_px**2).sum()))
     except cv2.error:
         return None
