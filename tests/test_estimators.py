@@ -246,3 +246,19 @@ def test_eight_point_reference_is_exact_without_outliers_and_breaks_with_them():
     assert ransac.ok and rre_deg(ransac.R, R) < 0.1
     assert not noisy.ok or rre_deg(noisy.R, R) > 10 * rre_deg(ransac.R, R)
     assert not est.estimate(x0[:7], x1[:7], K).ok
+
+
+def test_magsac_no_model_is_a_named_failure():
+    """pymagsac answers "no model" with E = 0 and no inlier; that is a failure saying so, not a
+    chirality test run on a zero matrix."""
+    x0, x1, *_ = two_view_scene(0)
+
+    class NoModel:
+        @staticmethod
+        def findEssentialMatrix(corr, *args, **kwargs):
+            return np.zeros((3, 3)), np.zeros(len(corr), bool), 0
+
+    est = MagsacEstimator()
+    est._pymagsac = NoModel()
+    out = est.estimate(x0, x1, K_SYN)
+    assert not out.ok and "pymagsac: no model" in out.status

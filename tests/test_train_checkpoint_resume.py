@@ -227,3 +227,35 @@ def test_cli_params_and_overrides(tmp_path):
     p.write_text("train: {}\nmodel: {}\n")
     with pytest.raises(ConfigError, match=r"unknown top-level key\(s\) \['model'\]"):
         load_params(p)
+
+
+def test_dataset_construction_draws_do_not_reach_training(trained, tmp_path, one_thread):
+    """A task whose dataset building draws from every global RNG (as a match-cache miss does when
+    it builds the matcher network) trains exactly like the same task that draws nothing."""
+    import random
+
+    import numpy as np
+
+    from epidiff.seeding import preserved_rng
+    from epidiff.train.toy import ToyRegressionTask
+
+    class DrawingToy(ToyRegressionTask):
+        def train_dataset(self):
+            torch.nn.Linear(64, 64)  # a network initialised from torch's global RNG
+            np.random.rand(10)
+            random.random()
+            return super().train_dataset()
+
+    cfg = from_dict(TrainConfig, TRAIN, ckpt_out=str(tmp_path / "toy.pt"))
+    res = train(DrawingToy(TASK), cfg, progress=False)
+    assert history_without_timing(res.history) == history_without_timing(trained.history)
+    a = load_checkpoint(res.best_path)["model"]
+    b = load_checkpoint(trained.best_path)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    torch.manual_seed(3)
+    with preserved_rng():
+        torch.rand(5), np.random.rand(3), random.random()
+    after = torch.rand(2)
+    torch.manual_seed(3)
+    assert torch.equal(after, torch.rand(2))

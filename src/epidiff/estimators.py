@@ -425,6 +425,8 @@ class MagsacEstimator:
         if E is None or mask is None:
             return EstimatorResult.failure(len(a), "MAGSAC: no essential matrix found")
         inl = np.asarray(mask).reshape(-1).astype(bool)
+        if not np.any(np.asarray(E)) or not inl.any():  # pymagsac's "no model": E = 0, no inlier
+            return EstimatorResult.failure(len(a), "MAGSAC: no essential matrix found (pymagsac: no model)")
         return recover_pose_cv2(np.asarray(E, np.float64), a, b, Km, inl, self.cfg.threshold_px)
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import random
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -27,3 +29,27 @@ def seed_everything(seed: int) -> np.random.Generator:
     torch.manual_seed(seed)
     cv2.setRNGSeed(seed)
     return np.random.default_rng(seed)
+
+
+@contextlib.contextmanager
+def preserved_rng() -> Iterator[None]:
+    """Restore the global Python, NumPy and torch RNG states (CPU, and CUDA when initialised)
+    on exit, whatever the block drew from them.
+
+    The trainer builds its datasets inside this block: building them may construct a network
+    (a matcher whose weights are initialised before its checkpoint is loaded) only when a match
+    cache misses, and the training draws after it must not depend on that. OpenCV's RNG cannot
+    be read back and is not covered.
+    """
+    import torch
+
+    py, np_state, cpu = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None
+    try:
+        yield
+    finally:
+        random.setstate(py)
+        np.random.set_state(np_state)
+        torch.set_rng_state(cpu)
+        if cuda is not None:
+            torch.cuda.set_rng_state_all(cuda)

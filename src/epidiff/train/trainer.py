@@ -7,6 +7,9 @@ bars, validation every epoch, best-checkpoint selection on the validation ``tota
 selects on validation loss), atomic checkpoints and exact resumption.
 
 Determinism and resumption (CPU): the model is built right after ``seed_everything(seed)``;
+the datasets are built next with the global RNG states put back afterwards
+(:func:`epidiff.seeding.preserved_rng`), so a run that fills a match cache and one that reads
+it train identically;
 the shuffling order and DataLoader worker seeds of epoch ``e`` come from a generator seeded by
 ``(seed, e, rank)`` alone; the global RNG states (torch, numpy, python; CUDA too) of every rank
 are stored in each checkpoint. Resumption is per epoch: ``<stem>.last.pt`` is written at the end
@@ -38,7 +41,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, Subset
 
-from ..seeding import seed_everything  # noqa: F401  (re-exported: one seeding for the suite)
+from ..seeding import preserved_rng, seed_everything  # noqa: F401  (re-exported: one seeding for the suite)
 from torch.utils.data import default_collate
 from tqdm import tqdm
 
@@ -451,7 +454,8 @@ class _Loop:
         self.scaler = (torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None)
         if info.rank:
             seed_everything(cfg.seed + info.rank)  # different dropout / augmentation per rank
-        train_ds, val_ds = self.task.train_dataset(), self.task.val_dataset()
+        with preserved_rng():  # a match-cache miss may build a network: no draw of it reaches training
+            train_ds, val_ds = self.task.train_dataset(), self.task.val_dataset()
         for what, ds in (("train_dataset", train_ds), ("val_dataset", val_ds)):
             if len(ds) == 0:  # type: ignore[arg-type]
                 raise DatasetError(f"task {self.task.name!r}: {what}() is empty")
