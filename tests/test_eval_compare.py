@@ -99,3 +99,87 @@ def test_refiner_effect_rejects_rows_over_different_pairs():
     ref.pairs = ref.pairs[:-1]
     with pytest.raises(ValueError, match="different pairs"):
         refiner_effect([base, ref], T_gt)
+
+
+def test_repeated_runs_average_the_effect_of_each_run():
+    """repeated_runs == the per-run refiner_effect records (computed here from rows built by hand)
+    averaged over the runs; rows without reruns (RANSAC) stay out."""
+    from epidiff.eval.compare import repeated_runs, repeats_markdown
+    from epidiff.eval.pipeline import n_runs, rerun_results
+
+    T_gt = _gt(n=12, seed=1)
+    okb = [[True] * 11, [True, False] * 5 + [True], [False] + [True] * 10]
+    okr = [[True] * 11, [True] * 11, [True] * 10 + [False]]
+    runs_b = [_row("Sparse Epi Matcher + MAGSAC", T_gt, okb[k], seed=10 + k) for k in range(3)]
+    runs_r = [_row("Sparse Epi Matcher + DDPM + MAGSAC", T_gt, okr[k], seed=20 + k) for k in range(3)]
+    ransac = _row("Sparse Epi Matcher + RANSAC", T_gt, okb[0], seed=5)
+    ransac_r = _row("Sparse Epi Matcher + DDPM + RANSAC", T_gt, okr[0], seed=6)
+    for rows in (runs_b, runs_r):
+        for r in rows:
+            r.row = r.summarise(invert_T(T_gt[0]) @ T_gt)
+    base, ref = runs_b[0], runs_r[0]
+    base.reruns = [r.pairs for r in runs_b[1:]]
+    ref.reruns = [r.pairs for r in runs_r[1:]]
+    results = [ransac, base, ransac_r, ref]
+    assert n_runs(results) == 3 and n_runs([ransac]) == 1
+    assert rerun_results(results, 2, T_gt)[0] is ransac
+    np.testing.assert_allclose(rerun_results(results, 2, T_gt)[1].T_w_c, runs_b[2].T_w_c)
+
+    rep = repeated_runs(results, T_gt)
+    assert rep["runs"] == 3 and set(rep["rows"]) == {base.spec.name, ref.spec.name}
+    assert rep["rows"][base.spec.name]["failures"] == [0, 5, 1]
+    (rec,) = rep["refiner_effect"]["DDPM"]  # the RANSAC pair has no repeated row
+    per_run = [refiner_effect([b, r], T_gt, "DDPM")[0] for b, r in zip(runs_b, runs_r)]
+    for key in ("RRE_deg", "RRE_common_deg", "RRE_all_deg", "RTE_all_m", "failures"):
+        np.testing.assert_allclose(rec[key], np.mean([p[key] for p in per_run], axis=0), atol=1e-12)
+    assert rec["refined_lower"]["RRE_all_deg"] == sum(p["RRE_all_deg"][1] < p["RRE_all_deg"][0] for p in per_run)
+    assert rec["runs"] == 3
+    md = repeats_markdown(rep)
+    assert "over 3 runs" in md and base.spec.name in md and "| 2.0 -> 0.3 |" in md  # mean failures
+    assert repeated_runs([ransac, ransac_r], T_gt) is None and repeats_markdown(None) == ""
+    with pytest.raises(ValueError, match="run 3"):
+        rerun_results(results, 3, T_gt)
+
+
+def test_pipeline_redraws_only_the_estimators_that_cannot_be_seeded():
+    """evaluate_sequence with repeats=3: a deterministic=False estimator is called 3 times per
+    pair on the same correspondences (run 0 in the table), a seeded one once."""
+    from epidiff.errors import ConfigError
+    from epidiff.estimators import EstimatorResult
+    from epidiff.eval.pipeline import EvalConfig, evaluate_sequence
+    from epidiff.matchers.base import Correspondences
+
+    T_gt = _gt(n=5, seed=2)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    seq = type("Seq", (), {"T_w_c": T_gt, "K": K, "name": "fake", "root": "fake", "__len__": lambda s: 5,
+                           "load_left": lambda s, k: np.zeros((8, 8), np.uint8),
+                           "T_i_j": lambda s, i, j: invert_T(T_gt[i]) @ T_gt[j]})()
+    rng = np.random.default_rng(0)
+    x = rng.uniform(50, 400, (20, 2))
+
+    class Matcher:
+        def match(self, a, b):
+            return Correspondences(x0=x, x1=x + 3.0, scores=np.ones(len(x)))
+
+    class Est:
+        def __init__(self, deterministic):
+            self.deterministic, self.calls, self.seen = deterministic, 0, []
+
+        def estimate(self, x0, x1, K):
+            self.calls += 1
+            self.seen.append(x0.copy())
+            return EstimatorResult(E=np.eye(3), R=_rot([0, 1, 0], self.calls), t=np.array([0, 0, 1.0]),
+                                   inliers=np.ones(len(x0), bool), ok=True, status="ok")
+
+    ests = {"MAGSAC": Est(False), "RANSAC": Est(True)}
+    rows = ["SIFT + MAGSAC", "SIFT + RANSAC"]
+    res = evaluate_sequence(seq, rows, lambda n: Matcher(), lambda n: None, ests.__getitem__, None,
+                            EvalConfig(scale="oracle", repeats=3, progress=False))
+    assert ests["MAGSAC"].calls == 3 * 4 and ests["RANSAC"].calls == 4
+    assert all(np.array_equal(s, x) for s in ests["MAGSAC"].seen)
+    assert len(res[0].reruns) == 2 and all(len(r) == 4 for r in res[0].reruns) and res[1].reruns == []
+    # each draw differs (the fake rotates by its call count), run 0 is the table's
+    assert res[0].pairs[0].rre_deg != res[0].reruns[0][0].rre_deg
+    assert res[0].row["RRE_deg"] == np.mean([p.rre_deg for p in res[0].pairs])
+    with pytest.raises(ConfigError, match="repeats"):
+        EvalConfig(repeats=0)

@@ -57,7 +57,7 @@ def test_eval_kitti_on_real_excerpt_meets_spec_reference(kitti_root, tmp_path):
         str(ROOT / "notebooks" / "05_eval_kitti.ipynb"), str(tmp_path / "05.ipynb"), cwd=str(ROOT),
         parameters=dict(out_dir=str(out), kitti_root=str(kitti_root), seq=6, n_frames=51, scale="oracle",
                         methods="SIFT + RANSAC;SIFT + MAGSAC;SIFT + MAGSAC++", table_out=str(out / "table1"),
-                        depth_cache=str(tmp_path / "cache")),
+                        depth_cache=str(tmp_path / "cache"), repeats=2),
         progress_bar=False, kernel_name="python3")
     m = json.loads((out / "metrics.json").read_text())
     rows = {r["method"]: r for r in m["table"]}
@@ -68,3 +68,8 @@ def test_eval_kitti_on_real_excerpt_meets_spec_reference(kitti_root, tmp_path):
     assert ref["Sampson_gt_px2"] < 1.0
     # three different estimators give three different results
     assert len({round(r["RRE_deg"], 9) for r in rows.values()}) == 3
+    # only pymagsac's MAGSAC (no seed) is drawn again; its first run is the table row
+    rep = m["repeats"]
+    assert rep["runs"] == 2 and set(rep["rows"]) == {"SIFT + MAGSAC"}
+    assert rep["rows"]["SIFT + MAGSAC"]["RRE_deg"][0] == rows["SIFT + MAGSAC"]["RRE_deg"]
+    assert rep["rows"]["SIFT + MAGSAC"]["failures"] == [0, 0] and max(rep["rows"]["SIFT + MAGSAC"]["RRE_deg"]) < 0.1

@@ -9,3 +9,4 @@ dfm_ckpt: outputs/ci/04_train_graph_svd/dfm.pt
 depth_cache: outputs/ci/cache/sgbm
 sgbm_num_disparities: 64
 table_out: outputs/ci/05_eval_kitti/table1_kitti
+repeats: 2

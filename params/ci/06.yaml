@@ -7,3 +7,4 @@ graph_ckpt: outputs/ci/04_train_graph_svd/graph.pt
 dsac_ckpt: outputs/ci/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/ci/04_train_graph_svd/dfm.pt
 table_out: outputs/ci/06_eval_tartanair/table2_tartanair
+repeats: 2

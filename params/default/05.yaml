@@ -5,3 +5,4 @@ n_frames: 100
 scale: stereo
 methods: all
 table_out: figures/table1_kitti
+repeats: 5

@@ -7,3 +7,4 @@ n_frames: 100
 scale: stereo
 methods: all
 table_out: figures/table2_tartanair
+repeats: 5

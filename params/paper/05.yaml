@@ -11,3 +11,4 @@ dsac_ckpt: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
 depth_cache: outputs/paper/cache/sgbm
 table_out: figures/paper_profile/table1_kitti
+repeats: 5

@@ -390,6 +390,7 @@ class MagsacEstimator:
 
     name = "MAGSAC"
     config_cls = MagsacConfig
+    deterministic = False  #: pymagsac seeds its sampler from std::random_device (no seed parameter)
 
     def __init__(self, cfg: MagsacConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, MagsacConfig, "MagsacEstimator")

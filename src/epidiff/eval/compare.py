@@ -12,6 +12,11 @@ two rows of one estimator on the same pairs, three ways:
 
 plus failures and ATE. Numbers are computed from the :class:`~epidiff.eval.pipeline.RowResult`
 objects of one run; nothing is re-estimated.
+
+An estimator that cannot be seeded (pymagsac's MAGSAC) gives another table row on every run of
+the same correspondences. With ``EvalConfig.repeats = R`` the pipeline draws it R times per pair;
+:func:`repeated_runs` then reports each such row per run and the refiner effect averaged over the
+R runs, the expectation the comparison is about.
 """
 
 from __future__ import annotations
@@ -21,11 +26,12 @@ from typing import Sequence
 import numpy as np
 
 from ..geometry.se3 import invert_T, relative_pose
-from .methods import MethodSpec
+from .methods import REFINERS, MethodSpec
 from .metrics import rre_deg, rte_m
-from .pipeline import RowResult, gt_relative
+from .pipeline import RowResult, gt_relative, n_runs, rerun_results
 
-__all__ = ["trajectory_relative_errors", "refiner_effect", "refiner_effect_markdown"]
+__all__ = ["trajectory_relative_errors", "refiner_effect", "refiner_effect_markdown", "repeated_runs",
+           "repeats_markdown"]
 
 
 def trajectory_relative_errors(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -99,6 +105,57 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
     return out
 
 
+def _finite(v) -> float | None:
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
+def _mean_over_runs(records: Sequence[dict]) -> dict:
+    """One :func:`refiner_effect` record per run of the same rows -> their mean (metrics ``[base,
+    refined]`` averaged over the runs where defined), with ``runs`` and ``refined_lower``: in how
+    many runs the refined row's all-pairs RRE / RTE was below the unrefined one's."""
+    out = dict(records[0]) | {"runs": len(records)}
+    for key, v in records[0].items():
+        if isinstance(v, list):
+            cols = np.array([[np.nan if x is None else x for x in r[key]] for r in records], float)
+            out[key] = [_mean(cols[:, 0]), _mean(cols[:, 1])]
+    out["common_pairs"] = float(np.mean([r["common_pairs"] for r in records]))
+    out["refined_lower"] = {
+        key: int(sum(r[key][0] is not None and r[key][1] is not None and r[key][1] < r[key][0] for r in records))
+        for key in ("RRE_all_deg", "RTE_all_m")}
+    return out
+
+
+def repeated_runs(results: Sequence[RowResult], T_gt: np.ndarray) -> dict | None:
+    """Every repeated (non-deterministic) row per run, and the refiner effect over the runs.
+
+    Args:
+        results: the rows of one :func:`~epidiff.eval.pipeline.evaluate_sequence` call with
+            ``EvalConfig.repeats > 1``.
+        T_gt: ``(N, 4, 4)`` ground-truth poses of the evaluated frames (any origin).
+
+    Returns:
+        None when nothing was repeated; else ``{"runs": R, "rows": {row: {"RRE_deg", "RTE_m",
+        "ATE_m", "failures": [one value per run]}}, "refiner_effect": {refiner: [records]}}`` where
+        each record is the mean over the R runs of the :func:`refiner_effect` record of a row pair
+        with a repeated row in it (plus ``runs`` and ``refined_lower``).
+    """
+    n = n_runs(results)
+    if n == 1:
+        return None
+    runs = [rerun_results(results, k, T_gt) for k in range(n)]
+    repeated = {r.spec.name for r in results if r.reruns}
+    rows = {r.spec.name: {key: [_finite(run[idx].row[key]) for run in runs]
+                          for key in ("RRE_deg", "RTE_m", "ATE_m", "failures")}
+            for idx, r in enumerate(results) if r.reruns}
+    effect = {}
+    for ref in REFINERS:
+        per_run = [[rec for rec in refiner_effect(run, T_gt, ref) if {rec["base"], rec["refined"]} & repeated]
+                   for run in runs]
+        if per_run[0]:
+            effect[ref] = [_mean_over_runs([recs[k] for recs in per_run]) for k in range(len(per_run[0]))]
+    return {"runs": n, "rows": rows, "refiner_effect": effect}
+
+
 def _pair(v: list, digits: int) -> str:
     f = lambda x: "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"  # noqa: E731
     return f"{f(v[0])} -> {f(v[1])}"
@@ -112,7 +169,30 @@ def refiner_effect_markdown(records: Sequence[dict]) -> str:
     for r in records:
         f = r["failures"]
         lines.append(
-            f"| {r['estimator']} | {f[0]} -> {f[1]} | {_pair(r['RRE_deg'], 3)} | {_pair(r['RRE_common_deg'], 3)} "
+            f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r['RRE_deg'], 3)} | {_pair(r['RRE_common_deg'], 3)} "
             f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r['RTE_m'], 3)} | {_pair(r['RTE_common_m'], 3)} "
-            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']} / {r['pairs']} |")
+            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |")
+    return "\n".join(lines)
+
+
+def repeats_markdown(rep: dict | None) -> str:
+    """Markdown of :func:`repeated_runs`: each repeated row over the runs (mean, min .. max), then
+    the refiner effect averaged over them ("" when nothing was repeated)."""
+    if not rep:
+        return ""
+
+    def stat(v: list, digits: int) -> str:
+        x = np.array([np.nan if a is None else a for a in v], float)
+        x = x[np.isfinite(x)]
+        return "-" if not len(x) else f"{x.mean():.{digits}f} ({x.min():.{digits}f} .. {x.max():.{digits}f})"
+
+    n = rep["runs"]
+    lines = [f"Rows of an estimator that cannot be seeded, over {n} runs on the same correspondences: "
+             "mean (min .. max).", "", "| row | RRE (deg) | RTE (m) | ATE (m) | failures |", "|---|---|---|---|---|"]
+    lines += [f"| {name} | {stat(v['RRE_deg'], 3)} | {stat(v['RTE_m'], 3)} | {stat(v['ATE_m'], 2)} "
+              f"| {stat(v['failures'], 1)} |" for name, v in rep["rows"].items()]
+    for ref, recs in rep["refiner_effect"].items():
+        lower = "; ".join(f"{r['estimator']}: RRE all lower in {r['refined_lower']['RRE_all_deg']} / {n}, "
+                          f"RTE all lower in {r['refined_lower']['RTE_all_m']} / {n} runs" for r in recs)
+        lines += ["", f"{ref} vs no refiner, mean over the {n} runs ({lower}):", "", refiner_effect_markdown(recs)]
     return "\n".join(lines)

@@ -43,6 +43,14 @@ class EvalConfig:
     min_depth_m: float = 0.5  #: lifted points nearer than this are ignored for the stereo scale
     max_depth_m: float = 80.0  #: and farther than this
     progress: bool = True  #: tqdm progress bars
+    #: runs per pair of every estimator that is not deterministic (``deterministic = False``:
+    #: pymagsac's MAGSAC, which cannot be seeded); the table keeps run 0,
+    #: :attr:`RowResult.reruns` holds the others (:func:`rerun_results`)
+    repeats: int = 1
+
+    def __post_init__(self) -> None:
+        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or self.repeats < 1:
+            raise ConfigError(f"EvalConfig.repeats: expected an integer >= 1, got {self.repeats!r}")
 
 
 @dataclass
@@ -72,6 +80,8 @@ class RowResult:
     T_w_c: np.ndarray | None = None  #: accumulated trajectory (N, 4, 4), starts at identity
     seconds: float = 0.0  #: matching (+ refinement) and estimation time, as if the row ran alone
     row: dict | None = None  #: the metrics.json table row, set by :func:`evaluate_sequence`
+    #: runs 1 .. repeats - 1 of a non-deterministic estimator, each over every pair (else empty)
+    reruns: list[list[PairRecord]] = field(default_factory=list)
 
     def summarise(self, T_gt: np.ndarray) -> dict:
         """The metrics.json table row (SPEC section 7); ``T_gt`` starts at identity."""
@@ -141,6 +151,9 @@ def evaluate_sequence(
     refiners = {s.refiner: build_refiner(s.refiner) for s in specs if s.refiner}
     estimators = {s.estimator: build_estimator(s.estimator) for s in specs}
     results = [RowResult(s) for s in specs]
+    for res in results:
+        if not getattr(estimators[res.spec.estimator], "deterministic", True):
+            res.reruns = [[] for _ in range(cfg.repeats - 1)]
     # depth of frame i is needed only for the stereo scale and by estimators that lift points;
     # otherwise (oracle scale, classical rows) no SGBM runs at all
     needs_depth = depth is not None and (
@@ -180,11 +193,41 @@ def evaluate_sequence(
             t0 = time.perf_counter()
             res.pairs.append(_estimate_pair(estimators[s.estimator], corr, K, i, j, T_i_j_gt, F_gt, depth_i, cfg))
             res.seconds += t_corr + time.perf_counter() - t0
+            for run in res.reruns:  # same correspondences, another draw of the estimator (not timed)
+                run.append(_estimate_pair(estimators[s.estimator], corr, K, i, j, T_i_j_gt, F_gt, depth_i, cfg))
     T_gt_rel = gt_relative(T_gt)
     for res in results:
-        res.T_w_c = metrics.accumulate_trajectory(_relative_poses(res.pairs))
-        res.row = res.summarise(T_gt_rel)
+        _finish(res, T_gt_rel)
     return results
+
+
+def _finish(res: RowResult, T_gt_rel: np.ndarray) -> RowResult:
+    res.T_w_c = metrics.accumulate_trajectory(_relative_poses(res.pairs))
+    res.row = res.summarise(T_gt_rel)
+    return res
+
+
+def n_runs(results: Sequence[RowResult]) -> int:
+    """Runs the rows of one :func:`evaluate_sequence` call hold (1 when nothing was repeated)."""
+    return 1 + max((len(r.reruns) for r in results), default=0)
+
+
+def rerun_results(results: Sequence[RowResult], run: int, T_gt: np.ndarray) -> list[RowResult]:
+    """The rows as run ``run`` (0 .. :func:`n_runs` - 1) saw them: each repeated row replaced by a
+    row over its ``run``-th draw (trajectory and summary computed from it), the others unchanged.
+
+    Args:
+        results: the rows of one :func:`evaluate_sequence` call.
+        run: 0 returns ``results`` as they are.
+        T_gt: ``(N, 4, 4)`` ground-truth poses of the evaluated frames (any origin).
+    """
+    if not 0 <= run < n_runs(results):
+        raise ValueError(f"rerun_results: run {run} outside 0 .. {n_runs(results) - 1}")
+    if run == 0:
+        return list(results)
+    gt = gt_relative(np.asarray(T_gt, np.float64))
+    return [_finish(RowResult(r.spec, r.reruns[run - 1], seconds=float("nan")), gt) if r.reruns else r
+            for r in results]
 
 
 def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> Correspondences:
@@ -289,4 +332,4 @@ def gt_relative(T_gt: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["EvalConfig", "PairRecord", "RowResult", "evaluate_sequence", "write_trajectories",
-           "per_pair_table", "table_rows", "gt_relative"]
+           "per_pair_table", "table_rows", "gt_relative", "n_runs", "rerun_results"]

@@ -18,7 +18,7 @@ from ..data.types import StereoSequence
 from ..errors import ConfigError
 from ..io.atomic import atomic_save_json
 from . import parts as parts_mod
-from .compare import refiner_effect
+from .compare import refiner_effect, repeated_runs
 from .methods import REFERENCE_ROWS, REFINERS, TABLE_I_ROWS, TABLE_II_ROWS
 from .pipeline import EvalConfig, evaluate_sequence, per_pair_table, table_rows, write_trajectories
 from .tables import read_paper_table, write_table
@@ -86,6 +86,9 @@ def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str]
         "files": {k: str(v) for k, v in table_paths.items()},
         # each "M + DDPM + E" (and "M + Consensus + E") row beside its "M + E" row on the same pairs
         "refiner_effect": {ref: refiner_effect(results, T_gt, ref) for ref in REFINERS},
+        # eval_cfg.repeats > 1: the rows of an estimator that cannot be seeded, per run, and the
+        # refiner effect on them averaged over the runs (None when nothing was repeated)
+        "repeats": repeated_runs(results, T_gt),
     }
     atomic_save_json(out / "metrics.json", metrics)
     metrics["results"] = results

@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..data.kitti import read_kitti_poses
-from ..eval.compare import refiner_effect_markdown
+from ..eval.compare import refiner_effect_markdown, repeats_markdown
 from ..eval.methods import slugify
 from ..io.atomic import atomic_write
 
@@ -156,6 +156,8 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
                           "successful pairs, as in the table; common: the pairs both rows solved; all: every pair, "
                           "a failure scored with the motion its trajectory repeats there):", "",
                           refiner_effect_markdown(recs), ""]
+        if m.get("repeats"):
+            lines += [repeats_markdown(m["repeats"]), ""]
     lines += ["## Training", ""]
     for key in ("02", "03", "04"):
         m = metrics.get(key)
