@@ -11,7 +11,8 @@ import numpy as np
 
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed Python, NumPy, torch (CPU and CUDA) and OpenCV (whose RNG drives its RANSAC-type
-    estimators; pymagsac has no seed and stays slightly non-deterministic).
+    estimators; pymagsac has no seed: its MAGSAC is marked ``deterministic = False`` and the
+    evaluation can draw it several times, ``EvalConfig.repeats``).
 
     Returns:
         A fresh ``np.random.Generator`` seeded with ``seed`` for the caller's own draws.
