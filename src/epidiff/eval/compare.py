@@ -167,9 +167,10 @@ def refiner_effect_markdown(records: Sequence[dict]) -> str:
             "| RTE common (m) | RTE all (m) | ATE (m) | common pairs |")
     lines = [head, "|" + "---|" * 10]
     for r in records:
-        f = r["failures"]
+        f = r["failures"]  # counts, or their mean over runs (repeats)
         lines.append(
-            f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r['RRE_deg'], 3)} | {_pair(r['RRE_common_deg'], 3)} "
+            f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r['RRE_deg'], 3)} "
+            f"| {_pair(r['RRE_common_deg'], 3)} "
             f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r['RTE_m'], 3)} | {_pair(r['RTE_common_m'], 3)} "
             f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |")
     return "\n".join(lines)
