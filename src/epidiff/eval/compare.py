@@ -54,6 +54,10 @@ def trajectory_relative_errors(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.
     return rre_deg(P_est[:, :3, :3], P_gt[:, :3, :3]), rte_m(P_est[:, :3, 3], P_gt[:, :3, 3])
 
 
+def _finite(v) -> float | None:
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
 def _mean(x: np.ndarray) -> float | None:
     x = x[np.isfinite(x)]
     return float(x.mean()) if len(x) else None
@@ -99,14 +103,9 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
         errs = [trajectory_relative_errors(gt, row.T_w_c) for row in (base, r)]
         rec["RRE_all_deg"] = [_mean(e[0]) for e in errs]
         rec["RTE_all_m"] = [_mean(e[1]) for e in errs]
-        ate = [(row.row or {}).get("ATE_m") for row in (base, r)]
-        rec["ATE_m"] = [float(a) if a is not None and np.isfinite(a) else None for a in ate]  # NaN: not alignable
+        rec["ATE_m"] = [_finite((row.row or {}).get("ATE_m")) for row in (base, r)]  # NaN: not alignable
         out.append(rec)
     return out
-
-
-def _finite(v) -> float | None:
-    return float(v) if v is not None and np.isfinite(v) else None
 
 
 def _mean_over_runs(records: Sequence[dict]) -> dict:
