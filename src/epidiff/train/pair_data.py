@@ -36,6 +36,7 @@ from torch.utils.data import Dataset
 from ..config import from_dict
 from ..data.kitti import load_kitti_sequence, normalize_seq_id
 from ..data.pairs import PairIndex, sample_pairs
+from ..data.ranges import apply_frame_range, parse_frame_range
 from ..data.resize import resize_image_and_K
 from ..data.tartanair import load_tartanair_trajectory
 from ..data.types import StereoSequence
@@ -70,6 +71,9 @@ class RootSpec:
         env, difficulty, traj: TartanAir: the trajectory below ``root``; all ``None`` when
             ``root`` is itself a trajectory folder (holding ``image_left/``).
         n_frames: keep the first ``n_frames`` frames of every sequence (``None``: all).
+        frames: frame range ``"start:stop"`` / ``[start, stop]`` of every sequence, applied after
+            ``n_frames`` (:mod:`epidiff.data.ranges`; ``None``: all), e.g. the training frames of
+            a sequence whose other frames are test frames.
         depth: ``"auto"``, ``"dataset"``, ``"sgbm"`` or ``"none"`` (module docstring).
         depth_cache: ``"sgbm"``: cache folder root of the SGBM depth (``None``: no cache).
         sgbm: ``"sgbm"``: :class:`epidiff.geometry.stereo.SGBMConfig` fields.
@@ -82,6 +86,7 @@ class RootSpec:
     difficulty: str | None = None
     traj: str | None = None
     n_frames: int | None = None
+    frames: Any = None
     depth: str = "auto"
     depth_cache: str | None = None
     sgbm: Mapping[str, Any] = field(default_factory=dict)
@@ -108,12 +113,15 @@ class RootSpec:
         if self.n_frames is not None and (isinstance(self.n_frames, bool) or not isinstance(self.n_frames, int)
                                           or self.n_frames < 2):
             raise ConfigError(f"RootSpec.n_frames: expected None or an integer >= 2, got {self.n_frames!r}")
+        r = parse_frame_range(self.frames, "RootSpec.frames")
+        object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
         if not isinstance(self.sgbm, Mapping):
             raise ConfigError(f"RootSpec.sgbm: expected a mapping of SGBMConfig fields, got {self.sgbm!r}")
 
 
 def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str = "auto",
-              depth_cache: str | None = None, n_frames: int | None = None) -> dict[str, Any]:
+              depth_cache: str | None = None, n_frames: int | None = None,
+              frames: Any = None) -> dict[str, Any]:
     """A :class:`RootSpec` mapping from notebook-style scalars (checked, JSON-able).
 
     Args:
@@ -121,8 +129,8 @@ def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str
         root: the folder.
         seqs: KITTI / render: sequence ids separated by ``;`` (or a list); ``""``: 00-08 present.
             TartanAir: ``""`` when ``root`` is a trajectory folder, else ``"env/difficulty/traj"``.
-        depth, depth_cache, n_frames: as in :class:`RootSpec` (``depth_cache`` is kept only for
-            ``depth="sgbm"``; ``n_frames`` 0 or -1: all).
+        depth, depth_cache, n_frames, frames: as in :class:`RootSpec` (``depth_cache`` is kept
+            only for ``depth="sgbm"``; ``n_frames`` 0 or -1: all; ``frames`` ``""``: all).
 
     Returns:
         A dict of :class:`RootSpec` fields.
@@ -132,6 +140,9 @@ def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str
         d["depth_cache"] = str(depth_cache)
     if n_frames not in (None, 0, -1):
         d["n_frames"] = int(n_frames)  # type: ignore[arg-type]
+    r = parse_frame_range(frames, "frames")
+    if r is not None:
+        d["frames"] = [r[0], r[1]]
     items = [str(s).strip() for s in (seqs.split(";") if isinstance(seqs, str) else seqs) if str(s).strip()]
     if layout == "tartanair":
         if len(items) > 1:
@@ -207,6 +218,7 @@ def load_root_sequences(spec: RootSpec | Mapping[str, Any]) -> tuple[list[Stereo
             if spec.layout == "render" and not has_d:
                 raise DatasetError(f"{root / 'sequences' / s}: layout 'render' needs the rendered depth_0/ folder")
             seqs.append(load_kitti_sequence(root, s, n_frames=spec.n_frames, depth=want_depth and has_d))
+    seqs = [apply_frame_range(seq, spec.frames, "RootSpec.frames") for seq in seqs]
     for seq in seqs:
         if seq.T_w_c is None:
             raise DatasetError(f"{seq.root}: sequence {seq.name!r} has no ground-truth poses; training needs them")

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from epidiff.data.ranges import apply_frame_range, parse_frame_range
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
 from epidiff.geometry.se3 import point_transform, so3_exp
@@ -71,6 +72,9 @@ class MatchedPairsConfig:
         refiner_ckpt: ``"ddpm"`` checkpoint; when set the matches are realigned by the DDPM
             refiner before caching (module docstring); None = raw matches.
         match_cache: folder of the match cache (module docstring); None = no cache.
+        frames: frame range ``"start:stop"`` / ``[start, stop]`` of every training sequence
+            (:mod:`epidiff.data.ranges`; None = all), e.g. the frames of a trajectory that are
+            not its test frames.
         max_baseline: B of the pair index; stride: anchor stride; max_pairs: cap on pairs (a
             seeded random subset), None = all.
         max_corr: correspondences kept per pair (top by score); min_corr: pairs with fewer are
@@ -96,6 +100,7 @@ class MatchedPairsConfig:
     matcher_ckpt: str | None = None
     refiner_ckpt: str | None = None
     match_cache: str | None = None
+    frames: Any = None
     max_baseline: int = 3
     stride: int = 1
     max_pairs: int | None = 400
@@ -117,6 +122,8 @@ class MatchedPairsConfig:
             raise ConfigError(f"{lab} refiner_ckpt: expected None or a checkpoint path, got {self.refiner_ckpt!r}")
         if self.match_cache is not None and (not isinstance(self.match_cache, str) or not self.match_cache):
             raise ConfigError(f"{lab} match_cache: expected None or a folder path, got {self.match_cache!r}")
+        r = parse_frame_range(self.frames, f"{lab} frames")
+        object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
         for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -191,8 +198,9 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     from epidiff.data.tartanair import load_tartanair_trajectory
 
     root = Path(cfg.root)  # type: ignore[arg-type]
+    frames = (lambda s: apply_frame_range(s, cfg.frames, f"{cfg.label} frames"))
     if cfg.data == "tartanair":
-        s = load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj)
+        s = frames(load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj))
         return [(s, DepthProvider(s, "dataset"))]
     if cfg.data == "render" and (root / "kitti" / "sequences").is_dir():
         root = root / "kitti"
@@ -203,10 +211,10 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     out = []
     for sid in ids:
         if cfg.data == "render":
-            s = load_kitti_sequence(root, sid, depth=True)
+            s = frames(load_kitti_sequence(root, sid, depth=True))
             out.append((s, DepthProvider(s, "dataset")))
         else:
-            s = load_kitti_sequence(root, sid)
+            s = frames(load_kitti_sequence(root, sid))
             cache = depth_cache_dir(depth_cache, s) if depth_cache else None
             out.append((s, DepthProvider(s, "sgbm", cache_dir=cache)))
     return out
@@ -369,8 +377,9 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         else:
             from epidiff.data.prep import training_sequences
 
-            sequences = [(s, None) for s in training_sequences(cfg.data, cfg.root, env=cfg.env,
-                                                                 difficulty=cfg.difficulty, traj=cfg.traj)]
+            sequences = [(apply_frame_range(s, cfg.frames, f"{cfg.label} frames"), None)
+                         for s in training_sequences(cfg.data, cfg.root, env=cfg.env,
+                                                     difficulty=cfg.difficulty, traj=cfg.traj)]
     index = build_pair_index([len(s) for s, _ in sequences], cfg.max_baseline, cfg.stride)
     if cfg.max_pairs is not None and len(index) > cfg.max_pairs:
         rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
