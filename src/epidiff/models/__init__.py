@@ -1,7 +1,12 @@
-"""Learned models of the three stages (SPEC 3): Stage 1 is the Sparse Epipolar Matcher."""
+"""Learned models of the three stages (SPEC 3): Stage 1 is the Sparse Epipolar Matcher.
+
+:mod:`epidiff.models.registry` names every trained network and rebuilds one from its
+checkpoint (:func:`load_model`) without the training code.
+"""
 
 from .matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 from .matcher_loss import SparseEpiMatcherLoss, SparseEpiMatcherLossConfig
+from .registry import MODELS, LoadedModel, ModelSpec, describe_model, known_models, load_model, rebuild_model
 from .resnet import ResNet34, load_torchvision_weights
 
 __all__ = [
@@ -11,4 +16,11 @@ __all__ = [
     "SparseEpiMatcherConfig",
     "SparseEpiMatcherLoss",
     "SparseEpiMatcherLossConfig",
+    "MODELS",
+    "ModelSpec",
+    "LoadedModel",
+    "known_models",
+    "describe_model",
+    "load_model",
+    "rebuild_model",
 ]

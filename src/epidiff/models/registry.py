@@ -1,0 +1,254 @@
+"""Every network the suite trains, by name, and :func:`load_model` to rebuild one from a checkpoint.
+
+:data:`MODELS` maps a model name to its configuration dataclass and module class; it is a
+literal of this module, so a name read from a file is only ever looked up, never imported.
+
+A checkpoint is a ``torch.save`` dict read with ``weights_only=True`` (tensors and plain values
+only, no pickled code). :func:`load_model` reads two kinds:
+
+- ``{"model_name": str, "model_config": dict, "model": state_dict, ...}``: what the trainer of
+  :mod:`epidiff.train` writes (next to its own keys), or any file holding those three keys.
+- A training checkpoint without ``model_name`` (written before the trainer stored it): its
+  ``task`` names one of the tasks of :data:`LEGACY_TASKS`, whose ``task_params`` give the
+  configuration as that task builds it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import torch
+
+from ..config import from_dict, to_dict
+from ..errors import CheckpointError, ConfigError
+from .ddpm import DDPMConfig, KeypointDiffusion
+from .dfm import DeepFundamentalMatrix, DFMConfig
+from .dsac import DSAC, DSACConfig
+from .graph_svd import GraphDiffSVD, GraphSVDConfig
+from .matcher import SparseEpiMatcher, SparseEpiMatcherConfig
+
+__all__ = ["ModelSpec", "MODELS", "LEGACY_TASKS", "TRAIN_CHECKPOINT_FORMAT", "LoadedModel", "known_models",
+           "describe_model", "rebuild_model", "load_model"]
+
+#: ``format`` of the checkpoints written by :mod:`epidiff.train` (its version 1 is read here).
+TRAIN_CHECKPOINT_FORMAT = "epidiff-train-checkpoint"
+_TRAIN_CHECKPOINT_VERSIONS = (1,)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One registered network.
+
+    Attributes:
+        name: the model name stored in checkpoints.
+        config_cls: its frozen configuration dataclass.
+        model_cls: the ``nn.Module`` built as ``model_cls(config)``.
+        missing_defaults: values of configuration fields a stored configuration may lack
+            because it predates them (the behaviour it was trained with).
+        on_load: fields forced when the weights come from a checkpoint (e.g. no pretrained
+            trunk file to read).
+    """
+
+    name: str
+    config_cls: type
+    model_cls: type
+    missing_defaults: Mapping[str, Any] = field(default_factory=dict)
+    on_load: Mapping[str, Any] = field(default_factory=dict)
+
+
+MODELS: Mapping[str, ModelSpec] = MappingProxyType({
+    "sparse_epi_matcher": ModelSpec("sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher,
+                                    on_load={"resnet_weights": None}),
+    # no "prior": the plain process ("zero"); no "consensus_model": the fundamental matrix ("F")
+    "ddpm": ModelSpec("ddpm", DDPMConfig, KeypointDiffusion,
+                      missing_defaults={"prior": "zero", "consensus_model": "F"}),
+    "graph_diff_svd": ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
+    "dsac": ModelSpec("dsac", DSACConfig, DSAC),
+    "dfm": ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
+})
+
+
+def _task_model(params: Mapping[str, Any]) -> dict[str, Any]:
+    return dict(params.get("model") or {})
+
+
+def _matcher_task_model(params: Mapping[str, Any]) -> dict[str, Any]:
+    cfg = _task_model(params)
+    if params.get("image_hw") is not None:
+        cfg["image_hw"] = params["image_hw"]
+    return cfg
+
+
+#: Training tasks of checkpoints without ``model_name``: task name -> (model name, function of
+#: the stored ``task_params`` giving the model configuration as the task builds it).
+LEGACY_TASKS: Mapping[str, tuple[str, Callable[[Mapping[str, Any]], dict[str, Any]]]] = MappingProxyType({
+    "matcher": ("sparse_epi_matcher", _matcher_task_model),
+    "ddpm": ("ddpm", _task_model),
+    "graph": ("graph_diff_svd", _task_model),
+    "dsac": ("dsac", _task_model),
+    "dfm": ("dfm", _task_model),
+})
+
+
+def known_models() -> list[str]:
+    """The registered model names, sorted."""
+    return sorted(MODELS)
+
+
+def describe_model(model: torch.nn.Module) -> tuple[str, dict[str, Any]] | None:
+    """``(model name, JSON-normalised configuration)`` of a registered network, else None.
+
+    The model class must be registered exactly (not a subclass) and the model must carry its
+    configuration as ``model.cfg``.
+    """
+    for spec in MODELS.values():
+        if type(model) is spec.model_cls and isinstance(getattr(model, "cfg", None), spec.config_cls):
+            return spec.name, json.loads(json.dumps(to_dict(model.cfg)))
+    return None
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """What :func:`load_model` returns.
+
+    Attributes:
+        model: the network, on the requested device, in ``eval()`` mode.
+        config: its configuration (an instance of ``MODELS[name].config_cls``).
+        name: its model name.
+        path: the checkpoint it came from.
+    """
+
+    model: torch.nn.Module
+    config: Any
+    name: str
+    path: Path
+
+
+def _expected(expect: str | tuple[str, ...] | list[str] | None) -> tuple[str, ...] | None:
+    if expect is None:
+        return None
+    names = (expect,) if isinstance(expect, str) else tuple(expect)
+    unknown = [n for n in names if n not in MODELS]
+    if unknown or not names:
+        raise ConfigError(f"load_model: expect={expect!r} names no known model; known: {known_models()}")
+    return names
+
+
+def _identify(ckpt: Mapping[str, Any], path: Path) -> tuple[str, dict[str, Any], str]:
+    """``(model name, stored configuration, description of what the file holds)``."""
+    if "model_name" in ckpt:
+        name, cfg = ckpt["model_name"], ckpt.get("model_config")
+        if not isinstance(name, str) or name not in MODELS:
+            raise CheckpointError(f"{path}: holds model {name!r}, which is not a known model; "
+                                  f"known: {known_models()}")
+        if not isinstance(cfg, Mapping):
+            raise CheckpointError(f"{path}: 'model_config' must be a dict of {MODELS[name].config_cls.__name__} "
+                                  f"fields, got {type(cfg).__name__}")
+        return name, dict(cfg), f"a {name!r} model"
+    if ckpt.get("format") == TRAIN_CHECKPOINT_FORMAT:
+        task, params = ckpt.get("task"), ckpt.get("task_params")
+        if not isinstance(task, str) or task not in LEGACY_TASKS:
+            raise CheckpointError(f"{path}: holds task {task!r} and no model name; that task names no known "
+                                  f"model (tasks: {sorted(LEGACY_TASKS)}; models: {known_models()})")
+        if not isinstance(params, Mapping):
+            raise CheckpointError(f"{path}: 'task_params' must be a dict, got {type(params).__name__}")
+        name, to_config = LEGACY_TASKS[task]
+        try:
+            cfg = to_config(params)
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise CheckpointError(f"{path}: task {task!r} parameters give no {name!r} configuration ({exc})") from exc
+        return name, cfg, f"a {name!r} model (task {task!r})"
+    raise CheckpointError(f"{path}: holds no model name (expected an epidiff training checkpoint or a dict with "
+                          f"'model_name', 'model_config' and 'model'; got keys {sorted(map(str, ckpt))})")
+
+
+def rebuild_model(
+    ckpt: Mapping[str, Any],
+    path: str | os.PathLike[str],
+    device: str | torch.device = "cpu",
+    expect: str | tuple[str, ...] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> LoadedModel:
+    """Rebuild the network of an already read checkpoint dict (see :func:`load_model`).
+
+    Args:
+        ckpt: the dict ``torch.load(path, weights_only=True)`` gave.
+        path: the file it came from (named in every error).
+        device, expect, overrides: as :func:`load_model`.
+    """
+    p = Path(path)
+    names = _expected(expect)
+    if ckpt.get("format") == TRAIN_CHECKPOINT_FORMAT and ckpt.get("format_version") not in _TRAIN_CHECKPOINT_VERSIONS:
+        raise CheckpointError(f"{p}: format_version {ckpt.get('format_version')!r} is not supported "
+                              f"(this epidiff reads {list(_TRAIN_CHECKPOINT_VERSIONS)})")
+    name, stored, holds = _identify(ckpt, p)
+    if names is not None and name not in names:
+        raise CheckpointError(f"{p}: holds {holds}, expected {' or '.join(map(repr, names))}")
+    state = ckpt.get("model")
+    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{p}: 'model' is not a state_dict of tensors")
+    spec = MODELS[name]
+    try:
+        cfg = from_dict(spec.config_cls, {**spec.missing_defaults, **stored, **spec.on_load})
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{p}: bad {spec.config_cls.__name__} in the checkpoint ({exc})") from exc
+    if overrides:
+        try:
+            cfg = dataclasses.replace(cfg, **{**dict(overrides), **spec.on_load})
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{p}: bad override of {spec.config_cls.__name__} ({exc})") from exc
+    model = spec.model_cls(cfg)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{p}: weights do not fit {spec.model_cls.__name__}({name!r}): {exc}") from exc
+    return LoadedModel(model=model.to(torch.device(device)).eval(), config=cfg, name=name, path=p)
+
+
+def load_model(
+    path: str | os.PathLike[str],
+    device: str | torch.device = "cpu",
+    expect: str | tuple[str, ...] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> LoadedModel:
+    """Rebuild a trained network from its checkpoint, strictly.
+
+    The file is read with ``torch.load(..., weights_only=True)``; the model name it stores is
+    looked up in :data:`MODELS` (or, for an older training checkpoint, its task in
+    :data:`LEGACY_TASKS`), the configuration rebuilt from the stored fields and the weights
+    loaded with ``strict=True``.
+
+    Args:
+        path: the checkpoint file.
+        device: where the model goes.
+        expect: a model name, or a tuple of them, the checkpoint must hold.
+        overrides: configuration fields replacing the stored ones (inference-only fields such
+            as a sampling seed; fields that change weight shapes make loading fail).
+
+    Returns:
+        A :class:`LoadedModel` (the model in ``eval()`` mode on ``device``).
+
+    Raises:
+        CheckpointError: naming the file: missing or unreadable, an unknown model or task name
+            (with the known names), not what ``expect`` asks for (what it holds and what was
+            expected), a bad stored configuration, or weights that do not fit.
+        ConfigError: a bad ``expect`` or override.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: checkpoint file not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
+        raise CheckpointError(f"{p}: cannot be read as a checkpoint ({type(exc).__name__}: {exc}); the file is "
+                              "truncated, corrupt or not a torch.save file") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{p}: expected a checkpoint dict, got {type(ckpt).__name__}")
+    return rebuild_model(ckpt, p, device=device, expect=expect, overrides=overrides)
