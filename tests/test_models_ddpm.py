@@ -168,7 +168,9 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
 
     ck = load_checkpoint(res.best_path)
     assert ck["task_params"]["model"]["prior"] == "consensus" and ck["task_params"]["model"]["num_steps"] == 20
-    old = {k: v for k, v in ck.items() if k not in ("format", "format_version", "epidiff_version", "torch_version")}
+    # (a checkpoint that old also predates the stored model name and configuration)
+    old = {k: v for k, v in ck.items() if k not in ("format", "format_version", "epidiff_version", "torch_version",
+                                                    "model_name", "model_config")}
     old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"}}
     save_checkpoint(tmp_path / "old.pt", old)
     old_model = REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg

@@ -6,7 +6,8 @@ and ``task:`` (the task's parameters); both are optional, no other top-level key
 into nested task parameters) or a bare ``lr=3e-4`` (a TrainConfig field name goes to
 ``train``, anything else to ``task``); values are parsed as YAML (``1e-3`` is a float).
 ``--import MODULE`` imports a module that registers further tasks; ``TASK`` may also be
-``package.module:name``.
+``package.module:name`` (the module typed on the command line is imported, then ``name`` looked
+up). Only the command line imports modules: a task name read from a checkpoint never does.
 
 The same command runs under torchrun, on one node or several::
 
@@ -129,7 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         for item in args.overrides:
             apply_override(train_p, task_p, item)
         cfg = from_dict(TrainConfig, train_p)
-        task = make_task(args.task, task_p)
+        task_name = args.task
+        if ":" in task_name:
+            module, task_name = task_name.split(":", 1)
+            importlib.import_module(module)
+        task = make_task(task_name, task_p)
         params = getattr(task, "params", None)
         result = train(task, cfg, params=dict(params) if params is not None else task_p,
                        progress=not args.no_progress)

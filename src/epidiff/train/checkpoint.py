@@ -6,6 +6,9 @@ state, the number of completed epochs and optimisation steps, the RNG states of 
 (torch, CUDA, numpy's global generator, Python's ``random``), the per-epoch history, the
 best validation loss so far, the ``TrainConfig`` and task parameters, the task name, the git
 commit of the repository, the task's data description and the epidiff and torch versions.
+When the model is a network of :data:`epidiff.models.registry.MODELS`, ``model_name`` and
+``model_config`` are stored too, so :func:`epidiff.models.load_model` rebuilds it without the
+task.
 Only tensors and plain Python values are stored, so loading uses ``weights_only=True`` (no
 arbitrary pickles are executed).
 
@@ -28,8 +31,9 @@ import numpy as np
 import torch
 
 from epidiff import __version__ as EPIDIFF_VERSION
-from epidiff.errors import CheckpointError
+from epidiff.errors import CheckpointError, ConfigError
 from epidiff.io.atomic import atomic_write
+from epidiff.models.registry import TRAIN_CHECKPOINT_FORMAT
 
 __all__ = [
     "FORMAT",
@@ -45,7 +49,7 @@ __all__ = [
     "remove_stale_temporaries",
 ]
 
-FORMAT = "epidiff-train-checkpoint"
+FORMAT = TRAIN_CHECKPOINT_FORMAT
 FORMAT_VERSION = 1
 REQUIRED_KEYS: tuple[str, ...] = (
     "format", "format_version", "task", "task_params", "train_config", "model", "optimizer",
@@ -141,7 +145,8 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
     Args:
         path: target file (its folder is created).
         state: every key of :data:`REQUIRED_KEYS` except ``format``, ``format_version``,
-            ``epidiff_version`` and ``torch_version``, which are added here.
+            ``epidiff_version`` and ``torch_version``, which are added here; optionally
+            ``model_name`` and ``model_config`` (see the module docstring).
 
     Returns:
         The path written.
@@ -156,8 +161,9 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{p}: refusing to write a checkpoint without {missing}")
-    for key in ("task_params", "train_config", "data", "history"):
-        _check_json(key, payload[key], p)
+    for key in ("task_params", "train_config", "data", "history", "model_config"):
+        if key in payload:
+            _check_json(key, payload[key], p)
     p.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(p, "wb") as fh:
         torch.save(payload, fh)
@@ -207,10 +213,12 @@ def load_model_from_checkpoint(
     task_factory: Callable[[dict[str, Any]], Any] | str | None = None,
     map_location: Any = "cpu",
 ) -> torch.nn.Module:
-    """Rebuild a trained model for inference from its checkpoint.
+    """Rebuild a trained model from its checkpoint through its training task.
 
     The task is re-created from the stored task parameters, its ``build_model()`` gives the
-    architecture, and the weights are loaded strictly.
+    architecture, and the weights are loaded strictly. The stored task name is only looked up
+    among the registered tasks (``make_task``), never imported. Inference code loads networks
+    with :func:`epidiff.models.load_model` instead, which needs no task.
 
     Args:
         path: checkpoint file (best or last).
@@ -222,15 +230,19 @@ def load_model_from_checkpoint(
         The model in ``eval()`` mode.
 
     Raises:
-        CheckpointError: the file is invalid, or its weights do not fit the model (the message
-            lists missing / unexpected keys or the shape mismatch).
+        CheckpointError: the file is invalid, names no registered task (the message lists the
+            known ones), or its weights do not fit the model (the message lists missing /
+            unexpected keys or the shape mismatch).
     """
     from .trainer import make_task  # local import: trainer imports this module
 
     ckpt = load_checkpoint(path, map_location=map_location)
     params = dict(ckpt["task_params"])
     if task_factory is None or isinstance(task_factory, str):
-        task = make_task(task_factory or ckpt["task"], params)
+        try:
+            task = make_task(task_factory or ckpt["task"], params)
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: {exc}") from exc
     else:
         task = task_factory(params)
     model = task.build_model()

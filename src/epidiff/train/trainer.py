@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from epidiff.config import to_dict
 from epidiff.errors import CheckpointError, ConfigError, DatasetError, EpidiffError
+from epidiff.models.registry import describe_model
 from epidiff.paths import resolve
 
 from . import checkpoint as ck
@@ -92,7 +93,8 @@ class TaskBase:
 
 TaskFactory = Callable[[dict[str, Any]], Task]
 _REGISTRY: dict[str, TaskFactory] = {}
-# Modules imported on demand by make_task when a name is not registered yet.
+# Modules imported on demand by make_task when a name is not registered yet (the only
+# modules make_task imports).
 _KNOWN_TASK_MODULES: dict[str, str] = {
     "toy": "epidiff.train.toy",
     "matcher": "epidiff.train.tasks.matcher_task",
@@ -129,14 +131,17 @@ def registered_tasks() -> list[str]:
 
 
 def make_task(name: str, params: Mapping[str, Any] | None = None) -> Task:
-    """Build the task registered as ``name`` (or ``"package.module:name"``) from ``params``.
+    """Build the task registered as ``name`` from ``params``.
+
+    ``name`` is only looked up: a task not registered yet is imported from the module that
+    :data:`_KNOWN_TASK_MODULES` (a constant of this module) names for it, and no other module
+    is ever imported, so a name read from a checkpoint cannot run code.
 
     Raises:
-        ConfigError: naming the task when no such task is registered.
+        ConfigError: naming the task and the known names when no such task is registered.
     """
-    if ":" in name:
-        module, name = name.split(":", 1)
-        importlib.import_module(module)
+    if not isinstance(name, str):
+        raise ConfigError(f"task name: expected a string, got {type(name).__name__}")
     if name not in _REGISTRY and name in _KNOWN_TASK_MODULES:
         try:
             importlib.import_module(_KNOWN_TASK_MODULES[name])
@@ -144,7 +149,7 @@ def make_task(name: str, params: Mapping[str, Any] | None = None) -> Task:
             raise ConfigError(f"task {name!r}: its module {_KNOWN_TASK_MODULES[name]} cannot be imported ({exc})") from exc
     if name not in _REGISTRY:
         raise ConfigError(f"task {name!r} is not registered; known: {registered_tasks()} "
-                          "(import the module that registers it, or pass 'package.module:name')")
+                          "(import the module that registers it first)")
     return _REGISTRY[name](dict(params or {}))
 
 
@@ -617,6 +622,9 @@ class _Loop:
                 "best_val": self.best_val, "best_epoch": self.best_epoch, "git_commit": self.git,
                 "data": self.task.describe_data(), "world_size": self.info.world_size,
             }
+            described = describe_model(self.model)
+            if described is not None:  # lets epidiff.models.load_model rebuild it without the task
+                state["model_name"], state["model_config"] = described
             if improved:
                 ck.save_checkpoint(self.best_path, state)
             ck.save_checkpoint(self.last_path, state)
