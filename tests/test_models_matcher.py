@@ -344,24 +344,16 @@ def test_wrapper_checkpoint_errors(tmp_path):
 
 
 def test_wrapper_loads_training_checkpoint(tmp_path):
-    """A checkpoint of epidiff.train (written by save_checkpoint) is rebuilt through its task."""
+    """A checkpoint of epidiff.train (written by save_checkpoint) is rebuilt from the model name and
+    configuration it stores; its task name is never looked up."""
     from epidiff.matchers.epi import load_sparse_epi_matcher
-    from epidiff.train import TaskBase, register_task, save_checkpoint
-
-    @register_task("test-sparse-epi-matcher")
-    class _Task(TaskBase):  # only build_model is used when loading
-        name = "test-sparse-epi-matcher"
-
-        def __init__(self, params):
-            self.params = params
-
-        def build_model(self):
-            return SparseEpiMatcher(self.params["model"])
+    from epidiff.train import save_checkpoint
 
     m = _model(seed=3)
     state = dict(task="test-sparse-epi-matcher", task_params={"model": to_dict(m.cfg)}, train_config={},
                  model=m.state_dict(), optimizer={}, epoch=1, global_step=1, rng={}, history=[],
-                 best_val=0.0, best_epoch=1, git_commit="unknown", data={}, world_size=1)
+                 best_val=0.0, best_epoch=1, git_commit="unknown", data={}, world_size=1,
+                 model_name="sparse_epi_matcher", model_config=to_dict(m.cfg))
     path = save_checkpoint(tmp_path / "ckpt.pt", state)
     loaded = load_sparse_epi_matcher(path, {"tau": 0.3})
     assert loaded.cfg.tau == 0.3 and loaded.cfg.fine_dim == SMALL["fine_dim"]

@@ -5,7 +5,8 @@
 - ``"DSAC"``: :mod:`epidiff.estimators_learned.dsac_estimator` (Brachmann et al. 2017).
 - ``"DFM"``: :mod:`epidiff.estimators_learned.dfm_estimator` (Deep Fundamental Matrix, Ranftl & Koltun 2018).
 
-Layering: above ``models`` and ``train`` (it loads their checkpoints), below ``eval``.
+Layering: above ``models`` (networks are rebuilt with :func:`epidiff.models.load_model`), below
+``eval``; nothing here imports ``train``.
 """
 
 from . import dfm_estimator  # noqa: F401  registers "DFM"

@@ -17,7 +17,7 @@ import torch
 
 from epidiff.errors import ConfigError
 from epidiff.estimators import EstimatorResult, check_correspondences, precheck_motion, register_estimator
-from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig, weighted_count
+from epidiff.models.dfm import DeepFundamentalMatrix, weighted_count
 
 from .dsac_estimator import MIN_POINTS, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
 from ..config import config_or_default
@@ -30,7 +30,7 @@ class DFMEstimatorConfig(BaselineEstimatorConfig):
     """Configuration of the ``"DFM"`` estimator.
 
     Attributes:
-        checkpoint: training checkpoint of task ``"dfm"`` (required).
+        checkpoint: checkpoint holding a ``"dfm"`` model (task ``"dfm"``; required).
         device: torch device of the model.
         inlier_px: None = the checkpoint's ``inlier_px``; else the Sampson inlier threshold (px).
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
@@ -55,7 +55,7 @@ class DFMEstimator:
         self.cfg = config_or_default(cfg, DFMEstimatorConfig, "DFMEstimator")
         over = {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
         self.model: DeepFundamentalMatrix = load_baseline_model(
-            self.cfg.checkpoint, "dfm", DeepFundamentalMatrix, DFMConfig, self.cfg.device, over)  # type: ignore[assignment]
+            self.cfg.checkpoint, "dfm", self.cfg.device, over)  # type: ignore[assignment]
         self.device = torch.device(self.cfg.device)
 
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,

@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from epidiff.config import config_or_default, from_dict
-from epidiff.errors import CheckpointError, ConfigError
+from epidiff.config import config_or_default
+from epidiff.errors import ConfigError
 from epidiff.estimators import (EstimatorResult, check_correspondences, precheck_motion, recover_pose_cv2,
                                 register_estimator)
-from epidiff.models.dsac import DSAC, DSACConfig
+from epidiff.models.dsac import DSAC
+from epidiff.models.registry import load_model
 
 __all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
 
@@ -32,35 +33,22 @@ __all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "l
 MIN_POINTS = 8
 
 
-def load_baseline_model(path: str | None, task: str, model_cls: type, cfg_cls: type, device: str,
-                        overrides: dict | None = None) -> torch.nn.Module:
-    """Rebuild a DSAC / DFM model from a training checkpoint of task ``task`` (strict weights).
+def load_baseline_model(path: str | None, name: str, device: str, overrides: dict | None = None) -> torch.nn.Module:
+    """Rebuild a DSAC / DFM network from a checkpoint holding model ``name`` (strict weights).
 
-    The architecture comes from the checkpoint's ``task_params["model"]`` (plus ``overrides``
-    of inference-only fields); the training data are not touched.
+    Read with :func:`epidiff.models.load_model`: the architecture comes from the stored
+    configuration (plus ``overrides`` of inference-only fields); the training data are not touched.
 
     Raises:
-        ConfigError: no checkpoint given. CheckpointError: unreadable file, another task's
-            checkpoint, or weights that do not fit.
+        ConfigError: no checkpoint given. CheckpointError: unreadable file, a checkpoint of
+            another model, or weights that do not fit.
     """
     from epidiff.paths import resolve
-    from epidiff.train.checkpoint import load_checkpoint
 
     if not path:
-        raise ConfigError(f"{task.upper()} estimator: 'checkpoint' is required (train it with "
-                          f"`python -m epidiff.train {task}` or notebooks/04_train_graph_svd.ipynb)")
-    p = resolve(path)
-    ckpt = load_checkpoint(p, map_location="cpu")
-    if ckpt["task"] != task:
-        raise CheckpointError(f"{p}: checkpoint of task {ckpt['task']!r}, expected {task!r}")
-    mdict = dict(dict(ckpt["task_params"]).get("model") or {})
-    mdict.update(overrides or {})
-    model = model_cls(from_dict(cfg_cls, mdict))
-    try:
-        model.load_state_dict(ckpt["model"], strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{p}: weights do not fit {model_cls.__name__}: {exc}") from exc
-    return model.to(torch.device(device)).eval()
+        raise ConfigError(f"{name.upper()} estimator: 'checkpoint' is required (train it with "
+                          f"`python -m epidiff.train {name}` or notebooks/04_train_graph_svd.ipynb)")
+    return load_model(resolve(path), device, expect=name, overrides=overrides).model
 
 
 def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
@@ -107,7 +95,7 @@ class DSACEstimatorConfig(BaselineEstimatorConfig):
     """Configuration of the ``"DSAC"`` estimator.
 
     Attributes:
-        checkpoint: training checkpoint of task ``"dsac"`` (required).
+        checkpoint: checkpoint holding a ``"dsac"`` model (task ``"dsac"``; required).
         device: torch device of the model (``"cpu"``, ``"cuda"``).
         hypotheses: H at inference; None = the checkpoint's ``hypotheses_eval``.
         seed: seed of the hypothesis sampling (per call, so results are reproducible).
@@ -132,7 +120,7 @@ class DSACEstimator:
 
     def __init__(self, cfg: DSACEstimatorConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, DSACEstimatorConfig, "DSACEstimator")
-        self.model: DSAC = load_baseline_model(self.cfg.checkpoint, "dsac", DSAC, DSACConfig, self.cfg.device,
+        self.model: DSAC = load_baseline_model(self.cfg.checkpoint, "dsac", self.cfg.device,
                                                {"seed": self.cfg.seed})  # type: ignore[assignment]
         self.device = torch.device(self.cfg.device)
 

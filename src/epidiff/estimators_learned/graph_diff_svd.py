@@ -18,13 +18,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import CheckpointError, ConfigError
+from ..errors import ConfigError
 from ..estimators import EstimatorResult, register_estimator
 from ..geometry.stereo import lift_keypoints
 from ..models.graph_batch import sample_graph_masks
 from ..models.graph_svd import GraphDiffSVD
-from ..train.tasks import graph_task  # noqa: F401  (registers the "graph" task for checkpoint loading)
-from ..train.checkpoint import load_model_from_checkpoint
+from ..models.registry import load_model
 
 __all__ = ["GraphDiffSVDEstimatorConfig", "GraphDiffSVDEstimator"]
 
@@ -35,8 +34,8 @@ _FAIL = {1: "too few weighted correspondences", 2: "degenerate: zero motion", 3:
 @dataclass(frozen=True)
 class GraphDiffSVDEstimatorConfig:
     """Attributes:
-        checkpoint: a ``"graph"`` task checkpoint (notebook 04); required (the empty default
-            raises ConfigError).
+        checkpoint: a checkpoint holding a ``"graph_diff_svd"`` model (a ``"graph"`` task
+            checkpoint, notebook 04); required (the empty default raises ConfigError).
         device: torch device of the network (``"cpu"``, ``"cuda"``).
         inlier_weight: override of the model's inlier weight threshold (``None``: the model's).
         max_corr: at most this many correspondences go to the network (evenly spaced subset;
@@ -72,11 +71,8 @@ class GraphDiffSVDEstimator:
             raise ConfigError(f"GraphDiffSVDEstimator: expected a GraphDiffSVDEstimatorConfig, got {type(cfg).__name__}")
         self.cfg = cfg
         self.device = torch.device(cfg.device)
-        model = load_model_from_checkpoint(cfg.checkpoint, map_location=self.device)
-        if not isinstance(model, GraphDiffSVD):
-            raise CheckpointError(f"{cfg.checkpoint}: not a GraphDiffSVD checkpoint (model {type(model).__name__})")
-        self.model = model.eval()
-        self.mcfg = model.cfg
+        self.model: GraphDiffSVD = load_model(cfg.checkpoint, self.device, expect="graph_diff_svd").model  # type: ignore[assignment]
+        self.mcfg = self.model.cfg
 
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None,
                  depth0: np.ndarray | None = None, scores: np.ndarray | None = None) -> EstimatorResult:

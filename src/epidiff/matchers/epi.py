@@ -6,9 +6,10 @@ per-axis scale as :func:`epidiff.data.resize.resize_image_and_K`), matched by
 pixels with :func:`epidiff.data.resize.keypoints_to_original` (SPEC 1). Inference runs under
 ``torch.inference_mode`` on the configured device.
 
-Layering: this module sits in ``matchers`` but wraps a model of ``models`` and reads
-checkpoints of ``train``; those imports happen inside the functions that need them, so that
-importing :mod:`epidiff.matchers` never pulls the model or training code.
+Layering: this module sits in ``matchers`` but wraps a model of ``models`` and reads its
+checkpoints with :func:`epidiff.models.load_model` (never through ``train``); those imports
+happen inside the functions that need them, so that importing :mod:`epidiff.matchers` never
+pulls the model code.
 """
 
 from __future__ import annotations
@@ -39,8 +40,10 @@ class EpiMatcherConfig:
     """Parameters of the "Sparse Epi Matcher" matcher.
 
     Attributes:
-        checkpoint: a training checkpoint of :mod:`epidiff.train` or a plain ``torch.save``
-            dict ``{"model": state_dict, "config": SparseEpiMatcherConfig fields}``; relative
+        checkpoint: a checkpoint holding a ``"sparse_epi_matcher"`` model (a ``"matcher"`` task
+            checkpoint of :mod:`epidiff.train`, read with :func:`epidiff.models.load_model`) or a
+            plain ``torch.save`` dict ``{"model": state_dict, "config": SparseEpiMatcherConfig
+            fields}``; relative
             paths are relative to the repository root. ``None``: an untrained model (random
             initialisation with ``seed``), the "untrained" reference.
         model: :class:`SparseEpiMatcherConfig` fields overriding those of the checkpoint (e.g.
@@ -87,16 +90,19 @@ def load_sparse_epi_matcher(
     """Build a :class:`SparseEpiMatcher` from a checkpoint, strictly (CPU, ``eval()`` mode).
 
     Args:
-        checkpoint: training checkpoint (``format == "epidiff-train-checkpoint"``; the model is
-            rebuilt by its task with :func:`epidiff.train.checkpoint.load_model_from_checkpoint`)
-            or a plain dict file with ``model`` and ``config``; ``None``: random initialisation.
+        checkpoint: a checkpoint :func:`epidiff.models.load_model` reads (a training
+            checkpoint, or a file with ``model_name``), which must hold a
+            ``"sparse_epi_matcher"`` model, or a plain dict file with ``model`` and ``config``;
+            ``None``: random initialisation.
         overrides: configuration fields replacing the stored ones.
         seed: torch seed of the random initialisation (``checkpoint=None`` only).
 
     Raises:
-        CheckpointError: the file is missing, unreadable, or its weights do not fit.
+        CheckpointError: the file is missing, unreadable, holds another model (or an unknown
+            model name), or its weights do not fit. ConfigError: a bad override.
     """
     from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
+    from ..models.registry import TRAIN_CHECKPOINT_FORMAT, rebuild_model
 
     overrides = dict(overrides or {})
     if checkpoint is None:
@@ -112,20 +118,12 @@ def load_sparse_epi_matcher(
         raise CheckpointError(f"{path}: cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(raw, dict):
         raise CheckpointError(f"{path}: expected a dict, got {type(raw).__name__}")
-    from ..train.checkpoint import FORMAT, load_model_from_checkpoint
-
-    if raw.get("format") == FORMAT:
-        trained = load_model_from_checkpoint(path, map_location="cpu")
-        if not isinstance(trained, SparseEpiMatcher):
-            raise CheckpointError(
-                f"{path}: task {raw.get('task')!r} builds a {type(trained).__name__}, not a SparseEpiMatcher"
-            )
-        cfg, state = trained.cfg, trained.state_dict()
-    else:
-        if "model" not in raw or "config" not in raw:
-            raise CheckpointError(f"{path}: expected a training checkpoint or a dict with 'model' and 'config', "
-                                  f"got keys {sorted(raw)}")
-        cfg, state = _plain_config(raw["config"], path), raw["model"]
+    if raw.get("format") == TRAIN_CHECKPOINT_FORMAT or "model_name" in raw:
+        return rebuild_model(raw, path, expect="sparse_epi_matcher", overrides=overrides).model  # type: ignore[return-value]
+    if "model" not in raw or "config" not in raw:
+        raise CheckpointError(f"{path}: expected a training checkpoint or a dict with 'model' and 'config', "
+                              f"got keys {sorted(raw)}")
+    cfg, state = _plain_config(raw["config"], path), raw["model"]
     try:
         # the weights come from the file: never re-read the ResNet file named in the config
         cfg = dataclasses.replace(cfg, **overrides, resnet_weights=None)

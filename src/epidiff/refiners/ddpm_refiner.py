@@ -12,8 +12,7 @@ from epidiff.errors import ConfigError
 from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import KeypointDiffusion, pair_condition
-from epidiff.train.checkpoint import load_model_from_checkpoint
-from epidiff.train.tasks.ddpm_task import checkpoint_ddpm_task
+from epidiff.models.registry import load_model
 
 __all__ = ["DDPMRefiner", "make_ddpm_refiner"]
 
@@ -23,7 +22,8 @@ class DDPMRefiner:
     ``n_samples`` seeded draws of the reverse process (posterior mean, :meth:`KeypointDiffusion.sample_mean`).
 
     Args:
-        checkpoint: a checkpoint of the ``"ddpm"`` task.
+        checkpoint: a checkpoint holding a ``"ddpm"`` model (a ``"ddpm"`` task checkpoint),
+            read with :func:`epidiff.models.load_model`.
         device: where the model runs (``"cpu"``, ``"cuda"``...).
         sampler: ``"ddim"`` (default) or ``"ddpm"`` (ancestral, all T steps).
         steps: DDIM steps; default the checkpoint's ``ddim_steps``.
@@ -40,9 +40,7 @@ class DDPMRefiner:
         if sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
         self.device = torch.device(device)
-        model = load_model_from_checkpoint(checkpoint, task_factory=checkpoint_ddpm_task, map_location=self.device)
-        if not isinstance(model, KeypointDiffusion):
-            raise ConfigError(f"{checkpoint}: not a DDPM checkpoint (model is {type(model).__name__})")
+        model: KeypointDiffusion = load_model(checkpoint, self.device, expect="ddpm").model  # type: ignore[assignment]
         if n_samples is not None and (isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1):
             raise ConfigError(f"DDPM refiner n_samples: expected None or an integer >= 1, got {n_samples!r}")
         self.model, self.sampler, self.steps, self.eta, self.seed = model, sampler, steps, eta, int(seed)
