@@ -12,6 +12,7 @@ from .epipolar import (
     skew,
     to_homogeneous,
 )
+from .precision import exact_float, exact_geometry
 from .graph import edges_to_mask, knn_graph, mst_edges, steiner_graph
 from .se3 import (
     R_to_quat_xyzw,
@@ -39,7 +40,8 @@ from .stereo import SGBMConfig, depth_from_disparity, fill_disparity_holes, lift
 
 __all__ = [
     "R_to_quat_xyzw", "SGBMConfig", "decompose_essential", "depth_from_disparity", "edges_to_mask",
-    "epipolar_line_projection", "essential_from_Rt", "fill_disparity_holes", "fundamental_from_essential",
+    "epipolar_line_projection", "essential_from_Rt", "exact_float", "exact_geometry", "fill_disparity_holes",
+    "fundamental_from_essential",
     "hartley_normalization", "invert_T", "knn_graph", "lift_keypoints", "make_T", "mst_edges",
     "normalize_with_K", "orthonormalize", "point_transform", "project_to_essential",
     "project_to_essential_torch", "quat_xyzw_to_R", "recover_pose", "relative_pose", "rotation_angle_deg",

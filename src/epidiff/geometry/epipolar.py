@@ -7,6 +7,9 @@ homogeneous points, ``F = K1^-T E K0^-1`` so that ``x1^T F x0 = 0`` in pixels.
 Every public function accepts ``np.ndarray`` or ``torch.Tensor``: when any argument is a tensor
 the computation runs in torch (numpy arguments are moved to that tensor's device and dtype) and a
 tensor comes back, differentiable; otherwise numpy in, numpy out. Leading dimensions broadcast.
+Torch computations are exact under ``torch.autocast``: they run with autocast off
+(:func:`epidiff.geometry.precision.exact_geometry`) and float16 / bfloat16 tensors are computed
+in float32, so a result inside an autocast region equals the one outside it.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from .precision import REDUCED_DTYPES, exact_geometry
 
 Array = Union[np.ndarray, torch.Tensor]
 
@@ -28,7 +32,10 @@ DEFAULT_EPS = 1e-15
 
 # ----------------------------------------------------------------------------- backend helpers
 def _common(*xs: Any) -> list[Any]:
-    """Bring the arguments to one backend and one floating dtype (``None`` passes through)."""
+    """Bring the arguments to one backend and one floating dtype (``None`` passes through).
+
+    Tensors: the promoted dtype of the tensor arguments, float64 for integer ones, float32 for
+    float16 / bfloat16 ones (geometry never runs in reduced precision)."""
     tensors = [x for x in xs if isinstance(x, torch.Tensor)]
     if tensors:
         dtype = tensors[0].dtype
@@ -36,6 +43,8 @@ def _common(*xs: Any) -> list[Any]:
             dtype = torch.promote_types(dtype, t.dtype)
         if not dtype.is_floating_point:
             dtype = torch.float64
+        elif dtype in REDUCED_DTYPES:
+            dtype = torch.float32
         device = tensors[0].device
         out = []
         for x in xs:
@@ -117,6 +126,7 @@ def _unit_frobenius(m: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------- public functions
+@exact_geometry()
 def to_homogeneous(x: Array) -> Array:
     """Append a coordinate 1: ``(*, D) -> (*, D + 1)``."""
     (x,) = _common(x)
@@ -125,6 +135,7 @@ def to_homogeneous(x: Array) -> Array:
     return _cat([x, _ones_like(x[..., :1])], -1)
 
 
+@exact_geometry()
 def skew(t: Array) -> Array:
     """Cross-product matrix ``[t]x`` with ``[t]x b = t x b`` (H&Z A4.5): ``(*, 3) -> (*, 3, 3)``."""
     (t,) = _common(t)
@@ -136,6 +147,7 @@ def skew(t: Array) -> Array:
     return _stack(rows, -2)
 
 
+@exact_geometry()
 def essential_from_Rt(R: Array, t: Array) -> Array:
     """Essential matrix ``E = [t]x R`` (paper Sec. III-E; H&Z eq. 9.12).
 
@@ -151,6 +163,7 @@ def essential_from_Rt(R: Array, t: Array) -> Array:
     return skew(t) @ R
 
 
+@exact_geometry()
 def fundamental_from_essential(E: Array, K0: Array, K1: Array | None = None) -> Array:
     """Fundamental matrix ``F = K1^-T E K0^-1`` (H&Z eq. 9.12; SPEC ``F = K^-T E K^-1`` if K1 = K0).
 
@@ -169,6 +182,7 @@ def fundamental_from_essential(E: Array, K0: Array, K1: Array | None = None) -> 
     return _mT(_inv(K1)) @ E @ _inv(K0)
 
 
+@exact_geometry()
 def normalize_with_K(x: Array, K: Array) -> Array:
     """Pixel points to normalized camera coordinates, ``K^-1 [u, v, 1]^T`` dehomogenised.
 
@@ -186,6 +200,7 @@ def normalize_with_K(x: Array, K: Array) -> Array:
     return xn[..., :2] / xn[..., 2:3]
 
 
+@exact_geometry()
 def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) -> Array:
     """Squared Sampson distance of correspondences (paper Sec. III, ``d_S``; H&Z eq. 11.9).
 
@@ -220,6 +235,7 @@ def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) 
     return num / (den + eps)
 
 
+@exact_geometry()
 def epipolar_line_projection(
     x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS
 ) -> tuple[Array, Array]:

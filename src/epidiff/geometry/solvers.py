@@ -3,7 +3,9 @@
 All solves run in float64 (SPEC section 1); torch inputs of another dtype are promoted and the
 result cast back. Functions accept numpy or torch (see ``epipolar``); the torch path is batched
 and differentiable, its SVDs going through :func:`safe_svd`, whose backward guards the
-``1 / (s_j^2 - s_i^2)`` terms. Conventions: ``x1^T E x0 = 0``, ``E = [t]x R``, ``X_j = R X_i + t``.
+``1 / (s_j^2 - s_i^2)`` terms. Every solve runs with autocast off
+(:func:`epidiff.geometry.precision.exact_geometry`), so it is exact inside a mixed-precision
+region too. Conventions: ``x1^T E x0 = 0``, ``E = [t]x R``, ``X_j = R X_i + t``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from .epipolar import (
     normalize_with_K,
     to_homogeneous,
 )
+from .precision import exact_float, exact_geometry
 
 #: Relative guard of the SVD backward: ``|s_j^2 - s_i^2|`` is clamped to at least
 #: ``SVD_EPS * max(s^2)`` (sign kept), so near-repeated singular values give bounded gradients.
@@ -46,6 +49,7 @@ class _SafeSVD(torch.autograd.Function):
         return U, S, V
 
     @staticmethod
+    @exact_geometry()
     def backward(ctx: Any, gU: torch.Tensor, gS: torch.Tensor, gV: torch.Tensor) -> tuple[torch.Tensor, None]:
         U, S, V = ctx.saved_tensors
         s2 = S * S
@@ -63,6 +67,7 @@ class _SafeSVD(torch.autograd.Function):
         return U @ inner @ V.transpose(-1, -2), None
 
 
+@exact_geometry()
 def safe_svd(A: torch.Tensor, eps: float = SVD_EPS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable SVD ``A = U diag(S) V^T`` of square matrices with a gradient-safe backward.
 
@@ -83,7 +88,7 @@ def safe_svd(A: torch.Tensor, eps: float = SVD_EPS) -> tuple[torch.Tensor, torch
         raise ConfigError(f"safe_svd: A must be a torch.Tensor, got {type(A).__name__}")
     if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
         raise ConfigError(f"safe_svd: A must have shape (*, n, n), got {tuple(A.shape)}")
-    return _SafeSVD.apply(A, eps)
+    return _SafeSVD.apply(exact_float(A), eps)
 
 
 class _ProjectEssential(torch.autograd.Function):
@@ -105,6 +110,7 @@ class _ProjectEssential(torch.autograd.Function):
         return U[..., :, :2] @ Vh[..., :2, :]
 
     @staticmethod
+    @exact_geometry()
     def backward(ctx: Any, G: torch.Tensor) -> tuple[torch.Tensor, None]:
         U, S, V = ctx.saved_tensors
         P = U.transpose(-1, -2) @ G @ V
@@ -143,6 +149,7 @@ def _cast(x: Array, dtype: Any) -> Array:
     return x.to(dtype) if _is_torch(x) else x.astype(dtype, copy=False)
 
 
+@exact_geometry()
 def hartley_normalization(x: Array, w: Array | None = None) -> tuple[Array, Array]:
     """Weighted Hartley normalisation (H&Z Alg. 11.1 step (i), with weights).
 
@@ -203,6 +210,7 @@ def _eight_point_core(x0: Array, x1: Array, w: Array, rank2: bool) -> Array:
     return _unit_frobenius(_mT(T1) @ Fn @ T0)
 
 
+@exact_geometry()
 def weighted_eight_point(
     x0: Array, x1: Array, w: Array | None = None, K0: Array | None = None, K1: Array | None = None
 ) -> Array:
@@ -255,6 +263,7 @@ def weighted_eight_point_torch(
     return weighted_eight_point(x0, x1, w, K0, K1)
 
 
+@exact_geometry()
 def project_to_essential(E: Array) -> Array:
     """Closest essential matrix in Frobenius norm up to scale: ``U diag(1, 1, 0) V^T`` (H&Z Thm 9.19).
 
@@ -281,6 +290,7 @@ def project_to_essential_torch(E: torch.Tensor) -> torch.Tensor:
     return project_to_essential(E)
 
 
+@exact_geometry()
 def decompose_essential(E: Array) -> tuple[Array, Array]:
     """The four ``(R, t)`` of an essential matrix (paper ``R = U W V^T, t = u3``; H&Z Result 9.19).
 
@@ -322,6 +332,7 @@ def _triangulate_h(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
     return np.linalg.svd(A)[2][..., 3, :]
 
 
+@exact_geometry()
 def triangulate(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
     """Linear (DLT) triangulation, H&Z Sec. 12.2, as ``cv2.triangulatePoints``.
 
@@ -344,6 +355,7 @@ def triangulate(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
     return _cast(Xh[..., :3] / Xh[..., 3:4], dtype)
 
 
+@exact_geometry()
 def recover_pose(
     E: Array, x0n: Array, x1n: Array, max_depth: float = float("inf")
 ) -> tuple[Array, Array, Any]:

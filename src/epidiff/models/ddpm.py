@@ -39,6 +39,9 @@ towards a robust fundamental matrix estimated from the matches themselves, see
 :func:`consensus_features`; it uses only the inputs, never the ground truth), plus the timestep
 embedding. It predicts ``eps``. Loss per pair: ``w1 L_samp + w2 L_ddpm + w3 L_rec``.
 Sampling: DDPM ancestral (posterior of Ho et al. eq. 7) and DDIM (Song et al. 2021, eq. 12).
+Precision: under ``torch.autocast`` only the denoiser runs in reduced precision; ``eps_hat`` is
+brought to float32, and ``k0_hat`` and the three losses (the Sampson term in float64) are
+computed with autocast off (:func:`epidiff.geometry.precision.exact_geometry`).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ from torch import nn
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import (epipolar_line_projection, fundamental_from_essential, normalize_with_K,
                                        sampson_distance)
+from epidiff.geometry.precision import exact_float, exact_geometry
 
 __all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
            "consensus_fundamental", "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS", "CONSENSUS_MODELS"]
@@ -456,18 +460,21 @@ class KeypointDiffusion(nn.Module):
         mu = self.prior_mean(batch["cond"])
         k_t = self.q_sample(k0 - mu, t, eps)  # the chain runs on the residual k0 - mu
         eps_hat = (self if net is None else net)(k_t, t, batch["cond"], mask)
-        a = self.abar[t].view(B, 1, 1)
-        k0_hat = mu + self._soft_clip((k_t - (1 - a).sqrt() * eps_hat) / a.sqrt())
-        m = mask.to(k0.dtype)
-        n = m.sum(1).clamp_min(1)
-        l_ddpm = ((eps_hat - eps) ** 2).sum(-1).mul(m).sum(1) / n
-        w = a.view(B)  # abar_t: k0_hat is only informative at low noise (its error is eps's / sqrt(abar))
-        l_rec = w * ((k0_hat - k0) ** 2).sum(-1).mul(m).sum(1) / n
-        mv = k0_hat.double() * cfg.patch_size
-        d = sampson_distance(batch["x0"].double() + mv[..., :2], batch["x1"].double() + mv[..., 2:], batch["F"].double())
-        rob = torch.log1p(d) if cfg.samp_robust == "log1p" else d
-        l_samp = w * (rob * m.double()).sum(1).float() / n
-        total = cfg.w1 * l_samp + cfg.w2 * l_ddpm + cfg.w3 * l_rec
+        with exact_geometry():  # the network alone runs under autocast; k0_hat and the losses do not
+            eps_hat = exact_float(eps_hat)
+            a = self.abar[t].view(B, 1, 1)
+            k0_hat = mu + self._soft_clip((k_t - (1 - a).sqrt() * eps_hat) / a.sqrt())
+            m = mask.to(k0.dtype)
+            n = m.sum(1).clamp_min(1)
+            l_ddpm = ((eps_hat - eps) ** 2).sum(-1).mul(m).sum(1) / n
+            w = a.view(B)  # abar_t: k0_hat is only informative at low noise (its error is eps's / sqrt(abar))
+            l_rec = w * ((k0_hat - k0) ** 2).sum(-1).mul(m).sum(1) / n
+            mv = k0_hat.double() * cfg.patch_size
+            d = sampson_distance(batch["x0"].double() + mv[..., :2], batch["x1"].double() + mv[..., 2:],
+                                 batch["F"].double())
+            rob = torch.log1p(d) if cfg.samp_robust == "log1p" else d
+            l_samp = w * (rob * m.double()).sum(1).float() / n
+            total = cfg.w1 * l_samp + cfg.w2 * l_ddpm + cfg.w3 * l_rec
         return {"total": total, "samp": l_samp, "ddpm": l_ddpm, "rec": l_rec,
                 "sampson_px2": ((d * m.double()).sum(1).float() / n).detach()}
 

@@ -25,6 +25,8 @@ Loss (per pair, mean over the ``D`` iterations, each iteration supervised as in 
 The module also holds the pieces DSAC (:mod:`epidiff.models.dsac`) shares: the weight network
 with masked context normalisation, :func:`essential_distance`, :func:`pixel_sampson`.
 Shapes: ``B`` pairs, ``N`` (padded) correspondences, ``mask (B, N)`` True for real ones.
+Precision: only the weight networks run under ``torch.autocast``; the solves, residuals and
+losses are float64 with autocast off (:func:`epidiff.geometry.precision.exact_geometry`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from torch import nn
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from_essential, normalize_with_K
 from epidiff.geometry.epipolar import sampson_distance
+from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 from epidiff.config import config_or_default
 
@@ -161,6 +164,7 @@ def check_batch(fn: str, x0: Any, x1: Any, K: Any, mask: Any) -> None:
                           f"{mask.dtype} {tuple(mask.shape)}")
 
 
+@exact_geometry()
 def point_features(x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Network input ``(B, N, 4)`` float32: both points in ``K^-1``-normalised coordinates."""
     x0n = normalize_with_K(x0.double(), K.double())
@@ -168,6 +172,7 @@ def point_features(x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor) -> torch
     return torch.cat([x0n, x1n], -1).float()
 
 
+@exact_geometry()
 def pixel_sampson(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Sampson distance (px^2) of pixel correspondences under ``F = K^-T E K^-1``.
 
@@ -183,6 +188,7 @@ def pixel_sampson(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor, K: torch.
     return sampson_distance(x0.double(), x1.double(), Fm)
 
 
+@exact_geometry()
 def essential_distance(E: torch.Tensor, E_gt: torch.Tensor) -> torch.Tensor:
     """``min(||E^ - G^||_F, ||E^ + G^||_F)`` of unit-Frobenius ``E^, G^``: ``(*, 3, 3) -> (*)``."""
     def unit(M: torch.Tensor) -> torch.Tensor:
@@ -194,6 +200,7 @@ def essential_distance(E: torch.Tensor, E_gt: torch.Tensor) -> torch.Tensor:
     return torch.minimum(dm, dp)
 
 
+@exact_geometry()
 def virtual_loss(x0: torch.Tensor, x1: torch.Tensor, mask: torch.Tensor, E: torch.Tensor, E_gt: torch.Tensor,
                  K: torch.Tensor, clip_px: float) -> torch.Tensor:
     """Virtual-correspondence loss (Ranftl & Koltun 2018, eq. 10, clipped Sampson form), ``(B,)``.
@@ -255,15 +262,18 @@ class DeepFundamentalMatrix(nn.Module):
                 wf, rf = (w_prev.detach(), r_prev.detach()) if self.cfg.detach_residuals else (w_prev, r_prev)
                 f = torch.cat([feat, wf.float()[..., None],
                                torch.log1p(rf / self.cfg.residual_scale_px2).float()[..., None]], -1)
-            w = torch.sigmoid(net(f, mask).double()) * mask.double()
-            E = weighted_eight_point_torch(x0, x1, w, K0=K)
-            r = pixel_sampson(x0, x1, E, K).masked_fill(~mask, 0.0)
+            logits = net(f, mask)  # the only part that runs under autocast
+            with exact_geometry():
+                w = torch.sigmoid(logits.double()) * mask.double()
+                E = weighted_eight_point_torch(x0, x1, w, K0=K)
+                r = pixel_sampson(x0, x1, E, K).masked_fill(~mask, 0.0)
             Es.append(E)
             ws.append(w)
             rs.append(r)
             w_prev, r_prev = w, r
         return {"E": torch.stack(Es), "w": torch.stack(ws), "residual": torch.stack(rs)}
 
+    @exact_geometry()
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Per-pair losses ``(B,)``: ``total``, ``e_dist`` and ``virt`` (means over iterations) and
         ``e_dist_last`` (final iteration). ``batch`` needs ``x0, x1, K, mask, E_gt``."""

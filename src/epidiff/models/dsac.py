@@ -29,6 +29,9 @@ with ``d_E`` the sign-invariant distance of unit-Frobenius essential matrices
 and ``S`` the score-function (REINFORCE) surrogate for the sampling distribution, as in NG-DSAC
 (Brachmann & Rother 2019): ``S = mean_h (d_h - mean d) log q(sample_h)`` with ``d_h`` detached,
 added value-neutrally (``S - S.detach()``), so the reported loss is the expected loss itself.
+
+Precision: only the weight network runs under ``torch.autocast``; sampling, solves, scores,
+refinement and loss are float64 with autocast off (:func:`epidiff.geometry.precision.exact_geometry`).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import torch
 from torch import nn
 
 from epidiff.errors import ConfigError
+from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
 from .dfm import WeightNet, _pos_int, _pos_num, check_batch, essential_distance, pixel_sampson, point_features
@@ -176,9 +180,18 @@ class DSAC(nn.Module):
         if generator is None and not self.training:
             generator = torch.Generator(device=x0.device).manual_seed(c.seed)
         x0, x1, K = x0.double(), x1.double(), K.double()
+        logits = self.net(point_features(x0, x1, K), mask)  # the only part that runs under autocast
+        with exact_geometry():
+            return self._consensus(x0, x1, K, mask, logits, H, generator)
+
+    def _consensus(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor,
+                   logits: torch.Tensor, H: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        """Steps 2-5 of the module docstring from the weight logits (float64)."""
+        c = self.cfg
+        n_valid = mask.sum(-1)
         B, N = mask.shape
         m = mask.double()
-        w = torch.sigmoid(self.net(point_features(x0, x1, K), mask).double()) * m
+        w = torch.sigmoid(logits.double()) * m
         q = (1.0 - c.uniform_mix) * w / w.sum(-1, keepdim=True).clamp(min=1e-12) + c.uniform_mix * m / n_valid[:, None]
         idx, log_q = sample_minimal_sets(q, H, 8, generator)
         with torch.no_grad():
@@ -206,6 +219,7 @@ class DSAC(nn.Module):
         return {"w": w, "idx": idx, "log_q": log_q, "E_h": E_h, "scores": scores, "p": p, "best": best,
                 "E": E, "soft_inliers": soft_final}
 
+    @exact_geometry()
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Per-pair losses ``(B,)``: ``total``, ``expected`` (``sum_h p_h d_E``), ``refined``
         (``d_E`` of the refined E) and ``selected`` (``d_E`` of the arg-max hypothesis)."""

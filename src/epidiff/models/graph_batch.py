@@ -18,7 +18,9 @@ the 2-D graph.
 Masks are ``(B, N, N)`` bool, symmetric, ``mask[b, i, j]`` = "node i may attend to node j",
 with self loops on every node (also padding, so no attention row is empty); padded nodes have
 no other edge. The per-sample scipy MST is the only Python loop (over samples, never over
-edges); the 2-D kNN also has a batched torch version (:func:`knn_mask_torch`) for the device.
+edges); the 2-D kNN also has a batched torch version (:func:`knn_mask_torch`) for the device,
+whose distances are float64 with autocast off (a neighbour order from reduced-precision
+distances would depend on the training's precision).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import torch
 
 from ..errors import ConfigError
 from ..geometry.graph import knn_graph, steiner_graph
+from ..geometry.precision import exact_geometry
 
 __all__ = ["sample_graph_masks", "batch_graph_masks", "knn_mask_torch", "pad_masks"]
 
@@ -132,6 +135,7 @@ def batch_graph_masks(
     return pad_masks(m3s, N).to(dev), pad_masks(m2s, N).to(dev)
 
 
+@exact_geometry()
 def knn_mask_torch(x: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """Batched symmetric kNN mask on the tensors' device (no scipy): ``(B, N, D)`` -> ``(B, N, N)``.
 

@@ -25,6 +25,10 @@ lifted points' ray constraints (the last step of ``epidiff.eval.metrics.stereo_s
 Passes: the transformer runs ``n_iters`` times with shared weights; pass ``k > 0`` gets the
 residuals of pass ``k - 1`` (detached) as input features (residual feedback; an interpretation:
 the paper does not describe the internal schedule). Losses are averaged over passes.
+
+Precision: only the transformer runs under ``torch.autocast``; coordinates, the solver, the
+scores, the pose and the losses are float64 with autocast off
+(:func:`epidiff.geometry.precision.exact_geometry`).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from torch import Tensor, nn
 
 from ..errors import ConfigError
 from ..geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
+from ..geometry.precision import exact_geometry
 from ..geometry.solvers import decompose_essential, triangulate, weighted_eight_point_torch
 
 __all__ = ["GraphSVDConfig", "GraphDiffSVD", "weighted_svd_hypotheses", "metric_scale_torch",
@@ -100,6 +105,7 @@ class GraphSVDConfig:
 
 
 # ----------------------------------------------------------------------------- solver
+@exact_geometry()
 def weighted_svd_hypotheses(
     x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, w: torch.Tensor, mask: torch.Tensor,
     clamp_px2: float, temperature: float, weight_floor: float = 1e-6,
@@ -144,6 +150,7 @@ def weighted_svd_hypotheses(
     return {"E": E, "sampson": s, "score": score, "prob": prob, "best": score.argmin(1)}
 
 
+@exact_geometry()
 def metric_scale_torch(P: torch.Tensor, x1n: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                        w: torch.Tensor) -> torch.Tensor:
     """Weighted least-squares metric scale of a unit translation from lifted points (differentiable).
@@ -172,6 +179,7 @@ def metric_scale_torch(P: torch.Tensor, x1n: torch.Tensor, R: torch.Tensor, t: t
     return torch.where(ok, -num / den.clamp_min(1e-12), torch.full_like(den, float("nan")))
 
 
+@exact_geometry()
 def _chirality(E: torch.Tensor, x0n: torch.Tensor, x1n: torch.Tensor, use: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(R, t, n_front)`` of the decomposition with most ``use`` points in front of both cameras."""
@@ -338,6 +346,7 @@ class GraphDiffSVD(nn.Module):
             out.update(self._pose(out, x0, x1, x0n, x1n, P, valid, mask))
         return out
 
+    @exact_geometry()
     def _pose(self, out: dict[str, Any], x0: Tensor, x1: Tensor, x0n: Tensor, x1n: Tensor, P: Tensor,
               valid: Tensor, mask: Tensor) -> dict[str, Tensor]:
         """R, t (chirality on the weighted inliers), metric scale and the failure flags."""
@@ -360,6 +369,7 @@ class GraphDiffSVD(nn.Module):
 
 
 # ----------------------------------------------------------------------------- losses
+@exact_geometry()
 def graph_svd_losses(out: dict[str, Any], x0: torch.Tensor, x1: torch.Tensor, mask: torch.Tensor,
                      F_gt: torch.Tensor, E_gt: torch.Tensor, cfg: GraphSVDConfig) -> dict[str, torch.Tensor]:
     """Per-sample losses ``F3 = w1 L_align + w2 L_epi + w3 L_svd`` (paper Sec. IV), averaged over passes.

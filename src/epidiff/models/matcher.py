@@ -25,6 +25,10 @@ Pipeline for an image pair at the network resolution ``H x W`` (default 480 x 64
    (around ``x1``) scores each match (paper ``sim(p1, p2)``); the top-K by this score are kept.
 
 Keypoints are in NETWORK pixels (OpenCV convention: integer coordinates at pixel centres).
+Under ``torch.autocast`` the network layers run in reduced precision; the Sinkhorn
+normalisation runs in float32, and the keypoint coordinates (soft correspondences, fine
+soft-argmax) are float32 products computed with autocast off
+(:func:`epidiff.geometry.precision.exact_geometry`).
 The wrapper :mod:`epidiff.matchers.epi` maps them to the original image.
 """
 
@@ -40,6 +44,7 @@ from torch import nn
 
 from ..config import from_dict
 from ..errors import ConfigError
+from ..geometry.precision import exact_float, exact_geometry
 from ..paths import resolve
 from .resnet import ResNet34, load_torchvision_weights
 
@@ -132,7 +137,8 @@ def sinusoidal_pe_2d(grid_hw: tuple[int, int], dim: int, like: torch.Tensor) -> 
     Args:
         grid_hw: ``(h, w)`` token grid.
         dim: channels, a multiple of 4.
-        like: tensor giving dtype and device.
+        like: tensor giving dtype and device (the angles are computed in float32 at least,
+            also for a float16 / bfloat16 ``like``).
 
     Returns:
         ``(h * w, dim)``, row-major over the grid (token ``r * w + c``).
@@ -140,17 +146,18 @@ def sinusoidal_pe_2d(grid_hw: tuple[int, int], dim: int, like: torch.Tensor) -> 
     if dim % 4:
         raise ValueError(f"sinusoidal_pe_2d: dim must be a multiple of 4, got {dim}")
     h, w = grid_hw
+    dt = exact_float(like.new_zeros(())).dtype  # angles in float32 at least, cast at the end
     ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=like.dtype, device=like.device),
-        torch.arange(w, dtype=like.dtype, device=like.device),
+        torch.arange(h, dtype=dt, device=like.device),
+        torch.arange(w, dtype=dt, device=like.device),
         indexing="ij",
     )
-    k = torch.arange(dim // 4, dtype=like.dtype, device=like.device)
+    k = torch.arange(dim // 4, dtype=dt, device=like.device)
     freq = torch.exp(-math.log(10000.0) * 4.0 * k / dim)  # (dim/4,)
     ax = xs.reshape(-1, 1) * freq
     ay = ys.reshape(-1, 1) * freq
     pe = torch.stack([ax.sin(), ax.cos(), ay.sin(), ay.cos()], dim=-1)  # (hw, dim/4, 4)
-    return pe.reshape(h * w, dim)
+    return pe.reshape(h * w, dim).to(like.dtype)
 
 
 def log_sinkhorn(
@@ -393,7 +400,8 @@ class SparseEpiMatcher(nn.Module):
         c = token_centers(cfg.grid_hw, cfg.token_cell_hw, P)  # (M, 2), same grid in both images
         c0 = c.expand(B, M, 2)
         mass = P.sum(2)
-        soft1 = (P @ c) / mass.clamp_min(1e-12)[..., None]
+        with exact_geometry():  # keypoint coordinates: a float32 product, also under autocast
+            soft1 = (P @ c) / mass.clamp_min(1e-12)[..., None]
         prob, partner = P.max(dim=2)
 
         # patch projection: fine soft-argmax around the partner token (batched over B x M)
@@ -404,8 +412,9 @@ class SparseEpiMatcher(nn.Module):
         win0 = sample_points(f0["fine"], c0[:, :, None] + off, hw)  # (B, M, Pw, C)
         win1 = sample_points(f1["fine"], c1[:, :, None] + off, hw)
         sim = torch.einsum("bmc,bmpc->bmp", center0, F.normalize(win1, dim=-1))
-        weight = torch.softmax(sim / cfg.fine_temperature, dim=-1)
-        x1 = c1 + weight @ off
+        with exact_geometry():  # the soft-argmax position in float32, also under autocast
+            weight = torch.softmax(exact_float(sim) / cfg.fine_temperature, dim=-1)
+            x1 = c1 + weight @ off
         H, W = hw
         x1 = torch.stack([x1[..., 0].clamp(-0.5, W - 0.5), x1[..., 1].clamp(-0.5, H - 0.5)], -1)
         patch1 = sample_points(f1["fine"], x1[:, :, None] + off, hw)

@@ -42,6 +42,10 @@ there) move with the rotation only, so a match between two sky pixels passes the
 for any translation and teaches nothing about it; treated as correct, they dominate a trained
 matcher's matches (low-texture, low-flow, easy). With ``max_depth_m`` such tokens get no radius
 mask and no supervised target; with a dustbin the supervised term sends them to it.
+
+Precision: the loss is geometry (Sampson distances, the ground-truth F, depth projection), so it
+runs with autocast off and in float32 at least (float64 inputs stay float64), whatever the
+dtype autocast gave the model's outputs (:func:`epidiff.geometry.precision.exact_geometry`).
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ import torch
 from ..config import from_dict
 from ..errors import ConfigError
 from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
+from ..geometry.precision import exact_float, exact_geometry
 from .matcher import SparseEpiMatcherConfig
 
 __all__ = [
@@ -109,6 +114,7 @@ def huber_sampson(d: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(d <= d2, 0.5 * d, lin)
 
 
+@exact_geometry()
 def gt_geometry(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Ground-truth point transform and fundamental matrix of a batch of pairs.
 
@@ -135,6 +141,7 @@ def gt_geometry(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.
     return R, t, Fm
 
 
+@exact_geometry()
 def project_with_depth(
     x0: torch.Tensor, depth0: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
     R: torch.Tensor, t: torch.Tensor, image_hw: tuple[int, int], max_depth: float = float("inf"),
@@ -153,6 +160,7 @@ def project_with_depth(
         not beyond ``max_depth``, in front of camera 1 and inside image 1.
     """
     B, H, W = depth0.shape
+    x0, K0, K1, R, t = (exact_float(v) for v in (x0, K0, K1, R, t))
     u = torch.floor(x0[..., 0] + 0.5).long().clamp(0, W - 1)
     v = torch.floor(x0[..., 1] + 0.5).long().clamp(0, H - 1)
     z = depth0.reshape(B, -1).gather(1, v * W + u).to(x0.dtype)
@@ -192,13 +200,18 @@ class SparseEpiMatcherLoss:
         self.cell_hw, self.grid_hw = tuple(model_cfg.token_cell_hw), tuple(model_cfg.grid_hw)
 
     def __call__(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Per-sample losses of a model output ``out`` (:meth:`SparseEpiMatcher.match_features`)."""
+        """Per-sample losses of a model output ``out`` (:meth:`SparseEpiMatcher.match_features`),
+        computed with autocast off in float32 (or float64 when the keypoints are float64)."""
+        with exact_geometry():
+            return self._losses({k: exact_float(v) for k, v in out.items()}, batch)
+
+    def _losses(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         R, t, Fm = gt_geometry(batch)
         dt = out["soft_keypoints1"].dtype
         R, t, Fm = R.to(dt), t.to(dt), Fm.to(dt)
-        p0 = out["coarse_keypoints0"]
-        soft1, fine1 = out["soft_keypoints1"], out["fine_keypoints1"]
+        p0 = out["coarse_keypoints0"].to(dt)
+        soft1, fine1 = out["soft_keypoints1"], out["fine_keypoints1"].to(dt)
         B, M, _ = p0.shape
         d_c = sampson_distance(p0, soft1, Fm)  # (B, M) px^2
         d_f = sampson_distance(p0, fine1, Fm)

@@ -1,0 +1,306 @@
+"""Mixed precision keeps the geometry exact: under ``torch.autocast`` (bfloat16 on CPU here, the
+same code path as ``train.amp`` on CUDA) the network layers run in reduced precision while
+Sampson distances, epipolar lines, F / E construction, the weighted 8-point solves and the
+losses' geometry give the float32 (or float64) numbers of a run without autocast.
+
+Two kinds of checks:
+
+* geometry alone, called inside and outside autocast on the same inputs: equal to 1e-5 relative
+  (in practice bit-identical), and never in a reduced dtype;
+* one training step's loss of every stage's task (matcher, ddpm, graph, dsac, dfm), with the same
+  weights, batch and RNG, in float32 and under bfloat16 autocast. Tolerance: bfloat16 keeps 8
+  significant bits (relative rounding 2^-8 = 0.4 %); a few layers of such rounding in the network
+  move a loss by about a percent, so the losses must agree to ``rtol = 5e-2``. Without exact
+  geometry the Stage-1 loss does not (its Sampson distances were off by an order of magnitude).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+from epidiff.config import from_dict
+from epidiff.data.render import RenderConfig, render_kitti_layout
+from epidiff.geometry.epipolar import (epipolar_line_projection, essential_from_Rt, fundamental_from_essential,
+                                       normalize_with_K, sampson_distance)
+from epidiff.geometry.precision import exact_float, exact_geometry
+from epidiff.geometry.se3 import so3_exp
+from epidiff.geometry.solvers import project_to_essential, weighted_eight_point
+from epidiff.models.dfm import essential_distance, pixel_sampson, virtual_loss
+from epidiff.models.graph_svd import GraphSVDConfig, graph_svd_losses, weighted_svd_hypotheses
+from epidiff.models.matcher_loss import SparseEpiMatcherLoss
+from epidiff.train.pair_data import PairDataset, load_root_sequences, root_spec
+from epidiff.train.tasks import MatcherTask
+from epidiff.train.tasks.baselines_task import make_dfm_task, make_dsac_task
+from epidiff.train.tasks.ddpm_task import make_ddpm_task
+from epidiff.train.tasks.graph_task import make_graph_task
+
+pytestmark = pytest.mark.usefixtures("two_threads")
+
+BF16 = torch.bfloat16
+LOSS_RTOL = 5e-2  # bfloat16 network layers (module docstring)
+EXACT_RTOL = 1e-5  # geometry: the same numbers as without autocast
+
+
+def autocast():
+    return torch.autocast("cpu", dtype=BF16)
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.double(), b.double()
+    return float(((a - b).abs() / b.abs().clamp_min(1e-12)).max())
+
+
+def _scene(B: int = 2, N: int = 300, noise_px: float = 0.5, seed: int = 0):
+    """Pixel correspondences of a 640 x 480 camera (f = 320) with small noise, the true F, R, t, K."""
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[320.0, 0, 320], [0, 320, 240], [0, 0, 1]])
+    R = torch.as_tensor(so3_exp(np.array([0.02, -0.03, 0.01])), dtype=torch.float32)
+    t = torch.tensor([0.3, 0.05, 1.0])
+    X = torch.cat([torch.rand(B, N, 2, generator=g) * 8 - 4, torch.rand(B, N, 1, generator=g) * 10 + 5], -1)
+    X1 = X @ R.T + t
+    x0 = (X @ K.T)[..., :2] / X[..., 2:]
+    x1 = (X1 @ K.T)[..., :2] / X1[..., 2:] + noise_px * torch.randn(B, N, 2, generator=g)
+    Fm = fundamental_from_essential(essential_from_Rt(R, t), K, K)
+    return x0, x1, Fm.expand(B, 3, 3), R, t, K
+
+
+# ---------------------------------------------------------------------------- the helper itself
+class TestExactGeometry:
+    def test_context_and_decorator_switch_autocast_off_and_back(self):
+        @exact_geometry()
+        def inside() -> bool:
+            return torch.is_autocast_enabled("cpu")
+
+        a = torch.randn(4, 4)
+        with autocast():
+            assert (a @ a).dtype == BF16 and not inside()
+            with exact_geometry():
+                assert not torch.is_autocast_enabled("cpu") and (a @ a).dtype == torch.float32
+                with exact_geometry():  # nests
+                    assert not torch.is_autocast_enabled("cpu")
+            assert torch.is_autocast_enabled("cpu") and (a @ a).dtype == BF16
+        assert not inside() and not torch.is_autocast_enabled("cpu")
+
+    def test_exact_float(self):
+        assert exact_float(torch.zeros(2, dtype=BF16)).dtype == torch.float32
+        assert exact_float(torch.zeros(2, dtype=torch.float16)).dtype == torch.float32
+        assert exact_float(torch.zeros(2, dtype=torch.float64)).dtype == torch.float64
+        i = torch.zeros(2, dtype=torch.long)
+        assert exact_float(i) is i
+
+
+# ---------------------------------------------------------------------------- geometry functions
+class TestGeometryUnderAutocast:
+    def test_sampson_distance_is_float32_exact(self):
+        x0, x1, Fm, *_ = _scene()
+        ref = sampson_distance(x0, x1, Fm)
+        with autocast():
+            d = sampson_distance(x0, x1, Fm)
+        assert d.dtype == torch.float32
+        assert _rel(d, ref) < EXACT_RTOL
+        assert 0.05 < float(ref.median()) < 5.0  # sub-pixel noise: a meaningful, small distance
+
+    def test_fundamental_and_essential_are_float32_exact(self):
+        _, _, Fm, R, t, K = _scene()
+        with autocast():
+            E = essential_from_Rt(R, t)
+            Fa = fundamental_from_essential(E, K, K)
+        assert E.dtype == Fa.dtype == torch.float32
+        assert _rel(E, essential_from_Rt(R, t)) < EXACT_RTOL
+        assert float((Fa - Fm[0]).abs().max() / Fm.abs().max()) < EXACT_RTOL
+
+    def test_line_projection_and_normalisation_are_exact(self):
+        x0, x1, Fm, _, _, K = _scene()
+        ref = epipolar_line_projection(x0, x1, Fm)
+        ref_n = normalize_with_K(x0, K)
+        with autocast():
+            got = epipolar_line_projection(x0, x1, Fm)
+            got_n = normalize_with_K(x0, K)
+        for a, b in zip(got + (got_n,), ref + (ref_n,)):
+            assert a.dtype == torch.float32 and _rel(a, b) < EXACT_RTOL
+
+    def test_reduced_precision_inputs_are_computed_in_float32(self):
+        x0, x1, Fm, *_ = _scene()
+        d = sampson_distance(x0.to(BF16), x1.to(BF16), Fm)
+        assert d.dtype == torch.float32
+        ref = sampson_distance(x0.to(BF16).float(), x1.to(BF16).float(), Fm)
+        assert _rel(d, ref) < EXACT_RTOL
+
+    def test_weighted_eight_point_is_exact(self):
+        x0, x1, _, _, _, K = _scene()
+        w = torch.rand(x0.shape[:2], generator=torch.Generator().manual_seed(1))
+        ref = weighted_eight_point(x0, x1, w, K.expand(2, 3, 3))
+        with autocast():
+            E = weighted_eight_point(x0, x1, w, K.expand(2, 3, 3))
+            P = project_to_essential(E)
+        assert E.dtype == torch.float32 and _rel(E, ref) < EXACT_RTOL
+        assert P.dtype == torch.float32
+
+    def test_weighted_svd_hypotheses_and_graph_losses_are_exact(self):
+        x0, x1, Fm, R, t, K = _scene()
+        B, N = x0.shape[:2]
+        w = torch.rand(B, 3, N, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+        mask = torch.ones(B, N, dtype=torch.bool)
+        Kb = K.expand(B, 3, 3)
+        ref = weighted_svd_hypotheses(x0, x1, Kb, w, mask, 25.0, 0.2)
+        with autocast():
+            got = weighted_svd_hypotheses(x0, x1, Kb, w, mask, 25.0, 0.2)
+        for k in ("E", "sampson", "score", "prob"):
+            assert got[k].dtype == torch.float64 and _rel(got[k], ref[k]) < EXACT_RTOL, k
+        E_gt = essential_from_Rt(R, t).expand(B, 3, 3)
+        out = {"passes": [dict(ref, weights=w)]}
+        cfg = GraphSVDConfig()
+        l_ref = graph_svd_losses(out, x0, x1, mask, Fm, E_gt, cfg)
+        with autocast():
+            l_got = graph_svd_losses(out, x0, x1, mask, Fm, E_gt, cfg)
+        for k in l_ref:
+            assert _rel(l_got[k], l_ref[k]) < EXACT_RTOL, k
+
+    def test_dfm_dsac_geometry_is_exact(self):
+        x0, x1, _, R, t, K = _scene()
+        B, N = x0.shape[:2]
+        Kb = K.expand(B, 3, 3)
+        E_gt = essential_from_Rt(R, t).expand(B, 3, 3)
+        E = weighted_eight_point(x0, x1, None, Kb)
+        mask = torch.ones(B, N, dtype=torch.bool)
+        ref = (pixel_sampson(x0, x1, E, Kb), essential_distance(E, E_gt), virtual_loss(x0, x1, mask, E, E_gt, Kb, 10.0))
+        with autocast():
+            got = (pixel_sampson(x0, x1, E, Kb), essential_distance(E, E_gt), virtual_loss(x0, x1, mask, E, E_gt, Kb, 10.0))
+        for a, b in zip(got, ref):
+            assert a.dtype == torch.float64 and _rel(a, b) < EXACT_RTOL
+
+    def test_matcher_loss_of_fixed_outputs_is_exact(self):
+        """The Stage-1 loss of the same model outputs, inside and outside autocast."""
+        x0, x1, _, R, t, K = _scene(N=64, noise_px=2.0)
+        B, M = x0.shape[:2]
+        T = torch.eye(4).repeat(B, 1, 1)
+        T[:, :3, :3], T[:, :3, 3] = R.T, -(R.T @ t)  # T_0_1 = inv([R | t])
+        g = torch.Generator().manual_seed(3)
+        out = {"coarse_keypoints0": x0, "soft_keypoints1": x1, "fine_keypoints1": x1 + 0.3,
+               "soft_mass0": torch.rand(B, M, generator=g), "partner_prob0": torch.rand(B, M, generator=g)}
+        batch = {"K0": K.expand(B, 3, 3), "K1": K.expand(B, 3, 3), "T_0_1": T}
+        loss = SparseEpiMatcherLoss({"mask_mode": "none"})
+        ref = loss(out, batch)
+        with autocast():
+            got = loss(out, batch)
+        for k in ("total", "sampson_coarse", "sampson_fine", "median_sampson_coarse"):
+            assert got[k].dtype == torch.float32 and _rel(got[k], ref[k]) < EXACT_RTOL, k
+        # bfloat16 keypoints (as a reduced-precision head would give) are scored in float32
+        with autocast():
+            low = loss({k: v.to(BF16) for k, v in out.items()}, batch)
+        assert low["total"].dtype == torch.float32
+
+
+# ---------------------------------------------------------------------------- one step per task
+def _step_losses(task, model, batch, seed: int = 0) -> tuple[dict, dict]:
+    """``task.loss`` in float32 and under bfloat16 autocast: same weights, batch and RNG state."""
+    model.train()
+    torch.manual_seed(seed)
+    ref = task.loss(model, batch)
+    torch.manual_seed(seed)
+    with autocast():
+        got = task.loss(model, batch)
+    assert torch.isfinite(ref["total"]).all() and torch.isfinite(got["total"]).all()
+    got["total"].float().mean().backward()  # the mixed-precision step's backward goes through
+    return ref, got
+
+
+def _assert_close_loss(ref: dict, got: dict, keys=("total",)) -> None:
+    for k in keys:
+        r, g = ref[k].detach().double().mean(), got[k].detach().double().mean()
+        assert abs(float(g - r)) <= LOSS_RTOL * abs(float(r)) + 1e-6, (k, float(r), float(g))
+
+
+@pytest.fixture(scope="module")
+def tiny_render(tmp_path_factory):
+    root = tmp_path_factory.mktemp("amp_render") / "kitti"
+    cfg = from_dict(RenderConfig, dict(height=96, width=128, n_frames=2, texture_size=128, noise_sigma=0.0,
+                                       blur_px=0.0, exposure_jitter=0.0))
+    render_kitti_layout(root, ["00"], cfg, progress=False)
+    return root
+
+
+# soft assignments (temperatures 10): the keypoints move with the network's rounding only in
+# proportion to 1 / temperature, so a float32 / bfloat16 difference left in the Stage-1 loss is the
+# geometry's (measured: < 1 % with exact geometry; sampson_coarse 20-28 % off, its median up to
+# 40 %, with the Sampson terms computed in bfloat16)
+MATCHER_MODEL = dict(feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=10, top_k=16, tau=0.0,
+                     temperature=10.0, fine_temperature=10.0)
+
+
+def _matcher_task_and_batch(root, **model):
+    task = MatcherTask(dict(roots=[root_spec("render", str(root), "00")], image_hw=[96, 128], max_baseline=1,
+                            model=dict(MATCHER_MODEL, **model), precise_bn_pairs=0))
+    seqs, depth = load_root_sequences(root_spec("render", str(root), "00"))
+    ds = PairDataset(seqs, np.array([[0, 0, 1], [0, 1, 0]]), (96, 128), depth)
+    return task, default_collate([ds[0], ds[1]])
+
+
+class TestOneStepPerStage:
+    def test_matcher_stage1(self, tiny_render):
+        task, batch = _matcher_task_and_batch(tiny_render)
+        torch.manual_seed(0)
+        model = task.build_model()
+        ref, got = _step_losses(task, model, batch)
+        _assert_close_loss(ref, got, ("total", "sampson_coarse", "sampson_fine", "median_sampson_coarse"))
+        # the loss of the autocast forward's own outputs: the same inside and outside autocast
+        images = {"image0": batch["image0"], "image1": batch["image1"]}
+        geo = {k: batch[k] for k in ("K0", "K1", "T_0_1", "depth0")}
+        with torch.no_grad(), autocast():
+            out = model(images)
+            inside = task.loss_fn(out, geo)
+        with torch.no_grad():
+            outside = task.loss_fn(out, geo)
+        for k in ("total", "sampson_coarse", "sampson_fine", "median_sampson_coarse"):
+            assert _rel(inside[k], outside[k]) < EXACT_RTOL, k
+
+    def test_matcher_keypoints_are_float32_products(self, tiny_render):
+        """Under autocast the soft correspondences are the exact float32 weighted means of the
+        token centres under the model's own assignment P (the product is not rounded to bf16)."""
+        task, batch = _matcher_task_and_batch(tiny_render, temperature=0.1, fine_temperature=0.1)
+        torch.manual_seed(0)
+        model = task.build_model().eval()
+        with torch.no_grad(), autocast():
+            out = model({"image0": batch["image0"], "image1": batch["image1"]})
+        P, c = out["assignment"].double(), out["coarse_keypoints1"][0].double()
+        soft = (P @ c) / P.sum(2, keepdim=True)
+        assert out["soft_keypoints1"].dtype == out["fine_keypoints1"].dtype == torch.float32
+        assert _rel(out["soft_keypoints1"], soft) < EXACT_RTOL
+
+    def test_ddpm_stage2(self):
+        task = make_ddpm_task(dict(data="synthetic", synthetic_pairs=4, synthetic_points=48,
+                                   model=dict(d_model=16, n_layers=1, num_steps=10, ddim_steps=2)))
+        batch = task.collate([task.train_dataset()[i] for i in range(2)])
+        torch.manual_seed(0)
+        model = task.build_model()
+        # the output layer starts at zero (eps_hat = 0 in any precision): the loss is then pure
+        # diffusion / geometry arithmetic, and must be exact under autocast
+        ref, got = _step_losses(task, model, batch)
+        for k in ("total", "samp", "ddpm", "rec", "sampson_px2"):
+            assert _rel(got[k].detach(), ref[k].detach()) < EXACT_RTOL, k
+        with torch.no_grad():  # a trained-like output layer: the network's rounding enters the loss
+            torch.nn.init.normal_(model.out[1].weight, std=0.3)
+        model.zero_grad()
+        ref, got = _step_losses(task, model, batch)
+        _assert_close_loss(ref, got, ("total", "ddpm", "rec", "samp"))
+
+    def test_graph_stage3(self):
+        task = make_graph_task(dict(data="synthetic", synthetic_pairs=4, synthetic_points=48,
+                                    model=dict(d_model=16, n_layers=1)))
+        batch = task.collate([task.train_dataset()[i] for i in range(2)])
+        torch.manual_seed(0)
+        model = task.build_model()
+        ref, got = _step_losses(task, model, batch)
+        _assert_close_loss(ref, got, ("total", "align", "epi", "svd"))
+
+    @pytest.mark.parametrize("make", [make_dsac_task, make_dfm_task], ids=["dsac", "dfm"])
+    def test_baselines(self, make):
+        task = make(dict(data="synthetic", synthetic_pairs=4, synthetic_points=48))
+        batch = task.collate([task.train_dataset()[i] for i in range(2)])
+        torch.manual_seed(0)
+        model = task.build_model()
+        ref, got = _step_losses(task, model, batch)
+        _assert_close_loss(ref, got)
