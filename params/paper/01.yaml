@@ -7,3 +7,5 @@ root: /data/kitti
 seq: "09"
 max_baseline: 3
 check_pairs: 20
+device: cuda
+depth_cache: outputs/paper/cache/sgbm

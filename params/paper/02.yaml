@@ -17,7 +17,7 @@ max_val_pairs: 500
 image_height: 480
 image_width: 640
 tau: 0.65
-top_k: 400
+top_k: 200  # of the 20 x 20 = 400 tokens: K below the token count, so the TopK of the paper selects (the paper gives no K)
 sinkhorn_iters: 50
 dustbin: false
 mask_mode: auto
@@ -29,3 +29,5 @@ eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 100
 max_depth_m: 100.0
+device: cuda
+max_steps_per_epoch: 0

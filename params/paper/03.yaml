@@ -10,3 +10,5 @@ ckpt_out: outputs/paper/03_train_ddpm/ddpm.pt
 eval_root: /data/kitti
 eval_seq: "09"
 match_cache: outputs/paper/cache/matches
+device: cuda
+max_steps_per_epoch: 0

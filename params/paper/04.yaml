@@ -16,3 +16,6 @@ eval_root: /data/kitti
 eval_seq: "09"
 refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
 match_cache: outputs/paper/cache/matches
+device: cuda
+max_steps_per_epoch: 0
+depth_cache: outputs/paper/cache/sgbm

@@ -12,3 +12,4 @@ dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
 depth_cache: outputs/paper/cache/sgbm
 table_out: figures/paper_profile/table1_kitti
 repeats: 5
+device: cuda

@@ -14,3 +14,4 @@ dsac_ckpt: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
 table_out: figures/paper_profile/table2_tartanair
 repeats: 5
+device: cuda

@@ -196,7 +196,7 @@ def _camera_translation(P: np.ndarray) -> np.ndarray:
 
 
 def load_kitti_sequence(
-    root: str | Path, seq: str | int, color: bool = False, n_frames: int | None = None, depth: bool = False
+    root: str | Path, seq: str | int, color: bool = False, n_frames: int | None = None, depth: bool | str = False
 ) -> StereoSequence:
     """Load one KITTI odometry sequence (images lazily, calibration and poses eagerly).
 
@@ -207,7 +207,8 @@ def load_kitti_sequence(
             ``image_2/3`` with ``P2/P3`` (poses moved to camera 2, see module docstring).
         n_frames: keep only the first ``n_frames`` frames (``None``: all).
         depth: also expose ``depth_0/NNNNNN.npy`` (camera-0 depth, rendered datasets only) as
-            ``depth_paths``; only with ``color=False``.
+            ``depth_paths``; only with ``color=False``. ``"auto"``: when ``depth_0/`` exists
+            (rendered sequences), not otherwise (real KITTI).
 
     Returns:
         StereoSequence with ``layout="kitti"``, ``K = P_left[:, :3]`` (contiguous float64),
@@ -221,6 +222,10 @@ def load_kitti_sequence(
             left/right images that do not decode or differ in size (names the path).
     """
     sid = normalize_seq_id(seq)
+    if depth == "auto":
+        depth = not color and (Path(root) / "sequences" / sid / "depth_0").is_dir()
+    elif not isinstance(depth, bool):
+        raise ConfigError(f"depth: expected True, False or 'auto', got {depth!r}")
     if depth and color:
         raise ConfigError("depth: depth_0/ is camera 0's depth; it cannot be used with color=True")
     root = Path(root)

@@ -8,11 +8,12 @@ giving each stage its range and checking them with :func:`check_disjoint`.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
 
-__all__ = ["FrameRange", "parse_frame_range", "apply_frame_range", "check_disjoint"]
+__all__ = ["FrameRange", "parse_frame_range", "apply_frame_range", "check_disjoint", "check_held_out"]
 
 #: ``(start, stop)``; ``stop`` None is the end of the sequence.
 FrameRange = tuple[int, "int | None"]
@@ -89,3 +90,21 @@ def check_disjoint(a: Any, b: Any, name_a: str, name_b: str) -> None:
         shared = f"{lo}:{'' if hi == float('inf') else int(hi)}"
         raise ConfigError(f"{name_a} ({a!r}) and {name_b} ({b!r}) share frames {shared}; "
                           "training frames must not be test frames")
+
+
+def check_held_out(train_seqs: Any, eval_seq: Any, what: str = "eval") -> None:
+    """Refuse an evaluation sequence that shares image files with the training sequences.
+
+    Frames are compared by their resolved left-image paths, so a sequence split by frame ranges
+    (training frames ``0:31``, evaluation from frame 31) passes and an overlap does not.
+
+    Raises:
+        ConfigError: shared frames; the message names the sequence, the first shared frame and
+            the parameters that move them apart.
+    """
+    train = {p.resolve() for s in train_seqs for p in map(Path, s.left_paths)}
+    shared = [p for p in map(Path, eval_seq.left_paths) if p.resolve() in train]
+    if shared:
+        raise ConfigError(f"{what}: {len(shared)} frame(s) of {eval_seq.name!r} ({eval_seq.root}) are training "
+                          f"frames too, first {shared[0].name}; choose another sequence or set the training "
+                          "frame range (train_frames) and the first evaluated frame (eval_first_frame) apart")

@@ -49,7 +49,7 @@ from epidiff.geometry.stereo import lift_keypoints
 
 __all__ = ["DATA", "KITTI_TRAIN_SEQS", "MatchedPairsConfig", "MatchedPair", "build_matched_pairs",
            "depth_sequences", "gt_fundamental", "split_records", "item_rng", "corrupt", "synthetic_two_view",
-           "matches_sha256", "match_cache_key", "refined_cache_key"]
+           "matches_sha256", "match_cache_key", "refined_cache_key", "check_eval_held_out"]
 
 DATA = ("synthetic", "render", "kitti", "tartanair")
 KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
@@ -491,3 +491,16 @@ def matches_sha256(records: Sequence[Any]) -> str:
         h.update(np.ascontiguousarray(r.x0).tobytes())
         h.update(np.ascontiguousarray(r.x1).tobytes())
     return h.hexdigest()
+
+
+def check_eval_held_out(cfg: MatchedPairsConfig, eval_seq: Any, what: str = "eval_seq") -> None:
+    """Refuse an evaluation sequence that shares frames with the task's training sequences
+    (after ``cfg.frames``); :func:`epidiff.data.ranges.check_held_out`. Synthetic data: no check."""
+    from epidiff.data.prep import training_sequences
+    from epidiff.data.ranges import check_held_out
+
+    if cfg.data == "synthetic":
+        return
+    seqs = [apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
+            for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)]
+    check_held_out(seqs, eval_seq, what)

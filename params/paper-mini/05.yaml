@@ -1,0 +1,17 @@
+# paper-mini: params/paper/05.yaml on the real excerpts (sizes, roots, device changed).
+out_dir: outputs/paper-mini/05_eval_kitti
+kitti_root: ../shared/data/kitti_odometry_mini
+seq: "06"
+n_frames: 6
+scale: stereo
+methods: all
+matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
+ddpm_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
+graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph.pt
+dsac_ckpt: outputs/paper-mini/04_train_graph_svd/dsac.pt
+dfm_ckpt: outputs/paper-mini/04_train_graph_svd/dfm.pt
+depth_cache: outputs/paper-mini/cache/sgbm
+table_out: outputs/paper-mini/05_eval_kitti/table1_kitti
+repeats: 2
+device: cpu
+first_frame: 31

@@ -1,0 +1,18 @@
+# paper-mini: params/paper/06.yaml on the real excerpts (sizes, roots, device changed).
+out_dir: outputs/paper-mini/06_eval_tartanair
+tartanair_root: ../shared/data/tartanair_mini/P000
+env: neighborhood
+difficulty: Easy
+traj: P000
+n_frames: 5
+scale: stereo
+methods: all
+matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
+ddpm_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
+graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph.pt
+dsac_ckpt: outputs/paper-mini/04_train_graph_svd/dsac.pt
+dfm_ckpt: outputs/paper-mini/04_train_graph_svd/dfm.pt
+table_out: outputs/paper-mini/06_eval_tartanair/table2_tartanair
+repeats: 2
+device: cpu
+first_frame: 5

@@ -1,0 +1,38 @@
+"""The one device switch: every notebook's ``device`` parameter, checked before any work."""
+
+from __future__ import annotations
+
+import torch
+
+from .errors import ConfigError
+
+__all__ = ["check_device"]
+
+
+def check_device(device: object, name: str = "device") -> str:
+    """``device`` as a torch device string, refused early when this machine cannot run it.
+
+    Accepts ``"cpu"``, ``"cuda"`` and ``"cuda:N"``.
+
+    Raises:
+        ConfigError: not a device string, or CUDA asked for where torch sees no CUDA device (or
+            not that many); the message names the parameter.
+    """
+    if not isinstance(device, str) or not device.strip():
+        raise ConfigError(f"{name}: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    try:
+        dev = torch.device(device.strip())
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"{name}: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}") from None
+    if dev.type == "cpu":
+        return "cpu"
+    if dev.type != "cuda":
+        raise ConfigError(f"{name}: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"{name}: {device!r} was asked for, but torch finds no CUDA device on this machine "
+                          f"(torch {torch.__version__}, CUDA build: {torch.version.cuda or 'no'}); "
+                          "run with device 'cpu' or on a machine with a GPU")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"{name}: {device!r} was asked for, but this machine has "
+                          f"{torch.cuda.device_count()} CUDA device(s)")
+    return str(dev)
