@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -9,7 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from epidiff.data.tartanair import load_tartanair_trajectory, read_tartanair_poses
+from epidiff.data.depth import depth_cache_dir
+from epidiff.data.tartanair import (TARTANAIR_BASELINE_M, TARTANAIR_K, load_tartanair_trajectory, read_tartanair_poses,
+                                    tartanair_depth)
 from epidiff.data.types import StereoSequence
 from epidiff.errors import ConfigError, DatasetError
 
@@ -218,3 +221,91 @@ class TestBadInputs:
             load_tartanair_trajectory(traj)
         with pytest.raises(ConfigError, match="n_frames"):
             load_tartanair_trajectory(tartanair_root, n_frames=11)
+
+
+
+def stereo_trajectory(dst: Path, Z: float, n: int = 2, depth_left: np.ndarray | None = None,
+                      right: bool = True, seed: int = 0) -> Path:
+    """A TartanAir-layout trajectory of a textured fronto-parallel plane at depth ``Z`` (metres).
+
+    The rig is TartanAir's (fx = 320 px, b = 0.25 m, rectified): a plane point at left column
+    ``u`` is seen in the right image at ``u - d`` with ``d = fx b / Z``, so the right image is the
+    left one sampled at ``u + d`` (bilinear, sub-pixel). ``depth_left``: also write this (480, 640)
+    float32 map as every frame's ``depth_left/`` file.
+    """
+    rng = np.random.default_rng(seed)
+    d = TARTANAIR_K[0, 0] * TARTANAIR_BASELINE_M / Z
+    margin = int(np.ceil(d)) + 8
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640 + margin)).astype(np.float32), (0, 0), 1.5)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX)
+    u, v = np.meshgrid(np.arange(640, dtype=np.float32), np.arange(480, dtype=np.float32))
+    left = tex[:, :640]
+    right_img = cv2.remap(tex, u + np.float32(d), v, cv2.INTER_LINEAR)
+    folders = ["image_left"] + (["image_right"] if right else []) + (["depth_left"] if depth_left is not None else [])
+    for f in folders:
+        (dst / f).mkdir(parents=True)
+    for k in range(n):
+        cv2.imwrite(str(dst / "image_left" / f"{k:06d}_left.png"), np.repeat(left[..., None], 3, 2).round().astype(np.uint8))
+        if right:
+            cv2.imwrite(str(dst / "image_right" / f"{k:06d}_right.png"),
+                        np.repeat(right_img[..., None], 3, 2).round().astype(np.uint8))
+        if depth_left is not None:
+            np.save(dst / "depth_left" / f"{k:06d}_left_depth.npy", depth_left.astype(np.float32))
+    (dst / "pose_left.txt").write_text("".join(f"{0.1 * k} 0 0 0 0 0 1\n" for k in range(n)))  # NED: forward
+    return dst
+
+
+class TestStereoDepth:
+    @pytest.mark.parametrize("Z", [1.9, 3.7, 8.0])
+    def test_sgbm_depth_without_depth_left(self, tmp_path: Path, Z: float) -> None:
+        traj = stereo_trajectory(tmp_path / "P000", Z)
+        seq = load_tartanair_trajectory(traj)
+        assert seq.depth_paths is None and seq.has_right and seq.baseline_m == 0.25
+        depth = tartanair_depth(seq)
+        assert depth.source == "sgbm"
+        z = depth(1)
+        assert z.dtype == np.float32 and z.shape == (480, 640)
+        assert np.isfinite(z).mean() > 0.9
+        assert abs(float(np.nanmedian(z)) / Z - 1) < 0.03
+
+    def test_sgbm_depth_is_cached(self, tmp_path: Path) -> None:
+        seq = load_tartanair_trajectory(stereo_trajectory(tmp_path / "P000", 3.7))
+        cache = depth_cache_dir(tmp_path / "cache", seq)
+        first = tartanair_depth(seq, cache_dir=cache)(0)
+        assert (cache / "000000_left.npy").is_file()
+        np.testing.assert_array_equal(tartanair_depth(seq, cache_dir=cache)(0), first)
+
+    def test_dataset_depth_is_used_when_present(self, tmp_path: Path) -> None:
+        """With depth_left/ the dataset's maps are returned (here 5 m, the stereo plane is at 3.7 m)."""
+        given = np.full((480, 640), 5.0, np.float32)
+        seq = load_tartanair_trajectory(stereo_trajectory(tmp_path / "P000", 3.7, depth_left=given))
+        depth = tartanair_depth(seq)
+        assert depth.source == "dataset"
+        np.testing.assert_array_equal(depth(1), given)
+        stereo = tartanair_depth(seq, "sgbm")
+        assert stereo.source == "sgbm" and abs(float(np.nanmedian(stereo(1))) / 3.7 - 1) < 0.03
+
+    def test_missing_folders_are_named(self, tmp_path: Path) -> None:
+        traj = stereo_trajectory(tmp_path / "P000", 3.7, right=False)
+        with pytest.raises(DatasetError, match=str(traj) + r": neither image_right/ nor depth_left/"):
+            load_tartanair_trajectory(traj)
+        # a sequence object without either source (built by hand): the provider names both folders
+        bare = StereoSequence(name="tartanair/P000", root=traj, left_paths=sorted((traj / "image_left").iterdir()),
+                              right_paths=None, depth_paths=None, K=TARTANAIR_K, baseline_m=0.25, T_w_c=None,
+                              times=np.arange(2) / 10.0, image_size=(480, 640), layout="tartanair")
+        with pytest.raises(DatasetError, match=str(traj) + r": no depth .*depth_left/.*image_right/"):
+            tartanair_depth(bare)
+        seq = load_tartanair_trajectory(stereo_trajectory(tmp_path / "P001", 3.7))
+        with pytest.raises(DatasetError, match=str(tmp_path / "P001") + r".*depth_left/ not found"):
+            tartanair_depth(seq, "dataset")
+        with pytest.raises(ConfigError, match="TartanAir"):
+            tartanair_depth(dataclasses.replace(seq, layout="kitti"))
+
+    def test_real_excerpt_uses_its_depth(self, tartanair_root: Path) -> None:
+        """The excerpt has depth_left/ and no image_right/: dataset depth; SGBM is refused."""
+        seq = load_tartanair_trajectory(tartanair_root, n_frames=2)
+        depth = tartanair_depth(seq)
+        assert depth.source == "dataset"
+        np.testing.assert_array_equal(depth(0), seq.load_depth(0))
+        with pytest.raises(DatasetError, match=str(tartanair_root) + r".*image_right/ not found"):
+            tartanair_depth(seq, "sgbm")

@@ -2,7 +2,9 @@
 
 SPEC 3.4: TartanAir and the rendered data carry depth; for KITTI the depth is StereoSGBM on the
 rectified pair with hole filling, ``z = f b / d``. SGBM depth is cached as float32 ``.npy``
-files (one per frame, written atomically) so notebooks 01-06 compute it once.
+files (one per frame, written atomically) so notebooks 01-06 compute it once. A TartanAir
+trajectory without ``depth_left/`` but with ``image_right/`` gets the same SGBM depth
+(``fx = 320`` px, ``b = 0.25`` m) under ``source="auto"``.
 """
 
 from __future__ import annotations
@@ -21,27 +23,51 @@ from ..io.atomic import atomic_save_npy
 from .types import StereoSequence
 
 
+#: Depth sources of :class:`DepthProvider`.
+DEPTH_SOURCES = ("auto", "dataset", "sgbm")
+
+#: Per layout, where a sequence's dataset depth and its right images live (for error messages).
+_FOLDERS = {"tartanair": ("depth_left/", "image_right/"), "kitti": ("depth_0/", "a right image folder")}
+
+
+def _missing(seq: StereoSequence, what: str) -> str:
+    depth_dir, right_dir = _FOLDERS.get(seq.layout, ("depth files", "right images"))
+    return {"depth": depth_dir, "right": right_dir}[what]
+
+
 class DepthProvider:
     """``provider(i) -> float32 (H, W)`` depth in metres of frame ``i`` (NaN where unknown).
 
     Args:
         seq: the sequence.
-        source: ``"auto"`` (dataset depth when present, else SGBM), ``"dataset"`` or ``"sgbm"``.
+        source: ``"auto"`` (dataset depth when present, else SGBM of the stereo pair),
+            ``"dataset"`` or ``"sgbm"``; :attr:`source` is the one chosen.
         cache_dir: folder for cached SGBM depth (``None``: no cache).
         sgbm: StereoSGBM parameters.
+
+    Raises:
+        DatasetError: an unknown source, or the source's files are absent: the message names
+            the sequence folder and what is missing (for TartanAir ``depth_left/`` and / or
+            ``image_right/``).
     """
 
     def __init__(self, seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None,
                  sgbm: SGBMConfig | None = None) -> None:
-        if source not in ("auto", "dataset", "sgbm"):
-            raise DatasetError(f"depth source: expected 'auto', 'dataset' or 'sgbm', got {source!r}")
-        has_depth = seq.depth_paths is not None
+        if source not in DEPTH_SOURCES:
+            raise DatasetError(f"depth source: expected one of {DEPTH_SOURCES}, got {source!r}")
+        has_depth, has_right = seq.depth_paths is not None, seq.right_paths is not None
         if source == "auto":
+            if not (has_depth or has_right):
+                raise DatasetError(
+                    f"{seq.root}: no depth for sequence {seq.name!r}: neither dataset depth "
+                    f"({_missing(seq, 'depth')}) nor right images for StereoSGBM ({_missing(seq, 'right')})")
             source = "dataset" if has_depth else "sgbm"
         if source == "dataset" and not has_depth:
-            raise DatasetError(f"{seq.root}: depth source 'dataset' requested but the sequence has no depth files")
-        if source == "sgbm" and seq.right_paths is None:
-            raise DatasetError(f"{seq.root}: SGBM depth needs right images, and this sequence has none")
+            raise DatasetError(f"{seq.root}: depth source 'dataset' requested but sequence {seq.name!r} has no "
+                               f"depth files ({_missing(seq, 'depth')} not found)")
+        if source == "sgbm" and not has_right:
+            raise DatasetError(f"{seq.root}: SGBM depth needs right images, and sequence {seq.name!r} has none "
+                               f"({_missing(seq, 'right')} not found)")
         self.seq = seq
         self.source = source
         self.sgbm = sgbm or SGBMConfig()

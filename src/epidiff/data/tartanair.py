@@ -4,8 +4,16 @@ Layout of one trajectory folder ``ENV/Easy|Hard/PXXX/``::
 
     image_left/NNNNNN_left.png          RGB 640x480, left camera
     image_right/NNNNNN_right.png        optional when depth_left/ exists
-    depth_left/NNNNNN_left_depth.npy    float32 (480, 640) depth in metres (z along the axis)
+    depth_left/NNNNNN_left_depth.npy    float32 (480, 640) depth in metres (z along the axis);
+                                        optional when image_right/ exists
     pose_left.txt                       'tx ty tz qx qy qz qw' per frame, NED
+
+Depth (:func:`tartanair_depth`): the dataset's ``depth_left/`` when present, else StereoSGBM of
+the rectified pair ``image_left/`` + ``image_right/`` (the KITTI path,
+:class:`epidiff.data.depth.DepthProvider`): ``z = fx b / d`` with the rig's ``fx = 320`` px and
+baseline ``b = 0.25`` m (right camera at ``+b`` along x), which the sequence exposes as ``K``,
+``baseline_m`` and ``right_paths`` like a KITTI sequence. A trajectory with neither folder is
+refused when it is loaded.
 
 NED -> camera frame (SPEC 2): TartanAir's body and world axes are NED (x forward, y right,
 z down); the camera frame is x right, y down, z forward, i.e. camera axes are
@@ -26,14 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
+from epidiff.data.depth import DepthProvider
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
+from epidiff.geometry.stereo import SGBMConfig
 from epidiff.geometry.se3 import quat_xyzw_to_R
 
 __all__ = [
     "read_tartanair_poses",
     "load_tartanair_trajectory",
     "resolve_tartanair_trajectory",
+    "tartanair_depth",
     "NED_TO_CAM_COLUMNS",
     "TARTANAIR_K",
     "TARTANAIR_BASELINE_M",
@@ -203,7 +214,8 @@ def load_tartanair_trajectory(
     if depth_dir.is_dir():
         depth = [depth_dir / f"{s}_left_depth.npy" for s in stems]
     if right is None and depth is None:
-        raise DatasetError(f"{folder}: neither image_right/ nor depth_left/ found; need one of them for metric scale")
+        raise DatasetError(f"{folder}: neither image_right/ nor depth_left/ found; need one of them for metric "
+                           "scale (depth_left/: the dataset's depth, image_right/: StereoSGBM depth)")
     for paths, what in ((right, "right image"), (depth, "depth map")):
         for p in paths or ():
             if not p.is_file():
@@ -244,3 +256,31 @@ def load_tartanair_trajectory(
         image_size=TARTANAIR_IMAGE_SIZE,
         layout="tartanair",
     )
+
+
+def tartanair_depth(seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None,
+                    sgbm: SGBMConfig | None = None) -> DepthProvider:
+    """Left-frame depth of a TartanAir trajectory, ``provider(i) -> float32 (480, 640)`` metres.
+
+    Args:
+        seq: a sequence from :func:`load_tartanair_trajectory`.
+        source: ``"auto"``: ``depth_left/`` when the trajectory has it, else StereoSGBM of
+            ``image_left/`` + ``image_right/`` (``z = fx b / d``, ``fx = 320`` px, ``b = 0.25`` m;
+            NaN where the disparity is unknown); ``"dataset"``: ``depth_left/`` only;
+            ``"sgbm"``: StereoSGBM even when ``depth_left/`` exists.
+        cache_dir: folder caching the SGBM depth (``None``: computed on each call), e.g.
+            :func:`epidiff.data.depth.depth_cache_dir`.
+        sgbm: StereoSGBM parameters (``None``: :class:`SGBMConfig` defaults).
+
+    Returns:
+        A :class:`epidiff.data.depth.DepthProvider`; its ``source`` is the one chosen.
+
+    Raises:
+        ConfigError: ``seq`` is not a TartanAir sequence.
+        DatasetError: the source's folder is absent (the message names the trajectory folder and
+            ``depth_left/`` / ``image_right/``).
+    """
+    if not isinstance(seq, StereoSequence) or seq.layout != "tartanair":
+        raise ConfigError(f"tartanair_depth: expected a TartanAir StereoSequence, got "
+                          f"{getattr(seq, 'layout', type(seq).__name__)!r}")
+    return DepthProvider(seq, source, cache_dir, sgbm)
