@@ -22,3 +22,8 @@ batch_size: 4
 train_frames: "0:31"
 eval_first_frame: 31
 eval_frames: 4
+finetune_root: ../shared/data/tartanair_mini/P000
+finetune_frames: "0:5"
+finetune_test_frames: "5:10"
+finetune_epochs: 1
+finetune_ckpt_out: outputs/paper-mini/04_train_graph_svd/graph_tartanair.pt

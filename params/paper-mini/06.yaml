@@ -9,7 +9,7 @@ scale: stereo
 methods: all
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
 ddpm_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
-graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph.pt
+graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph_tartanair.pt
 dsac_ckpt: outputs/paper-mini/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper-mini/04_train_graph_svd/dfm.pt
 table_out: outputs/paper-mini/06_eval_tartanair/table2_tartanair

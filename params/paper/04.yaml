@@ -1,5 +1,4 @@
-# paper: 100 epochs on KITTI 00-08 (SGBM depth), M = 5 hypotheses; the paper also fine-tunes on
-# the last ~250 TartanAir frames (run again with train_layout tartanair and resume).
+# paper: 100 epochs on KITTI 00-08 (SGBM depth), M = 5 hypotheses, then the TartanAir fine-tune below.
 out_dir: outputs/paper/04_train_graph_svd
 epochs: 100
 epochs_baselines: 100
@@ -19,3 +18,10 @@ match_cache: outputs/paper/cache/matches
 device: cuda
 max_steps_per_epoch: 0
 depth_cache: outputs/paper/cache/sgbm
+# Stage-3 fine-tune on TartanAir Neighbourhood: about 250 frames after the 100 test frames of
+# Table II (notebook 06 evaluates frames 0-99); the paper gives no epoch count, 20 is ours.
+finetune_root: /data/tartanair/neighborhood/Easy/P000
+finetune_frames: "100:350"
+finetune_test_frames: "0:100"
+finetune_epochs: 20
+finetune_ckpt_out: outputs/paper/04_train_graph_svd/graph_tartanair.pt

@@ -186,6 +186,10 @@ class TrainConfig:
         ckpt_out: best checkpoint path (relative paths are under the repository root); the
             end-of-epoch checkpoint goes beside it as ``<stem>.last.pt``. Required.
         resume: continue from ``<stem>.last.pt`` when it exists (fresh start otherwise).
+        init_from: a checkpoint of this task's model whose weights start the training (a
+            fine-tune, e.g. Stage 3 on TartanAir from its KITTI checkpoint); the optimizer,
+            history and epochs start afresh. A resumed run takes the weights of its
+            ``.last.pt`` instead. None: the task's initialisation.
         max_steps_per_epoch: cap on optimisation steps per epoch; None = the full epoch.
         log_every: steps between progress-bar / log updates of the running loss.
         amp: mixed precision (bfloat16 autocast, float16 + GradScaler without bf16); CUDA only.
@@ -205,6 +209,7 @@ class TrainConfig:
     num_workers: int = 0
     ckpt_out: str | None = None
     resume: bool = False
+    init_from: str | None = None
     max_steps_per_epoch: int | None = None
     log_every: int = 10
     amp: bool = False
@@ -231,6 +236,8 @@ class TrainConfig:
         _check(_is_int(self.num_workers) and self.num_workers >= 0, "num_workers", "an integer >= 0", self.num_workers)
         _check(self.ckpt_out is None or (isinstance(self.ckpt_out, str) and self.ckpt_out != ""),
                "ckpt_out", "a file path", self.ckpt_out)
+        _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from != ""),
+               "init_from", "None or a checkpoint path", self.init_from)
         _check(self.max_steps_per_epoch is None or (_is_int(self.max_steps_per_epoch) and self.max_steps_per_epoch >= 1),
                "max_steps_per_epoch", "None or an integer >= 1", self.max_steps_per_epoch)
         _check(_is_int(self.log_every) and self.log_every >= 1, "log_every", "an integer >= 1", self.log_every)
@@ -478,6 +485,18 @@ class _Loop:
                                        generator=self.gen, **common)
         self.val_loader = DataLoader(val_ds, batch_size=per_proc, shuffle=False, **common)
 
+    def _init_weights(self) -> None:
+        path = resolve(self.cfg.init_from)  # type: ignore[arg-type]
+        ckpt = ck.load_checkpoint(path, map_location="cpu")
+        if ckpt.get("task") != self.task.name:
+            raise CheckpointError(f"{path}: init_from holds a {ckpt.get('task')!r} checkpoint, "
+                                  f"expected one of task {self.task.name!r}")
+        try:
+            self.model.load_state_dict(ckpt["model"], strict=True)
+        except (RuntimeError, KeyError) as exc:
+            raise CheckpointError(f"{path}: init_from weights do not fit task {self.task.name!r}: {exc}") from exc
+        self._say(f"{self.task.name}: weights initialised from {path}")
+
     def _resume(self) -> None:
         ckpt = None
         if self.info.is_main and self.last_path.is_file():
@@ -511,6 +530,8 @@ class _Loop:
             for p in (self.best_path, self.last_path):
                 ck.remove_stale_temporaries(p)
         self._build()
+        if self.cfg.init_from is not None:
+            self._init_weights()
         if self.cfg.resume:
             self._resume()
         model = self.model

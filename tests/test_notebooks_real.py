@@ -1,0 +1,128 @@
+"""The paper path on real data: `scripts/reproduce.py --profile paper-mini` runs all seven notebooks
+on the real KITTI 06 and TartanAir P000 excerpts (no rendered data), with the paper profile's
+settings; only sizes, roots and the device differ from `params/paper` (checked here)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from epidiff.data.ranges import check_disjoint
+from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "outputs" / "paper-mini"
+PROFILE_DATA = ROOT.parent / "shared" / "data"  # the roots params/paper-mini names (relative: ../shared/data)
+COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
+
+#: Keys that may differ between params/paper and params/paper-mini: sizes of the run...
+SIZE_KEYS = {"epochs", "epochs_baselines", "max_steps_per_epoch", "batch_size", "max_pairs", "max_val_pairs",
+             "precise_bn_pairs", "eval_pairs", "eval_frames", "n_frames", "check_pairs", "repeats",
+             "image_height", "image_width", "train_frames", "eval_first_frame", "first_frame",
+             "finetune_frames", "finetune_test_frames", "finetune_epochs",
+             # top_k counts matches: it scales with the token grid of the image size (K / tokens is kept)
+             "top_k"}
+#: ... where the data and the outputs are (roots, sequences, files) ...
+ROOT_KEYS = {"out_dir", "root", "train_root", "eval_root", "kitti_root", "tartanair_root", "finetune_root", "seq",
+             "train_seqs", "eval_seq", "env", "difficulty", "traj", "ckpt_out", "dsac_ckpt_out", "dfm_ckpt_out",
+             "finetune_ckpt_out", "matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "dfm_ckpt", "refiner_ckpt",
+             "match_cache",
+             "depth_cache", "table_out", "outputs_root", "figures_dir", "profile"}
+#: ... and the device (CI has no GPU); nothing of the method.
+DEVICE_KEYS = {"device"}
+
+
+def _profile(name: str, nb: str) -> dict:
+    return yaml.safe_load((ROOT / "params" / name / f"{nb}.yaml").read_text()) or {}
+
+
+@pytest.mark.parametrize("nb", [f"0{k}" for k in range(1, 8)])
+def test_paper_mini_differs_from_paper_only_in_sizes_roots_and_device(nb):
+    paper, mini = _profile("paper", nb), _profile("paper-mini", nb)
+    differ = {k for k in set(paper) | set(mini) if paper.get(k, "<unset>") != mini.get(k, "<unset>")}
+    assert differ <= SIZE_KEYS | ROOT_KEYS | DEVICE_KEYS, sorted(differ - SIZE_KEYS - ROOT_KEYS - DEVICE_KEYS)
+    assert paper.get("device") == "cuda" and mini.get("device") == "cpu"
+
+
+def test_paper_profile_trains_full_epochs_with_a_selecting_top_k():
+    p02 = _profile("paper", "02")
+    assert p02["max_steps_per_epoch"] == 0  # 0: every training pair once per epoch
+    tokens = (p02["image_height"] // 24) * (p02["image_width"] // 32)
+    assert p02["top_k"] < tokens
+    for nb in ("03", "04"):
+        assert _profile("paper", nb).get("max_steps_per_epoch", 0) == 0
+
+
+@pytest.mark.parametrize("profile", ["paper", "paper-mini"])
+def test_tartanair_finetune_frames_exclude_the_table_ii_frames(profile):
+    p04, p06 = _profile(profile, "04"), _profile(profile, "06")
+    first, n = int(p06.get("first_frame", 0)), int(p06["n_frames"])
+    assert p04["finetune_test_frames"] == f"{first}:{first + n}"  # 04 refuses a fine-tune range that overlaps it
+    check_disjoint(p04["finetune_frames"], p04["finetune_test_frames"], "finetune_frames", "finetune_test_frames")
+    assert p04["finetune_epochs"] >= 1
+
+
+@pytest.fixture(scope="module")
+def mini_run():
+    if not (PROFILE_DATA / "kitti_odometry_mini").is_dir() or not (PROFILE_DATA / "tartanair_mini").is_dir():
+        pytest.skip(f"real dataset excerpts not found at {PROFILE_DATA} (the roots of params/paper-mini)")
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "paper-mini", "--force"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    return proc.stdout
+
+
+def _metrics(name: str) -> dict:
+    return json.loads((OUT / name / "metrics.json").read_text())
+
+
+def test_every_notebook_ran_on_the_real_excerpts(mini_run):
+    for nb in sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+        assert f"[done] {nb.name}" in mini_run
+    m01 = _metrics("01_data_prep")
+    assert m01["dataset"] == "kitti" and m01["image_size"] == [370, 1226] and m01["gt_sampson_median_px2"] < 1.0
+    for path in OUT.glob("*/metrics.json"):  # no rendered data anywhere in the run
+        assert "rendered" not in path.read_text(), path
+
+
+def test_training_used_only_training_frames(mini_run):
+    s02 = _metrics("02_train_matcher")["data"]
+    assert s02["roots"][0]["frames"] == [0, 31]
+    for name in ("03_train_ddpm", "04_train_graph_svd"):
+        seqs = _metrics(name)["data"]["sequences"] if name == "03_train_ddpm" else _metrics(name)["data"]["sequences"]
+        assert [s["frames"] for s in seqs] == [31], name
+    assert _metrics("05_eval_kitti")["dataset"]["first_frame"] == 31
+
+
+@pytest.mark.parametrize("nb,rows", [("05_eval_kitti", TABLE_I_ROWS), ("06_eval_tartanair", TABLE_II_ROWS)])
+def test_real_tables_have_every_row_and_column(mini_run, nb, rows):
+    m = _metrics(nb)
+    table = {r["method"]: r for r in m["table"]}
+    assert set(rows) | set(REFERENCE_ROWS) <= set(table), set(rows) - set(table)
+    assert m["not_implemented"] == []
+    md = Path(m["files"][".md"]).read_text()
+    for name, r in table.items():
+        assert r["pairs"] == m["dataset"]["pairs"] and 0 <= r["failures"] <= r["pairs"]
+        if r["failures"] < r["pairs"]:
+            for k in COLUMNS:
+                assert r[k] is not None and math.isfinite(r[k]), (nb, name, k)
+        else:  # every pair failed: the table shows '-' and the failure count, never a number
+            assert r["RRE_deg"] is None and r["RTE_m"] is None
+            line = next(ln for ln in md.splitlines() if ln.startswith(f"| {name} |"))
+            assert line.split("|")[2].strip().startswith("-") and line.rstrip(" |").endswith(str(r["failures"]))
+    for name in ("SIFT + MAGSAC++",):  # the classical reference row works on the real frames
+        assert table[name]["failures"] == 0 and table[name]["RRE_deg"] < 0.5
+    assert (OUT / nb / "trajectories.png").is_file()
+
+
+def test_figures_of_the_real_run(mini_run):
+    report = (OUT / "figures" / "REPORT.md").read_text()
+    assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report
+    for stem in ("fig_sampson_per_frame", "fig_matches_sparse", "fig_trajectories_kitti", "fig_trajectories_tartanair"):
+        assert (OUT / "figures" / f"{stem}.png").stat().st_size > 5_000, stem
