@@ -1,0 +1,149 @@
+"""The README's result and speed tables, generated from the suite's own output files.
+
+``python -m epidiff.plotting.readme`` rewrites every block between
+``<!-- BEGIN generated: NAME ... -->`` and ``<!-- END generated: NAME -->`` of ``README.md``:
+
+- ``results``: Tables I and II of ``figures/REPORT.md`` (written by notebook 07), our values only;
+- ``speed`` and ``epoch-times``: the GPU-check benchmark's ``results.json`` in ``figures/bench/``
+  (``python -m epidiff.bench.gpu_check``), per-stage training throughput and the time of one
+  epoch over the paper's training pairs.
+
+A test checks that the committed README equals what this module makes of the committed files,
+so no number in those blocks is typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from ..errors import DatasetError
+from ..paths import repo_root
+
+__all__ = ["results_block", "speed_block", "epoch_times_block", "render_blocks", "update_readme", "main"]
+
+BENCH_RESULTS = Path("figures") / "bench" / "gpu_check" / "results.json"
+_BLOCK = re.compile(r"(<!-- BEGIN generated: (?P<name>[\w-]+)[^>]*-->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)",
+                    re.S)
+
+
+def _section_table(report: str, heading: str) -> list[list[str]]:
+    """The first markdown table after ``## heading`` as rows of cells (header first)."""
+    m = re.search(rf"^## {re.escape(heading)}\s*$(.*?)(?=^## |\Z)", report, re.M | re.S)
+    if m is None:
+        raise DatasetError(f"REPORT.md: no section '## {heading}'")
+    rows: list[str] = []
+    for ln in m.group(1).splitlines():
+        if ln.startswith("|"):
+            rows.append(ln)
+        elif rows:
+            break  # the first table ends at its first non-table line
+    if len(rows) < 3:
+        raise DatasetError(f"REPORT.md: section '## {heading}' holds no table")
+    return [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in rows if not set(ln) <= set("|-: ")]
+
+
+def _ours(cell: str) -> str:
+    return cell.split(" / ")[0].strip()
+
+
+def results_block(report: str) -> str:
+    """Tables I and II of a ``REPORT.md`` text: RRE, RTE, ATE and failures of every row (ours)."""
+    out = []
+    for heading in ("Table I (KITTI)", "Table II (TartanAir)"):
+        rows = _section_table(report, heading)
+        head = rows[0]
+        col = {name: head.index(name) for name in ("Method", "RRE (deg)", "RTE (m)", "ATE (m)", "pairs", "failures")}
+        out += [f"**{heading}**", "", "| row | RRE (deg) | RTE (m) | ATE (m) | failures |", "|---|---|---|---|---|"]
+        for r in rows[1:]:
+            out.append(f"| {r[col['Method']]} | {_ours(r[col['RRE (deg)']])} | {_ours(r[col['RTE (m)']])} | "
+                       f"{_ours(r[col['ATE (m)']])} | {r[col['failures']]} / {r[col['pairs']]} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _bench(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot read the benchmark results ({e}); run `make bench`") from e
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def speed_block(res: dict[str, Any]) -> str:
+    """Per-stage training speed and per-row evaluation time of one GPU-check run."""
+    lines = [f"Run: `{res['command']}` on {res['device_name']} (torch {res['torch']}).", "",
+             "| stage | batch | input | pairs/s | s / step | peak GPU memory (MB) |", "|---|---|---|---|---|---|"]
+    for name, st in res["stages"].items():
+        lines.append(f"| {name} | {st.get('batch_size', '-')} | {st.get('image_hw') and 'x'.join(map(str, st['image_hw'])) or '-'} "
+                     f"| {_fmt(st.get('pairs_per_s'))} | {_fmt(st.get('seconds_per_step'), 3)} | "
+                     f"{_fmt(st.get('peak_gpu_mem_mb'), 0)} |")
+    rows = res.get("eval", {}).get("rows", {})
+    if rows:
+        lines += ["", "| row (evaluation) | s / pair | failures |", "|---|---|---|"]
+        for name, r in rows.items():
+            lines.append(f"| {name} | {_fmt(r.get('seconds_per_pair'), 3)} | {r.get('failures', '-')} / {r.get('pairs', '-')} |")
+    return "\n".join(lines) + "\n"
+
+
+def epoch_times_block(res: dict[str, Any]) -> str:
+    """Seconds per epoch of each stage over the paper's training pairs, from the measured pairs/s."""
+    proj = res["projection"]
+    lines = [f"Time of one `paper` epoch per stage ({proj['train_pairs']} training pairs of KITTI 00-08), "
+             f"projected from the pairs/s measured by `{res['command']}` on {res['device_name']}:", "",
+             "| stage | pairs/s | one epoch (h) | the paper's epochs | all epochs (h) |", "|---|---|---|---|---|"]
+    for name, p in proj["stages"].items():
+        lines.append(f"| {name} | {_fmt(p.get('pairs_per_s'))} | {_fmt(p.get('epoch_hours'))} | {p.get('epochs', '-')} | "
+                     f"{_fmt(p.get('total_hours'), 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def render_blocks(root: Path | None = None) -> dict[str, str]:
+    """Every generated block, from the files under ``root`` (default: the repository)."""
+    root = root or repo_root()
+    blocks = {"results": results_block((root / "figures" / "REPORT.md").read_text())}
+    bench = root / BENCH_RESULTS
+    if bench.is_file():
+        res = _bench(bench)
+        blocks["speed"] = speed_block(res)
+        blocks["epoch-times"] = epoch_times_block(res)
+    return blocks
+
+
+def update_readme(text: str, blocks: dict[str, str]) -> str:
+    """``text`` with the body of each named generated block replaced (blocks not given: kept)."""
+    def sub(m: re.Match) -> str:
+        name = m.group("name")
+        body = blocks.get(name, m.group("body"))
+        return m.group(1) + body + m.group(4)
+
+    return _BLOCK.sub(sub, text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 when README.md is not up to date")
+    a = ap.parse_args(argv)
+    path = repo_root() / "README.md"
+    try:
+        old = path.read_text()
+        new = update_readme(old, render_blocks())
+    except DatasetError as e:
+        print(f"error: {e}")
+        return 2
+    if a.check:
+        print("README.md is up to date" if new == old else "README.md is out of date: run python -m epidiff.plotting.readme")
+        return 0 if new == old else 1
+    path.write_text(new)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

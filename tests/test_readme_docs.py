@@ -1,0 +1,49 @@
+"""The README speaks to users: short, its result and speed tables generated from the suite's own
+output files, and README / docs free of development history and machine paths."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from epidiff.plotting.readme import render_blocks, results_block, update_readme
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+#: what a development diary looks like: sessions, issues, work rounds, dates of runs, machine
+#: loads, and paths of the machine that wrote it or outside the repository
+HISTORY = re.compile(r"[Ss]ession \d|\b[Ii]ssue #?\d|\b[Rr]ound \d|\b20\d\d-\d\d-\d\d\b|load average|/work/|/root/|"
+                     r"/home/|\.\./shared|SPEC\.md")
+
+
+def test_readme_is_short():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250
+
+
+def test_readme_generated_blocks_match_their_sources():
+    text = (ROOT / "README.md").read_text()
+    blocks = render_blocks(ROOT)
+    assert "results" in blocks
+    for name in blocks:
+        assert f"<!-- BEGIN generated: {name}" in text, name
+    assert update_readme(text, blocks) == text, "README.md is out of date: run python -m epidiff.plotting.readme"
+
+
+def test_results_block_reads_every_row_of_both_tables():
+    report = (ROOT / "figures" / "REPORT.md").read_text()
+    block = results_block(report)
+    assert "**Table I (KITTI)**" in block and "**Table II (TartanAir)**" in block
+    assert "| Sparse Epi Matcher + DDPM + GraphDiffSVD |" in block and "| Deep Fundamental Matrix |" in block
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
+def test_docs_hold_no_development_history(path):
+    hits = [f"{k + 1}: {ln.strip()}" for k, ln in enumerate(path.read_text().splitlines()) if HISTORY.search(ln)]
+    assert not hits, hits
+
+
+def test_licence_and_citation():
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+    assert "preferred-citation" in (ROOT / "CITATION.cff").read_text()
