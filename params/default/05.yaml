@@ -4,5 +4,5 @@ seq: "09"
 n_frames: 100
 scale: stereo
 methods: all
-table_out: figures/table1_kitti
+table_out: outputs/default/05_eval_kitti/table1_kitti
 repeats: 5

@@ -6,5 +6,5 @@ traj: P000
 n_frames: 100
 scale: stereo
 methods: all
-table_out: figures/table2_tartanair
+table_out: outputs/default/06_eval_tartanair/table2_tartanair
 repeats: 5

@@ -10,6 +10,6 @@ graph_ckpt: outputs/paper/04_train_graph_svd/graph.pt
 dsac_ckpt: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
 depth_cache: outputs/paper/cache/sgbm
-table_out: figures/paper_profile/table1_kitti
+table_out: outputs/paper/05_eval_kitti/table1_kitti
 repeats: 5
 device: cuda

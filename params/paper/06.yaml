@@ -12,6 +12,6 @@ ddpm_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
 graph_ckpt: outputs/paper/04_train_graph_svd/graph_tartanair.pt
 dsac_ckpt: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
-table_out: figures/paper_profile/table2_tartanair
+table_out: outputs/paper/06_eval_tartanair/table2_tartanair
 repeats: 5
 device: cuda

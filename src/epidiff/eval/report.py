@@ -52,10 +52,27 @@ def _finite_or_none(v):
     return v
 
 
+def _final(p: str | Path, out: Path, final_dir: str | Path | None) -> Path:
+    """``p`` as it will be named after the commit: under ``final_dir`` where it lies under ``out``."""
+    p = Path(p)
+    if final_dir is None:
+        return p
+    try:
+        return Path(final_dir) / p.resolve().relative_to(out.resolve())
+    except ValueError:
+        return p
+
+
 def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str], parts_cfg: parts_mod.PartsConfig,
                    eval_cfg: EvalConfig, depth, out_dir: str | Path, paper_csv: str | Path,
-                   table_out: str | Path, caption: str, dataset_info: dict) -> dict:
+                   table_out: str | Path, caption: str, dataset_info: dict,
+                   final_dir: str | Path | None = None) -> dict:
     """Evaluate, then write ``out_dir/metrics.json``, ``out_dir/trajectories/`` and the table files.
+
+    Args:
+        final_dir: where ``out_dir`` will be once the run is committed (``out_dir`` being the
+            temporary folder of :func:`epidiff.io.atomic.run_folder`): the file paths recorded in
+            metrics.json that lie under ``out_dir`` name that final location. None: ``out_dir``.
 
     Returns:
         The metrics.json content (plus ``"results"``: the :class:`RowResult` objects, not saved).
@@ -83,7 +100,7 @@ def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str]
                    "per_row_s": {r.spec.name: r.seconds for r in results},
                    "machine": platform.processor() or platform.machine()},
         "per_pair": [{k: _finite_or_none(v) for k, v in rec.items()} for rec in per_pair_table(results)],
-        "files": {k: str(v) for k, v in table_paths.items()},
+        "files": {k: str(_final(v, out, final_dir)) for k, v in table_paths.items()},
         # each "M + DDPM + E" (and "M + Consensus + E") row beside its "M + E" row on the same pairs
         "refiner_effect": {ref: refiner_effect(results, T_gt, ref) for ref in REFINERS},
         # eval_cfg.repeats > 1: the rows of an estimator that cannot be seeded, per run, and the

@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import json
 import re
-import shutil
 from pathlib import Path
 from typing import Mapping
 
@@ -19,7 +18,7 @@ import numpy as np
 from ..data.kitti import read_kitti_poses
 from ..eval.compare import refiner_effect_markdown, repeats_markdown
 from ..eval.methods import slugify
-from ..io.atomic import atomic_write
+from ..io.atomic import atomic_write, remove_stale_temps
 
 NOTEBOOK_OF = {"01": "01_data_prep", "02": "02_train_matcher", "03": "03_train_ddpm", "04": "04_train_graph_svd",
                "05": "05_eval_kitti", "06": "06_eval_tartanair"}
@@ -75,9 +74,39 @@ def copy_figure(src_stem: Path, dst_dir: Path, name: str) -> list[Path]:
         s = Path(src_stem).with_suffix(suf)
         if s.is_file():
             d = Path(dst_dir) / f"{name}{suf}"
-            shutil.copyfile(s, d)
+            with atomic_write(d, "wb") as fh:
+                fh.write(s.read_bytes())
             out.append(d)
     return out
+
+
+#: The table files notebook 07 copies into ``figures_dir``: notebook -> file stem there.
+TABLE_STEMS = {"05": "table1_kitti", "06": "table2_tartanair"}
+
+
+def copy_tables(metrics: Mapping[str, dict | None], figures_dir: Path) -> dict[str, list[Path]]:
+    """Copy the table files of notebooks 05/06 (their metrics.json ``files``) to ``figures_dir``.
+
+    The evaluation notebooks write their tables under their own ``out_dir``; these copies,
+    ``figures_dir/table1_kitti.{csv,md,tex}`` and ``table2_tartanair.*``, are the report's.
+    Returns ``{notebook: written paths}`` (``[]`` where the notebook's outputs are missing).
+    """
+    fdir = Path(figures_dir)
+    fdir.mkdir(parents=True, exist_ok=True)
+    res: dict[str, list[Path]] = {}
+    for key, stem in TABLE_STEMS.items():
+        m = metrics.get(key)
+        res[key] = []
+        for suffix, src in ((m or {}).get("files") or {}).items():
+            src = Path(src)
+            if not src.is_file():
+                continue
+            dst = fdir / f"{stem}{suffix}"
+            if src.resolve() != dst.resolve():
+                with atomic_write(dst, "wb") as fh:
+                    fh.write(src.read_bytes())
+            res[key].append(dst)
+    return res
 
 
 def interpretations_section(readme: Path) -> str:
@@ -191,6 +220,7 @@ def make_all_figures(metrics: Mapping[str, dict | None], out_dirs: Mapping[str, 
 
     fdir = Path(figures_dir)
     fdir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(fdir)  # half-written figures of a killed earlier run
     figs: dict[str, list[Path]] = {}
     m03 = metrics.get("03")
     if m03 and m03.get("initial_sampson_px2"):
