@@ -1,0 +1,384 @@
+"""A notebook run's outputs are one unit (``epidiff.io.atomic.run_folder``).
+
+Runs killed with SIGKILL at several points leave ``out_dir`` holding either the complete previous
+run or the complete new one, never a mix; leftovers of killed runs are removed at the next start;
+checkpoints written in place survive a kill (``resume``); runs with different ``out_dir`` never
+touch each other; a rerun with fewer rows leaves no old trajectory file; a killed
+``scripts/reproduce.py`` step is not skipped next time. One real notebook 05 run is killed too.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from epidiff.io import atomic
+from epidiff.io.atomic import recover_run_folders, run_folder
+
+ROOT = Path(__file__).resolve().parents[1]
+ATOMIC_PY = ROOT / "src" / "epidiff" / "io" / "atomic.py"
+
+# A child run: loads atomic.py alone (fast start), writes `n` row files and a manifest through a
+# run folder, optionally a checkpoint in place, then commits; it stops at `pause` (prints
+# "paused" and sleeps) so that the test can SIGKILL it exactly there.
+CHILD = r"""
+import importlib.util, json, os, sys, time
+from pathlib import Path
+spec = importlib.util.spec_from_file_location("atomic_child", sys.argv[1])
+atomic = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(atomic)
+cfg = json.loads(sys.argv[2])
+out, tag, pause = Path(cfg["out"]), cfg["tag"], cfg.get("pause")
+
+def step(name):
+    print("step", name, flush=True)
+    if name == pause:
+        print("paused", flush=True)
+        time.sleep(600)
+    time.sleep(cfg.get("delay", 0))
+
+if cfg.get("fallback"):  # no renameat2: the two-rename commit
+    atomic._exchange = lambda a, b: False
+_rename, _rmtree, n_ren = os.rename, atomic._rmtree, [0]
+def rename(a, b):
+    _rename(a, b)
+    n_ren[0] += 1
+    step(f"rename{n_ren[0]}")
+def rmtree(p):
+    step("swapped")
+    _rmtree(p)
+os.rename, atomic._rmtree = rename, rmtree
+
+for k in range(cfg.get("runs", 1)):
+    ckpt = out / "model.last.pt"
+    run = atomic.run_folder(out, keep=[ckpt] if cfg.get("ckpt") else [])
+    step("started")
+    files = []
+    for i in range(cfg["n"]):
+        p = run.path / "rows" / f"{tag}_row{i}.txt"
+        p.parent.mkdir(exist_ok=True)
+        with atomic.atomic_write(p) as fh:
+            fh.write(tag)
+        files.append(f"rows/{p.name}")
+        step(f"row{i}")
+    if cfg.get("ckpt"):
+        out.mkdir(exist_ok=True)
+        with atomic.atomic_write(ckpt) as fh:
+            fh.write(tag)
+        step("ckpt")
+    atomic.atomic_save_json(run.path / "manifest.json", {"tag": tag, "files": files})
+    step("manifest")
+    run.commit()
+    step("committed")
+"""
+
+
+def _start(out: Path, tag: str, n: int, **kw) -> subprocess.Popen:
+    cfg = dict(out=str(out), tag=tag, n=n, **kw)
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(ATOMIC_PY), json.dumps(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _run(out: Path, tag: str, n: int, **kw) -> None:
+    proc = _start(out, tag, n, **kw)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+
+
+def _kill_at(out: Path, tag: str, n: int, pause: str, **kw) -> None:
+    """Start a run and SIGKILL it when it reaches ``pause``."""
+    proc = _start(out, tag, n, pause=pause, **kw)
+    try:
+        for line in proc.stdout:
+            if line.strip() == "paused":
+                break
+        else:
+            pytest.fail(f"child never reached {pause!r}: {proc.stderr.read()}")
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)  # reaped: its pid is dead for the next start
+
+
+def _unit(out: Path, kept: tuple[str, ...] = ()) -> str | None:
+    """The tag of the one complete run ``out`` holds (None: no folder); fails on any mix."""
+    if not out.exists():
+        return None
+    m = json.loads((out / "manifest.json").read_text())
+    on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
+    assert on_disk == set(m["files"]) | {"manifest.json"} | (set(kept) & on_disk), (m, on_disk)
+    for f in m["files"]:
+        assert (out / f).read_text() == m["tag"], f
+    return m["tag"]
+
+
+def _leftovers(out: Path) -> list[str]:
+    return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(out.name + "."))
+
+
+# killed before the swap: the previous run stays; killed after it: the new one is there
+@pytest.mark.parametrize("pause,fallback,expect", [
+    ("started", False, "A"), ("row0", False, "A"), ("row1", False, "A"), ("manifest", False, "A"),
+    ("swapped", False, "B"),  # exchanged, the old folder not yet deleted
+    ("manifest", True, "A"), ("rename2", True, "B"),
+    ("rename1", True, "B"),  # out_dir renamed aside, the new one not yet in: the next start finishes it
+])
+def test_killed_run_leaves_previous_or_new_run_whole(tmp_path, pause, fallback, expect):
+    out = tmp_path / "05_eval"
+    _run(out, "A", 4)
+    assert _unit(out) == "A" and _leftovers(out) == []
+    _kill_at(out, "B", 2, pause, fallback=fallback)
+    if pause != "rename1":
+        assert _unit(out) == expect
+    assert _leftovers(out), "a killed run leaves its temporary folder (removed at the next start)"
+    removed = recover_run_folders(out)
+    assert removed and _leftovers(out) == []
+    assert _unit(out) == expect
+    # the next complete run replaces everything: no file of A or B survives
+    _run(out, "C", 1)
+    assert _unit(out) == "C" and not list(out.rglob("A_*")) and not list(out.rglob("B_*"))
+
+
+def test_never_committed_first_run_leaves_no_out_dir(tmp_path):
+    out = tmp_path / "run"
+    _kill_at(out, "A", 3, "row2")
+    assert not out.exists() and _leftovers(out)
+    r = run_folder(out)  # the next start cleans up
+    assert _leftovers(out) == [r.path.name]
+    r.abort()
+    assert _leftovers(out) == [] and not out.exists()
+
+
+def test_checkpoint_written_in_place_survives_kill_and_is_carried_over(tmp_path):
+    out = tmp_path / "02_train"
+    _run(out, "A", 3, ckpt=True)
+    assert _unit(out, ("model.last.pt",)) == "A" and (out / "model.last.pt").read_text() == "A"
+    _kill_at(out, "B", 2, "ckpt", ckpt=True)  # trained (checkpoint B in place), figures not committed
+    assert _unit(out, ("model.last.pt",)) == "A"
+    assert (out / "model.last.pt").read_text() == "B", "resume must find the killed run's .last.pt"
+    r = run_folder(out, keep=[out / "model.last.pt"])  # the resumed run starts
+    assert (out / "model.last.pt").read_text() == "B"
+    (r.path / "manifest.json").write_text(json.dumps({"tag": "C", "files": []}))
+    r.commit()
+    assert _unit(out, ("model.last.pt",)) == "C" and (out / "model.last.pt").read_text() == "B"
+    # a file the run does not name in keep is dropped, however it got into out_dir
+    r = run_folder(out)
+    (r.path / "manifest.json").write_text(json.dumps({"tag": "D", "files": []}))
+    assert r.commit() == out and not (out / "model.last.pt").exists()
+
+
+def test_dead_processes_atomic_temporaries_are_removed_live_ones_kept(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / f".model.pt.{dead.pid}.0123abcd.tmp").write_text("half")
+        (out / f".model.pt.{live.pid}.0123abcd.tmp").write_text("half")
+        (tmp_path / f"o.tmp-{live.pid}-0123abcd").mkdir()  # a concurrent run's folder
+        (tmp_path / f"o.tmp-{dead.pid}-0123abcd").mkdir()  # a killed run's folder
+        (tmp_path / f"other.tmp-{dead.pid}-0123abcd").mkdir()  # another out_dir's: not looked at
+        recover_run_folders(out)
+        assert sorted(p.name for p in out.iterdir()) == [f".model.pt.{live.pid}.0123abcd.tmp"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            ["o", f"o.tmp-{live.pid}-0123abcd", f"other.tmp-{dead.pid}-0123abcd"])
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_two_runs_at_once_with_different_out_dirs_never_touch_each_other(tmp_path):
+    # names that share a prefix: "run" must never take "run2"'s (or "run.x"'s) folders for its own
+    a, b = tmp_path / "run", tmp_path / "run2"
+    pa = _start(a, "A", 4, runs=4, delay=0.02)
+    pb = _start(b, "B", 3, runs=4, delay=0.02)
+    for p in (pa, pb):
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    assert _unit(a) == "A" and _unit(b) == "B"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "run2"]
+
+
+def test_recorded_paths_name_the_final_folder(tmp_path):
+    out = tmp_path / "05"
+    r = run_folder(out)
+    assert r.redirect(out / "table1_kitti") == r.path / "table1_kitti"
+    assert r.redirect(tmp_path / "elsewhere" / "t") == tmp_path / "elsewhere" / "t"
+    assert r.final_path(r.path / "trajectories" / "gt.kitti.txt") == out / "trajectories" / "gt.kitti.txt"
+    with r:
+        (r.path / "x").write_text("1")
+    assert (out / "x").read_text() == "1" and _leftovers(out) == []
+    with pytest.raises(RuntimeError), run_folder(out) as r2:
+        (r2.path / "y").write_text("2")
+        raise RuntimeError("cell failed")
+    assert sorted(p.name for p in out.iterdir()) == ["x"] and _leftovers(out) == []
+
+
+def _kitti_source() -> tuple[Path, str, dict]:
+    """The data of the real notebook runs: the ci profile's rendered KITTI, else the real excerpt."""
+    ci = ROOT / "outputs" / "ci" / "data" / "kitti"
+    if (ci / "sequences").is_dir():
+        return ci, "09", {}
+    shared = Path(os.environ.get("EPIDIFF_SHARED_DATA", ROOT.parent / "shared" / "data"))
+    real = shared / "kitti_odometry_mini"
+    if (real / "sequences").is_dir():
+        return real, "06", {}
+    pytest.skip("no KITTI-layout data: run `scripts/reproduce.py --profile ci` (outputs/ci/data/kitti) "
+                "or set EPIDIFF_SHARED_DATA to the folder holding kitti_odometry_mini/")
+
+
+def test_rerun_with_fewer_rows_leaves_no_old_trajectory_files(tmp_path):
+    from epidiff.data.depth import DepthProvider
+    from epidiff.data.kitti import load_kitti_sequence
+    from epidiff.eval.parts import PartsConfig
+    from epidiff.eval.pipeline import EvalConfig
+    from epidiff.eval.report import run_evaluation
+    from epidiff.resources import PAPER_TABLES_CSV
+
+    root, seq, _ = _kitti_source()
+    sequence = load_kitti_sequence(root, seq).subset(0, 3)
+    out = tmp_path / "05_eval_kitti"
+
+    def evaluate(methods: str) -> dict:
+        run = run_folder(out)
+        res = run_evaluation(sequence, "I", methods, PartsConfig(), EvalConfig(scale="oracle", repeats=1),
+                             DepthProvider(sequence, "auto"), run.path, PAPER_TABLES_CSV, run.path / "table1_kitti",
+                             caption="t", dataset_info={}, final_dir=run.final)
+        run.commit()
+        return res
+
+    evaluate("SIFT + RANSAC;SIFT + MAGSAC++")
+    assert (out / "trajectories" / "sift__ransac.kitti.txt").is_file()
+    evaluate("SIFT + MAGSAC++")
+    traj = sorted(p.name for p in (out / "trajectories").iterdir())
+    assert traj == ["gt.kitti.txt", "gt.tum.txt", "sift__magsacpp.kitti.txt", "sift__magsacpp.tum.txt"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert [r["method"] for r in m["table"]] == ["SIFT + MAGSAC++"]
+    for suffix, p in m["files"].items():  # the final location, not the temporary folder
+        assert Path(p) == out / f"table1_kitti{suffix}" and Path(p).is_file()
+    assert _leftovers(out) == []
+
+
+def test_notebook_07_copies_the_tables_into_figures_dir(tmp_path):
+    from epidiff.plotting.report import copy_tables
+
+    src = tmp_path / "05"
+    src.mkdir()
+    files = {}
+    for s in (".csv", ".md", ".tex"):
+        (src / f"t{s}").write_text(s)
+        files[s] = str(src / f"t{s}")
+    figs = tmp_path / "figures"
+    got = copy_tables({"05": {"files": files}, "06": None}, figs)
+    assert got["06"] == [] and sorted(p.name for p in got["05"]) == ["table1_kitti.csv", "table1_kitti.md",
+                                                                      "table1_kitti.tex"]
+    assert (figs / "table1_kitti.md").read_text() == ".md"
+
+
+def _descendant_pids(pid: int) -> set[int]:
+    kids = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.add(int(stat.parent.name))
+    return kids | {g for k in kids for g in _descendant_pids(k)}
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the notebook's kernel")
+def test_real_notebook_05_killed_midway_keeps_previous_run(tmp_path):
+    """Notebook 05 (SIFT + MAGSAC++, 4 frames) killed after writing its metrics.json, before its commit."""
+    root, seq, _ = _kitti_source()
+    out = tmp_path / "05_eval_kitti"
+    (out / "trajectories").mkdir(parents=True)  # the previous, complete run
+    for name in ("gt.kitti.txt", "old_row.kitti.txt"):
+        (out / "trajectories" / name).write_text("previous\n")
+    (out / "table1_kitti.md").write_text("previous\n")
+    (out / "metrics.json").write_text(json.dumps({"table": [{"method": "old row"}],
+                                                  "files": {".md": str(out / "table1_kitti.md")}}))
+    before = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    params = ["-p", "out_dir", str(out), "-p", "kitti_root", str(root), "-p", "seq", seq,
+              "-p", "methods", "SIFT + MAGSAC++", "-p", "n_frames", "4", "-p", "scale", "oracle",
+              "-p", "repeats", "1", "-p", "depth_cache", str(tmp_path / "cache")]
+    proc = subprocess.Popen([sys.executable, "-m", "papermill", str(ROOT / "notebooks" / "05_eval_kitti.ipynb"),
+                             str(tmp_path / "05.ipynb"), "--cwd", str(ROOT), *params],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    kernel = None
+    try:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline and proc.poll() is None:
+            tmps = [p for p in tmp_path.glob("05_eval_kitti.tmp-*") if (p / "metrics.json").is_file()]
+            if tmps:
+                kernel = int(tmps[0].name.split("-")[1])
+                break
+            time.sleep(0.05)
+        assert kernel is not None, f"the notebook never wrote its metrics.json: {proc.stderr.read()[-3000:]}"
+        assert kernel in _descendant_pids(proc.pid), "the run folder's pid is not this test's kernel"
+        os.kill(kernel, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(timeout=60)
+    for _ in range(200):  # the kernel, reparented, is reaped by init
+        if not atomic._pid_alive(kernel):
+            break
+        time.sleep(0.05)
+    after = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before, "out_dir must still hold exactly the previous run"
+    assert _leftovers(out), "the killed run's temporary folder (removed at the next start)"
+    recover_run_folders(out)
+    assert _leftovers(out) == []
+
+
+def _load_reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce_under_test", ROOT / "scripts" / "reproduce.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_killed_reproduce_step_is_rerun_with_every_later_step(tmp_path, monkeypatch):
+    mod = _load_reproduce()
+    (tmp_path / "notebooks").mkdir()
+    (tmp_path / "params" / "p").mkdir(parents=True)
+    for name in ("01_a", "02_b", "03_c"):
+        (tmp_path / "notebooks" / f"{name}.ipynb").write_text(name)
+    stamps = tmp_path / "outputs" / "p" / "executed"
+    calls, kill_at = [], []
+
+    def execute_notebook(nb, out, **kw):
+        name = Path(nb).stem
+        # the step's stamp and those after it are gone before it runs
+        assert not [p.name for p in stamps.glob("*.done") if p.stem >= name], name
+        calls.append(name[:2])
+        if name[:2] in kill_at:
+            raise KeyboardInterrupt  # what a kill leaves: the step never finishes
+
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    monkeypatch.setattr(mod, "pm", SimpleNamespace(execute_notebook=execute_notebook,
+                                                   PapermillExecutionError=mod.pm.PapermillExecutionError))
+    assert mod.main(["--profile", "p"]) == 0 and calls == ["01", "02", "03"]
+    calls.clear()
+    assert mod.main(["--profile", "p"]) == 0 and calls == []  # unchanged: skipped
+    kill_at.append("02")
+    with pytest.raises(KeyboardInterrupt):
+        mod.main(["--profile", "p", "--only", "02", "--force"])
+    assert sorted(p.stem for p in stamps.glob("*.done")) == ["01_a"]
+    kill_at.clear()
+    calls.clear()
+    assert mod.main(["--profile", "p", "--only", "03"]) == 0 and calls == ["03"]  # 03's stamp went with 02's
+    calls.clear()
+    assert mod.main(["--profile", "p"]) == 0 and calls == ["02", "03"]  # the killed step is not skipped
+    calls.clear()
+    assert mod.main(["--profile", "p"]) == 0 and calls == []
