@@ -9,7 +9,6 @@ replaced. Writes ``OUT/bench.json`` and ``OUT/bench.png``. Not a test: it assert
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import resource
@@ -17,6 +16,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from ..cli import ArgumentParser, reports_errors
 
 FULL = "Sparse Epi Matcher + DDPM + GraphDiffSVD"
 BASELINE = "SIFT + MAGSAC++"
@@ -239,8 +240,9 @@ def plot(res: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+@reports_errors("python -m epidiff.bench")
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m epidiff.bench", description=__doc__)
+    ap = ArgumentParser(prog="python -m epidiff.bench", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="folder for bench.json and bench.png")
     ap.add_argument("--pairs", type=int, default=20, help="pairs per stage measurement")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")

@@ -9,7 +9,6 @@ renders ``--frames`` stereo frames per layout (KITTI: grey left + right PNG + le
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -18,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout, render_tartanair_layout
 from epidiff.io.atomic import atomic_save_json
@@ -60,8 +60,9 @@ def run_bench(out: Path, frames: int, height: int, width: int, layouts: tuple[st
     return report
 
 
+@reports_errors("python -m epidiff.bench.render_bench")
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(prog="python -m epidiff.bench.render_bench", description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=100, help="stereo frames per layout")
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--width", type=int, default=640)
