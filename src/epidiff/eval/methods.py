@@ -10,8 +10,10 @@ import re
 from dataclasses import dataclass
 
 from ..errors import ConfigError
+from ..refiners import REFINERS as _REFINER_REGISTRY
 
-REFINERS = ("DDPM", "Consensus")
+#: Refiner names of the rows, in the order of the refiner registry (DDPM, Consensus).
+REFINERS: tuple[str, ...] = tuple(_REFINER_REGISTRY)
 
 #: Rows whose label is not the parts joined by " + " (SPEC section 3).
 ALIASES: dict[str, tuple[str, str | None, str]] = {

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from ..errors import ConfigError
+from ..errors import CheckpointError, ConfigError
 from ..estimators import make_estimator
 from ..matchers.base import make_matcher
+from ..refiners import REFINERS as _REFINERS
 from .methods import parse_method
 
 #: Learned parts: name -> (checkpoint parameter, notebook that trains it).
@@ -51,7 +52,6 @@ class PartsConfig:
 def _registries():
     from .. import matchers  # noqa: F401  (importing the package registers its matchers)
     from .. import estimators_learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
-    from .. import refiners  # noqa: F401  (registers REFINERS["DDPM"], REFINERS["Consensus"])
     from ..estimators import ESTIMATORS
     from ..matchers.base import MATCHERS
 
@@ -76,13 +76,25 @@ def split_available(rows: Iterable[str]) -> tuple[list[str], list[str]]:
     return ok, missing
 
 
-#: Refiner constructors, filled by the refiner modules (``name -> factory(checkpoint=, device=)``;
-#: parts not in :data:`LEARNED` take no checkpoint).
-REFINERS: dict = {}
+#: The refiner registry (:mod:`epidiff.refiners.base`; parts not in :data:`LEARNED` take no checkpoint).
+REFINERS = _REFINERS
+
+
+def _from_checkpoint(part: str, build, *args, **kwargs):
+    """``build(*args, **kwargs)``; a CheckpointError is raised again with the parameter's name first."""
+    try:
+        return build(*args, **kwargs)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{LEARNED[part][0]}: {exc}") from exc
 
 
 class Parts:
-    """Factories handed to :func:`epidiff.eval.pipeline.evaluate_sequence`."""
+    """Factories handed to :func:`epidiff.eval.pipeline.evaluate_sequence`.
+
+    A learned part's checkpoint error (a missing or unreadable file, a checkpoint of another
+    model) starts with the parameter's name: ``ddpm_ckpt: PATH: holds a 'graph_diff_svd'
+    model, expected 'ddpm'``.
+    """
 
     def __init__(self, cfg: PartsConfig) -> None:
         self.cfg = cfg
@@ -94,18 +106,21 @@ class Parts:
         kwargs = {"device": self.cfg.device} if name in LEARNED or name == "XFeat" else {}
         if name in LEARNED:
             kwargs["checkpoint"] = str(self.cfg.checkpoint(name))
+            return _from_checkpoint(name, make_matcher, name, **kwargs)
         return make_matcher(name, **kwargs)
 
     def refiner(self, name: str):
         if name not in REFINERS:
             raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
         if name in LEARNED:
-            return REFINERS[name](checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+            return _from_checkpoint(name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)),
+                                    device=self.cfg.device)
         return REFINERS[name](device=self.cfg.device)
 
     def estimator(self, name: str):
         if name not in self._estimators:
             raise ConfigError(f"methods: unknown estimator {name!r}; known: {sorted(self._estimators)}")
         if name in LEARNED:
-            return make_estimator(name, checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device)
+            return _from_checkpoint(name, make_estimator, name, checkpoint=str(self.cfg.checkpoint(name)),
+                                    device=self.cfg.device)
         return make_estimator(name)

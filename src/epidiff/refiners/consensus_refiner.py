@@ -7,7 +7,7 @@ matrix by default, or on F), clamped per coordinate.
 With the defaults this is exactly the prior mean of the default DDPM (``DDPMConfig.prior``), so a
 row "X + Consensus + E" beside "X + DDPM + E" shows what the learned denoiser adds to its prior.
 
-Registered at import as ``REFINERS["Consensus"]`` of :mod:`epidiff.eval.parts`; it needs no checkpoint.
+Registered at import as ``REFINERS["Consensus"]`` (:mod:`epidiff.refiners.base`); it needs no checkpoint.
 """
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 from epidiff.errors import ConfigError
-from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import CONSENSUS_MODELS, TARGETS, DDPMConfig, consensus_offsets
+
+from .base import register_refiner
 
 __all__ = ["ConsensusRefiner", "make_consensus_refiner"]
 
@@ -66,11 +67,10 @@ class ConsensusRefiner:
                                desc0=corr.desc0, desc1=corr.desc1)
 
 
+@register_refiner("Consensus")
 def make_consensus_refiner(checkpoint: str | None = None, device: str = "cpu", **kwargs) -> ConsensusRefiner:
     """Factory registered as ``REFINERS["Consensus"]`` (no checkpoint; ``device`` unused: it runs in OpenCV)."""
     if checkpoint is not None:
         raise ConfigError(f"Consensus refiner: takes no checkpoint, got {checkpoint!r}")
     return ConsensusRefiner(**kwargs)
 
-
-REFINERS["Consensus"] = make_consensus_refiner

@@ -1,6 +1,6 @@
 """The "DDPM" refiner: Stage 2 keypoint realignment from a trained ``"ddpm"`` checkpoint (SPEC 3.3).
 
-Registered at import as ``REFINERS["DDPM"]`` of :mod:`epidiff.eval.parts`.
+Registered at import as ``REFINERS["DDPM"]`` (:mod:`epidiff.refiners.base`).
 """
 
 from __future__ import annotations
@@ -9,10 +9,11 @@ import numpy as np
 import torch
 
 from epidiff.errors import ConfigError
-from epidiff.eval.parts import REFINERS
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import KeypointDiffusion, pair_condition
 from epidiff.models.registry import load_model
+
+from .base import register_refiner
 
 __all__ = ["DDPMRefiner", "make_ddpm_refiner"]
 
@@ -69,9 +70,8 @@ class DDPMRefiner:
                                desc0=corr.desc0, desc1=corr.desc1)
 
 
+@register_refiner("DDPM")
 def make_ddpm_refiner(checkpoint: str, device: str = "cpu", **kwargs) -> DDPMRefiner:
     """Factory registered as ``REFINERS["DDPM"]``."""
     return DDPMRefiner(checkpoint, device=device, **kwargs)
 
-
-REFINERS["DDPM"] = make_ddpm_refiner
