@@ -91,11 +91,20 @@ def test_every_notebook_ran_on_the_real_excerpts(mini_run):
         assert "rendered" not in path.read_text(), path
 
 
+def test_each_learned_estimator_trained_on_the_input_its_rows_evaluate(mini_run):
+    m04 = _metrics("04_train_graph_svd")
+    assert m04["GraphDiffSVD"]["task_params"]["refiner_ckpt"]  # "+ DDPM + GraphDiffSVD": refined matches
+    for name in ("DSAC", "DFM"):  # "Sparse Epi Matcher + DSAC", "Deep Fundamental Matrix": raw matches
+        assert m04[name]["task_params"]["refiner_ckpt"] is None, name
+    ft = m04["GraphDiffSVD (TartanAir fine-tune)"]
+    assert ft["task_params"]["data"] == "tartanair" and ft["task_params"]["frames"] == [0, 5]
+
+
 def test_training_used_only_training_frames(mini_run):
     s02 = _metrics("02_train_matcher")["data"]
     assert s02["roots"][0]["frames"] == [0, 31]
     for name in ("03_train_ddpm", "04_train_graph_svd"):
-        seqs = _metrics(name)["data"]["sequences"] if name == "03_train_ddpm" else _metrics(name)["data"]["sequences"]
+        seqs = _metrics(name)["data"]["sequences"]
         assert [s["frames"] for s in seqs] == [31], name
     assert _metrics("05_eval_kitti")["dataset"]["first_frame"] == 31
 
