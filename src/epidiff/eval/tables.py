@@ -88,7 +88,7 @@ def write_table(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]
         rows: metrics.json table rows (``method`` plus the keys of :data:`COLUMNS` and
             :data:`EXTRA_COLUMNS`).
         paper: :func:`read_paper_table` output.
-        out_prefix: e.g. ``figures/table1_kitti``.
+        out_prefix: e.g. ``<out_dir>/table1_kitti``.
         caption: the table caption (dataset, frames, scale mode).
 
     Returns:
