@@ -4,7 +4,8 @@ Images of any size are resized to the network resolution (``image_hw``, default 
 per-axis scale as :func:`epidiff.data.resize.resize_image_and_K`), matched by
 :class:`epidiff.models.matcher.SparseEpiMatcher` and the keypoints mapped back to ORIGINAL
 pixels with :func:`epidiff.data.resize.keypoints_to_original` (SPEC 1). Inference runs under
-``torch.inference_mode`` on the configured device.
+``torch.inference_mode`` on the configured device; :meth:`SparseEpiMatcherRunner.extract_batch`
+describes several frames in one forward pass (features reusable by ``match_features``).
 
 Layering: this module sits in ``matchers`` but wraps a model of ``models`` and reads its
 checkpoints with :func:`epidiff.models.load_model` (never through ``train``); those imports
@@ -17,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -142,7 +143,8 @@ class EpiFeatures:
     """Network features of one image, reusable for the pair before and after it.
 
     Attributes:
-        feats: :meth:`SparseEpiMatcher.extract` output for a batch of one, on the model device.
+        feats: :meth:`SparseEpiMatcher.extract` output for a batch of one, on the model device
+            (:meth:`SparseEpiMatcherRunner.extract_batch` gives each image its own copy).
         scale_xy: ``(2,)`` ``(W_net / W, H_net / H)`` of the resize.
         shape: ``(H, W)`` of the original image.
     """
@@ -168,17 +170,43 @@ class SparseEpiMatcherRunner:
         self.device = torch.device(self.cfg.device)
         self.model = load_sparse_epi_matcher(self.cfg.checkpoint, self.cfg.model, self.cfg.seed).to(self.device)
 
-    def extract(self, img: np.ndarray) -> EpiFeatures:
-        """Resize one image (``(H, W)`` / ``(H, W, 3)`` uint8, ORIGINAL size) and extract features."""
+    def _prepare(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        """``(image (C, H_net, W_net) uint8, scale_xy, original (H, W))`` of one input image."""
         a = check_image(img)
         if self.cfg.grey and a.ndim == 3:
             a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
         img_r, _, scale = resize_image_and_K(a, np.eye(3), self.model.cfg.image_hw)
-        x = torch.from_numpy(np.ascontiguousarray(img_r)).to(self.device)
-        x = x[None, None] if x.ndim == 2 else x.permute(2, 0, 1)[None]
+        chw = img_r[None] if img_r.ndim == 2 else np.moveaxis(img_r, 2, 0)
+        return np.ascontiguousarray(chw), scale, (int(a.shape[0]), int(a.shape[1]))
+
+    def extract(self, img: np.ndarray) -> EpiFeatures:
+        """Resize one image (``(H, W)`` / ``(H, W, 3)`` uint8, ORIGINAL size) and extract features."""
+        return self.extract_batch([img])[0]
+
+    def extract_batch(self, images: Sequence[np.ndarray]) -> list[EpiFeatures]:
+        """Features of several images (any sizes, each as :meth:`extract`) from ONE forward pass
+        of the trunk over the stack of resized images.
+
+        The model is in eval mode (BatchNorm with its running statistics), so an image's features
+        do not depend on the others of the batch (equal to :meth:`extract` of it alone up to float
+        rounding of the batched convolutions). Each returned feature owns its tensors (copies of
+        its batch row), so freeing one frees its memory.
+        """
+        if not len(images):
+            return []
+        if self.model.training:
+            raise RuntimeError("SparseEpiMatcherRunner.extract_batch: the model must be in eval mode "
+                               "(BatchNorm would mix the images of the batch)")
+        prep = [self._prepare(im) for im in images]
+        chans = {p[0].shape[0] for p in prep}
+        arrs = [p[0] for p in prep]
+        if len(chans) > 1:  # grey and RGB mixed: grey as three equal channels, as extract() does
+            arrs = [np.repeat(a, 3, 0) if a.shape[0] == 1 else a for a in arrs]
+        x = torch.from_numpy(np.stack(arrs)).to(self.device)
         with torch.inference_mode():
             feats = self.model.extract(x.float() / 255.0)
-        return EpiFeatures(feats, scale, (int(a.shape[0]), int(a.shape[1])))
+            rows = [{k: v[b: b + 1].clone() for k, v in feats.items()} for b in range(len(prep))]
+        return [EpiFeatures(r, scale, shape) for r, (_, scale, shape) in zip(rows, prep)]
 
     def match_features(self, f0: EpiFeatures, f1: EpiFeatures) -> Correspondences:
         """Match precomputed features of image i (``f0``) to image j (``f1``)."""

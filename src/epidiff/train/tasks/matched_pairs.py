@@ -4,13 +4,22 @@ Data: frame pairs ``(i, j)``, ``1 <= j - i <= max_baseline`` (anchor stride ``st
 training sequences (``epidiff.data.prep.training_sequences``; with depth:
 :func:`depth_sequences`), optionally a seeded random subset of ``max_pairs`` of them. Every pair
 is matched ONCE, when a task first builds its datasets (tqdm progress bar), by a matcher of
-``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT; a matcher offering ``detect`` /
-``match_features`` detects every frame once); pairs with fewer than ``min_corr`` matches are
-dropped, the others keep their top ``max_corr`` correspondences by score (stable order).
+``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT), on ``device`` when the matcher has a
+``device`` parameter (a ``device`` of ``matcher_params`` takes precedence); pairs with fewer than
+``min_corr`` matches are dropped, the others keep their top ``max_corr`` correspondences by score
+(stable order).
 
-Stage 2 -> Stage 3 (issue 5): with ``refiner_ckpt`` set, the kept correspondences are moved by
-the trained DDPM refiner (``epidiff.refiners.ddpm_refiner.DDPMRefiner(refiner_ckpt, "cpu")``,
-the refiner's default DDIM sampling and seed) BEFORE they are cached, so a task trained with it
+Frames are described once: a matcher offering ``match_features`` and a way to describe one frame
+(``extract_batch``, ``extract`` or ``detect``) describes every frame of the pair index exactly once,
+in the order the pairs first use them, ``match_batch`` frames per call (one forward pass of a
+batched network, e.g. the Sparse Epi Matcher), and keeps the features of a frame only until the
+last pair using it is matched: at most about ``match_batch + max_baseline + 1`` frames' features
+are held at a time. Other matchers match the two images of every pair.
+
+Stage 2 -> Stage 3: with ``refiner_ckpt`` set, the kept correspondences are moved by
+the trained DDPM refiner (``epidiff.refiners.ddpm_refiner.DDPMRefiner(refiner_ckpt, device)``,
+built once, the refiner's default DDIM sampling and seed; its noise is drawn on the CPU, so
+the device does not change the draws) BEFORE they are cached, so a task trained with it
 sees the outputs of Stage 2 exactly as the evaluation pipeline ``matcher -> DDPM -> estimator``
 produces them. Descriptors and lifted points are then taken at the refined positions.
 
@@ -18,7 +27,9 @@ Match cache (``match_cache``, a folder): the kept correspondences of every pair 
 there as one ``.npz`` per configuration, keyed by a SHA-256 of everything that determines them
 (matcher name and parameters, the matcher checkpoint's bytes, the sequences' identity, the
 pair index; for refined matches also the refiner checkpoint's bytes, ``max_corr`` and
-``min_corr``). Raw entries hold every match of the matcher (best score first) and are cut to
+``min_corr``). The key never holds the device (``device``, or a ``device`` of
+``matcher_params``) nor ``match_batch``: an entry built on the CPU is reused on a GPU. Raw
+entries hold every match of the matcher (best score first) and are cut to
 ``max_corr`` / ``min_corr`` on loading, so notebook 03 (raw Stage-1 matches) and the three tasks
 of notebook 04 (the same matches, other ``max_corr``, refined) match each pair once; a changed
 checkpoint or parameter gives a new key, never a stale entry. Files are written atomically.
@@ -72,6 +83,11 @@ class MatchedPairsConfig:
         refiner_ckpt: ``"ddpm"`` checkpoint; when set the matches are realigned by the DDPM
             refiner before caching (module docstring); None = raw matches.
         match_cache: folder of the match cache (module docstring); None = no cache.
+        device: torch device string ("cpu", "cuda", "cuda:1") the matcher (when it has a
+            ``device`` parameter not set in ``matcher_params``) and the DDPM refiner run on;
+            not part of the cache keys.
+        match_batch: frames described per call of a batched matcher (module docstring); not
+            part of the cache keys.
         frames: frame range ``"start:stop"`` / ``[start, stop]`` of every training sequence
             (:mod:`epidiff.data.ranges`; None = all), e.g. the frames of a trajectory that are
             not its test frames.
@@ -100,6 +116,8 @@ class MatchedPairsConfig:
     matcher_ckpt: str | None = None
     refiner_ckpt: str | None = None
     match_cache: str | None = None
+    device: str = "cpu"
+    match_batch: int = 8
     frames: Any = None
     max_baseline: int = 3
     stride: int = 1
@@ -122,9 +140,16 @@ class MatchedPairsConfig:
             raise ConfigError(f"{lab} refiner_ckpt: expected None or a checkpoint path, got {self.refiner_ckpt!r}")
         if self.match_cache is not None and (not isinstance(self.match_cache, str) or not self.match_cache):
             raise ConfigError(f"{lab} match_cache: expected None or a folder path, got {self.match_cache!r}")
+        if not isinstance(self.device, str):
+            raise ConfigError(f"{lab} device: expected a torch device string, got {self.device!r}")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as e:
+            raise ConfigError(f"{lab} device: {self.device!r} is not a torch device ({e})") from None
         r = parse_frame_range(self.frames, f"{lab} frames")
         object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
-        for f in ("max_baseline", "stride", "max_corr", "min_corr", "synthetic_pairs", "synthetic_points"):
+        for f in ("max_baseline", "stride", "max_corr", "min_corr", "match_batch", "synthetic_pairs",
+                  "synthetic_points"):
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(f"{lab} {f}: expected an integer >= 1, got {v!r}")
@@ -254,10 +279,15 @@ def _sha256_json(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def _keyed_matcher_params(params: dict) -> dict:
+    """``matcher_params`` without the entries that only say where the matcher runs."""
+    return {k: v for k, v in params.items() if k != "device"}
+
+
 def match_cache_key(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray) -> str:
-    """SHA-256 (hex) naming the cache entry of the raw matches (module docstring)."""
+    """SHA-256 (hex) naming the cache entry of the raw matches (module docstring; device-independent)."""
     return _sha256_json({
-        "version": _CACHE_VERSION, "matcher": cfg.matcher, "matcher_params": cfg.matcher_params,
+        "version": _CACHE_VERSION, "matcher": cfg.matcher, "matcher_params": _keyed_matcher_params(cfg.matcher_params),
         "matcher_ckpt": _file_sha256(cfg.matcher_ckpt) if cfg.matcher_ckpt else None,
         "sequences": [_sequence_identity(s) for s, _ in sequences],
         "index_sha256": hashlib.sha256(np.ascontiguousarray(index, np.int64).tobytes()).hexdigest(),
@@ -307,45 +337,97 @@ def _cached(cfg: MatchedPairsConfig, key: str | None, compute: Callable[[], _Kep
     return kept
 
 
-def _match_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray,
-                 desc: str) -> _Kept:
-    """Run the configured matcher on every indexed pair: all its matches, best score first (stable)."""
-    from epidiff.matchers import make_matcher
+def _build_matcher(cfg: MatchedPairsConfig) -> Any:
+    """The configured matcher, on ``cfg.device`` when its configuration has a ``device`` field
+    that ``matcher_params`` does not set."""
+    import dataclasses
+
+    from epidiff.matchers import MATCHERS, make_matcher
 
     kw = dict(cfg.matcher_params)
     if cfg.matcher_ckpt:
         kw["checkpoint"] = cfg.matcher_ckpt
-    matcher = make_matcher(cfg.matcher, **kw)
-    split = hasattr(matcher, "detect") and hasattr(matcher, "match_features")
+    config_cls = getattr(MATCHERS.get(cfg.matcher), "config_cls", None)
+    if (config_cls is not None and dataclasses.is_dataclass(config_cls)
+            and "device" in {f.name for f in dataclasses.fields(config_cls)}):
+        kw.setdefault("device", cfg.device)
+    return make_matcher(cfg.matcher, **kw)
+
+
+def _frame_describer(matcher: Any) -> Callable[[list[np.ndarray]], list[Any]] | None:
+    """``describe(images) -> [features]`` for ``matcher.match_features`` (batched when the matcher
+    offers ``extract_batch``), or None when the matcher only matches image pairs."""
+    if not hasattr(matcher, "match_features"):
+        return None
+    if hasattr(matcher, "extract_batch"):
+        return matcher.extract_batch
+    one = getattr(matcher, "detect", None) or getattr(matcher, "extract", None)
+    return None if one is None else (lambda images: [one(im) for im in images])
+
+
+def _match_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], index: np.ndarray,
+                 desc: str) -> _Kept:
+    """Run the configured matcher on every indexed pair: all its matches, best score first (stable).
+
+    Every frame is described once, ``match_batch`` at a time in the order of first use, and its
+    features dropped after the last pair using it (module docstring).
+    """
+    matcher = _build_matcher(cfg)
+    describe = _frame_describer(matcher)
+    pairs = [tuple(p) for p in np.asarray(index, np.int64).reshape(-1, 3).tolist()]
+    order: list[tuple[int, int]] = []  # frames in order of first use
+    last: dict[tuple[int, int], int] = {}  # frame -> last pair using it
+    for p, (si, i, j) in enumerate(pairs):
+        for k in (i, j):
+            if (si, k) not in last:
+                order.append((si, k))
+            last[(si, k)] = p
     feats: dict[tuple[int, int], Any] = {}
+    described = 0
     kept: _Kept = []
-    for si, i, j in tqdm(index.tolist(), desc=desc, dynamic_ncols=True):
-        s = sequences[si][0]
-        if split:
-            for k in (i, j):
-                if (si, k) not in feats:
-                    feats[(si, k)] = matcher.detect(s.load_left(k))
-            for key in [key for key in feats if key[0] != si or key[1] < i]:
-                del feats[key]
-            corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
-        else:
+    for p, (si, i, j) in enumerate(tqdm(pairs, desc=desc, dynamic_ncols=True)):
+        if describe is None:
+            s = sequences[si][0]
             corr = matcher.match(s.load_left(i), s.load_left(j))
+        else:
+            while (si, i) not in feats or (si, j) not in feats:
+                chunk = order[described: described + cfg.match_batch]
+                described += len(chunk)
+                feats.update(zip(chunk, describe([sequences[a][0].load_left(k) for a, k in chunk])))
+            corr = matcher.match_features(feats[(si, i)], feats[(si, j)])
+            for k in (i, j):
+                if last[(si, k)] == p:
+                    del feats[(si, k)]
         c = corr.subset(np.argsort(-corr.scores, kind="stable"))
         kept.append((si, i, j, c.x0, c.x1, c.scores))
     return kept
 
 
+def _frame_loader(sequences: Sequence[tuple[Any, Any]], size: int) -> Callable[[int, int], np.ndarray]:
+    """``load(seq_index, k)``: the left image, the ``size`` most recently used ones kept loaded
+    (pairs come sorted by frame, so each image is decoded about once)."""
+    import functools
+
+    @functools.lru_cache(maxsize=size)
+    def load(si: int, k: int) -> np.ndarray:
+        img = sequences[si][0].load_left(k)
+        img.setflags(write=False)  # shared by the pairs of the frame
+        return img
+
+    return load
+
+
 def _refine_pairs(cfg: MatchedPairsConfig, sequences: Sequence[tuple[Any, Any]], raw: _Kept, desc: str) -> _Kept:
-    """Move every kept pair's correspondences with the DDPM refiner of ``refiner_ckpt``."""
+    """Move every kept pair's correspondences with the DDPM refiner of ``refiner_ckpt`` (on ``cfg.device``)."""
     from epidiff.matchers.base import Correspondences
     from epidiff.refiners.ddpm_refiner import DDPMRefiner
 
-    refiner = DDPMRefiner(cfg.refiner_ckpt, "cpu")
+    refiner = DDPMRefiner(cfg.refiner_ckpt, cfg.device)
+    load = _frame_loader(sequences, cfg.max_baseline + 2)
     out: _Kept = []
     for si, i, j, x0, x1, scores in tqdm(raw, desc=desc, dynamic_ncols=True):
-        s = sequences[si][0]
-        ref = refiner.refine(s.load_left(i), s.load_left(j), Correspondences(x0=x0, x1=x1, scores=scores),
-                             np.asarray(s.K, np.float64))
+        K = np.asarray(sequences[si][0].K, np.float64)
+        ref = refiner.refine(load(si, i), load(si, j), Correspondences(x0=x0, x1=x1, scores=scores), K)
         out.append((si, i, j, np.asarray(ref.x0, np.float64), np.asarray(ref.x1, np.float64), scores))
     return out
 
@@ -395,6 +477,8 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         kept = _cached(cfg, None if raw_key is None else refined_cache_key(cfg, raw_key),
                        lambda: _refine_pairs(cfg, sequences, raw, f"{prefix}: DDPM refinement"))
     recs: list[MatchedPair] = []
+    load = _frame_loader(sequences, cfg.max_baseline + 2)
+    depth_of: tuple[tuple[int, int], np.ndarray] | None = None  # the anchor frame's depth, read once
     for si, i, j, x0, x1, scores in kept:
         s, depth = sequences[si]
         K = np.asarray(s.K, np.float64)
@@ -402,9 +486,11 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         rec = MatchedPair(x0, x1, scores, K, T, gt_fundamental(T, K, K),
                           tuple(int(v) for v in s.image_size), s.name, int(i), int(j))
         if need_depth:
-            rec.P, rec.valid = lift_keypoints(x0, depth(i), K)
+            if depth_of is None or depth_of[0] != (si, i):
+                depth_of = ((si, i), depth(i))
+            rec.P, rec.valid = lift_keypoints(x0, depth_of[1], K)
         if desc_fn is not None:
-            rec.desc = desc_fn(s.load_left(i), s.load_left(j), x0, x1)
+            rec.desc = desc_fn(load(si, i), load(si, j), x0, x1)
         recs.append(rec)
     description: dict[str, Any] = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)}
                                                  for s, _ in sequences]}
