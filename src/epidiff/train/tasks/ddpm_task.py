@@ -10,6 +10,11 @@ seeding and resumption cover it); validation noise is fixed per pair (``data_see
 pseudo ground truth (``DDPMConfig.target``) and the consensus features are computed on the
 noisy keypoints; the patch descriptors are sampled once, at the matcher's positions.
 
+The consensus features (an OpenCV USAC fit, about 2 ms a pair, the costliest part of an item)
+depend on the noisy keypoints, so in training with ``sigma_px > 0`` they are refitted at every
+access; where they are the same at every access (validation: noise fixed per pair; training
+with ``sigma_px = 0``) the dataset computes them once, when it is built.
+
 Run: ``python -m epidiff.train ddpm --set data=render --set root=outputs/data --set train.ckpt_out=...``.
 """
 
@@ -24,8 +29,9 @@ from torch.utils.data import Dataset
 
 from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
-from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
-from epidiff.models.ddpm import POSITIONS, DDPMConfig, KeypointDiffusion, offset_targets, pair_condition
+from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, normalize_with_K, sampson_distance
+from epidiff.models.ddpm import (POSITIONS, DDPMConfig, KeypointDiffusion, consensus_features, offset_targets,
+                                 pair_condition)
 
 from ..trainer import TaskBase, register_task
 from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, item_rng, matches_sha256, split_records,
@@ -106,23 +112,60 @@ def synthetic_records(n_pairs: int, n_points: int, seed: int, desc_dim: int) -> 
     return out
 
 
+#: Columns of the consensus features in :func:`pair_condition` (after the four positions).
+_GEO = slice(4, 9)
+
+
 class DDPMPairDataset(Dataset):
-    """Items ``dict(cond (N, C) f32, k0 (N, 4) f32, x0, x1 (N, 2) f64 noisy pixels, F (3, 3) f64)``."""
+    """Items ``dict(cond (N, C) f32, k0 (N, 4) f32, x0, x1 (N, 2) f64 noisy pixels, F (3, 3) f64)``.
+
+    The consensus features of an item that are the same at every access (validation, or
+    ``sigma_px = 0``) are computed once, here (module docstring); items are identical either way.
+    """
 
     def __init__(self, records: list[PairRecord], mcfg: DDPMConfig, sigma_px: float, train: bool, seed: int,
                  pos_shift: float = 0.0) -> None:
         self.records, self.mcfg, self.sigma, self.train, self.seed = records, mcfg, float(sigma_px), train, seed
         self.pos_shift = float(pos_shift) if train else 0.0
+        self._geo = self._fixed_consensus()
 
     def __len__(self) -> int:
         return len(self.records)
 
+    def _noisy(self, r: PairRecord, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The keypoints with this access's noise (the first two draws of ``rng``)."""
+        return (r.x0 + self.sigma * rng.standard_normal(r.x0.shape),
+                r.x1 + self.sigma * rng.standard_normal(r.x1.shape))
+
+    def _fixed_consensus(self) -> list[np.ndarray] | None:
+        """Per item the ``(N, 5)`` consensus features when no access changes them, else None."""
+        c = self.mcfg
+        if not c.geo_features or (self.train and self.sigma > 0):
+            return None
+        out = []
+        for idx, r in enumerate(self.records):
+            # validation: the noise of item idx is fixed; training without noise: x + 0 * n == x
+            x0, x1 = self._noisy(r, item_rng(False, self.seed, idx)) if not self.train else (r.x0, r.x1)
+            out.append(consensus_features(x0, x1, c, r.K0, r.K1))
+        return out
+
+    def _condition(self, r: PairRecord, x0: np.ndarray, x1: np.ndarray, idx: int) -> np.ndarray:
+        """:func:`pair_condition` of the noisy keypoints (descriptor columns zero), with the
+        consensus features computed at build time when there are."""
+        c = self.mcfg
+        if self._geo is None:
+            return pair_condition(x0, x1, r.K0, r.K1, c)
+        cond = np.zeros((len(x0), c.cond_dim), np.float32)
+        cond[:, 0:2] = normalize_with_K(np.asarray(x0, np.float64), np.asarray(r.K0, np.float64))
+        cond[:, 2:4] = normalize_with_K(np.asarray(x1, np.float64), np.asarray(r.K1, np.float64))
+        cond[:, _GEO] = self._geo[idx]
+        return cond
+
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         r, c = self.records[idx], self.mcfg
         rng = item_rng(self.train, self.seed, idx)
-        x0 = r.x0 + self.sigma * rng.standard_normal(r.x0.shape)
-        x1 = r.x1 + self.sigma * rng.standard_normal(r.x1.shape)
-        cond = pair_condition(x0, x1, r.K0, r.K1, c)  # positions and geometry ...
+        x0, x1 = self._noisy(r, rng)
+        cond = self._condition(r, x0, x1, idx)  # positions and geometry ...
         if c.desc_dim:
             cond[:, -c.desc_dim:] = r.desc  # ... descriptors sampled once at the matched positions
         if self.pos_shift > 0:  # one shift of K0^-1 x0 and K1^-1 x1 alike
