@@ -15,7 +15,9 @@ Correspondences come from a matcher of ``epidiff.matchers.MATCHERS`` (default SI
 once per pair when the dataset is built (tqdm), capped to the top ``max_corr`` by score,
 optionally realigned by the Stage 2 DDPM refiner (``refiner_ckpt``: Stage 3 then trains on the
 outputs of Stage 2), lifted with the depth of frame i (``lift_keypoints``), and their two graph
-masks (:func:`epidiff.models.graph_batch.sample_graph_masks`) built once. Batches are padded to
+masks (:func:`epidiff.models.graph_batch.sample_graph_masks`) built once and stored bit-packed
+(:class:`PackedMask`, the strict upper triangle of the symmetric mask: ``N (N - 1) / 16`` bytes
+instead of ``N^2``), densified per item. Batches are padded to
 the largest set of the batch with a ``mask``. Optional corruption, per access (fresh in training
 from torch's global RNG, fixed per pair in validation): isotropic Gaussian noise of
 ``sigma_px`` on both keypoints and a share ``outlier_ratio`` of correspondences whose ``x1`` is
@@ -27,6 +29,7 @@ Run: ``python -m epidiff.train epidiff.train.tasks.graph_task:graph --set data=r
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,7 +51,7 @@ from ..trainer import TaskBase, register_task
 from . import matched_pairs as mp
 from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences, item_rng, split_records
 
-__all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "GraphPairDataset", "collate_graph",
+__all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "PackedMask", "GraphPairDataset", "collate_graph",
            "synthetic_pair", "corrupt", "make_record", "make_graph_task"]
 
 
@@ -88,10 +91,54 @@ class GraphTaskConfig(MatchedPairsConfig):
                 raise ConfigError(f"graph task {f}: expected in [0, 1), got {getattr(self, f)!r}")
 
 
+@functools.lru_cache(maxsize=8)
+def _upper(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the strict upper triangle of an ``(n, n)`` matrix (read-only)."""
+    iu = np.triu_indices(n, 1)
+    for a in iu:
+        a.setflags(write=False)
+    return iu
+
+
+@dataclass(frozen=True)
+class PackedMask:
+    """A symmetric ``(n, n)`` bool mask with a full diagonal (the graph masks of
+    :func:`~epidiff.models.graph_batch.sample_graph_masks`), stored as the ``np.packbits`` of its
+    strict upper triangle (row-major): ``ceil(n (n - 1) / 16)`` bytes."""
+
+    n: int
+    bits: np.ndarray
+
+    @classmethod
+    def pack(cls, mask: np.ndarray) -> "PackedMask":
+        """Pack ``mask``; ConfigError unless it is square, symmetric, with every self loop."""
+        m = np.asarray(mask, bool)
+        n = m.shape[0] if m.ndim == 2 else -1
+        if m.shape != (n, n) or not m.diagonal().all() or not np.array_equal(m, m.T):
+            raise ConfigError(f"PackedMask: expected a symmetric (N, N) bool mask with self loops, got shape {m.shape}")
+        return cls(n, np.packbits(m[_upper(n)]))
+
+    def dense(self) -> np.ndarray:
+        """The ``(n, n)`` bool mask."""
+        n = self.n
+        m = np.eye(n, dtype=bool)
+        iu = _upper(n)
+        up = np.unpackbits(self.bits, count=len(iu[0])).view(bool)
+        m[iu] = up
+        m[iu[1], iu[0]] = up
+        return m
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the packed bits."""
+        return int(self.bits.nbytes)
+
+
 @dataclass
 class GraphRecord:
     """One pair: ``x0, x1 (N, 2)`` px, ``scores (N,)``, ``P (N, 3)`` lifted (0 where invalid),
-    ``valid (N,)``, ``K (3, 3)``, ``F, E (3, 3)`` ground truth, graph masks ``(N, N)``,
+    ``valid (N,)``, ``K (3, 3)``, ``F, E (3, 3)`` ground truth, graph masks ``packed3d``,
+    ``packed2d`` (:class:`PackedMask`; dense ``(N, N)`` as :attr:`mask3d` / :attr:`mask2d`),
     ``image_hw``, ``name``."""
 
     x0: np.ndarray
@@ -102,21 +149,32 @@ class GraphRecord:
     K: np.ndarray
     F: np.ndarray
     E: np.ndarray
-    mask3d: np.ndarray
-    mask2d: np.ndarray
+    packed3d: PackedMask
+    packed2d: PackedMask
     image_hw: tuple[int, int]
     name: str
+
+    @property
+    def mask3d(self) -> np.ndarray:
+        """``(N, N)`` bool 3-D Steiner graph mask (densified on each access)."""
+        return self.packed3d.dense()
+
+    @property
+    def mask2d(self) -> np.ndarray:
+        """``(N, N)`` bool 2-D proximity graph mask (densified on each access)."""
+        return self.packed2d.dense()
 
 
 def make_record(x0: np.ndarray, x1: np.ndarray, scores: np.ndarray, P: np.ndarray, valid: np.ndarray, K: np.ndarray,
                 R: np.ndarray, t: np.ndarray, image_hw: tuple[int, int], name: str, k3d: int, k2d: int) -> GraphRecord:
-    """A :class:`GraphRecord` with ``E = [t]x R``, ``F = K^-T E K^-1`` and the graph masks."""
+    """A :class:`GraphRecord` with ``E = [t]x R``, ``F = K^-T E K^-1`` and the graph masks (packed)."""
     valid = np.asarray(valid, bool) & np.isfinite(P).all(1)
     P = np.where(valid[:, None], P, 0.0)
     E = essential_from_Rt(R, t)
     m3, m2, _ = sample_graph_masks(x0, P, valid, k3d, k2d)
     return GraphRecord(np.asarray(x0, np.float64), np.asarray(x1, np.float64), np.asarray(scores, np.float64),
-                       P, valid, K, fundamental_from_essential(E, K), E, m3, m2, tuple(image_hw), name)
+                       P, valid, K, fundamental_from_essential(E, K), E, PackedMask.pack(m3), PackedMask.pack(m2),
+                       tuple(image_hw), name)
 
 
 def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int, int] = (480, 640),
@@ -161,7 +219,7 @@ def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px:
 
 class GraphPairDataset(Dataset):
     """Items: ``x0, x1 (N, 2)`` f64 px (corrupted), ``P (N, 3)``, ``valid``, ``scores``, ``K``,
-    ``F``, ``E`` f64, ``mask3d, mask2d (N, N)`` bool."""
+    ``F``, ``E`` f64, ``mask3d, mask2d (N, N)`` bool (densified from the records' packed masks)."""
 
     def __init__(self, records: list[GraphRecord], sigma_px: float, outlier_ratio: float, train: bool,
                  seed: int) -> None:
