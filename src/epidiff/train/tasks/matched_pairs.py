@@ -226,7 +226,7 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     frames = (lambda s: apply_frame_range(s, cfg.frames, f"{cfg.label} frames"))
     if cfg.data == "tartanair":
         s = frames(load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj))
-        return [(s, DepthProvider(s, "dataset"))]
+        return [(s, DepthProvider(s, "auto"))]  # depth_left/ when present, else SGBM on the stereo pair
     if cfg.data == "render" and (root / "kitti" / "sequences").is_dir():
         root = root / "kitti"
     ids = [normalize_seq_id(s) for s in seqs] if seqs else [
