@@ -98,7 +98,8 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
     base_corr = corr_of.get("Sparse Epi Matcher") or corr_of["SIFT"]
     if ddpm is not None:
         t0 = time.perf_counter()
-        refined = [ddpm.refine(imgs[i], imgs[i + 1], base_corr[i], K) for i in range(pairs)]
+        for i in range(pairs):
+            ddpm.refine(imgs[i], imgs[i + 1], base_corr[i], K)
         res["stages"]["refiner: DDPM"] = {"pairs_per_s": pairs / (time.perf_counter() - t0), "peak_rss_mb": _peak_rss_mb()}
     if ddpm is not None:  # DDIM with few steps against full ancestral DDPM sampling (issue 4)
         from ..eval.datacheck import gt_fundamental

@@ -7,7 +7,6 @@ root in the original layout).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from ..errors import ConfigError, DatasetError

@@ -291,8 +291,8 @@ def render_stereo_frames(plan: SequencePlan, cfg: RenderConfig) -> Iterator[Ster
             else:
                 img_u8 = _to_u8(img[..., 0], gain, cfg.noise_sigma, rng)
             out.append((img_u8, depth, grey))
-        (l, dl, gl), (r, dr, gr) = out
-        yield StereoFrame(k, l, r, dl, dr, gl, gr)
+        (left, dl, gl), (right, dr, gr) = out
+        yield StereoFrame(k, left, right, dl, dr, gl, gr)
 
 
 # ----------------------------------------------------------------------------- writers

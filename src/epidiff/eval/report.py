@@ -5,7 +5,6 @@ Used by notebooks 05 (Table I) and 06 (Table II) so both are the same code.
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 import time

@@ -223,7 +223,10 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     from epidiff.data.tartanair import load_tartanair_trajectory
 
     root = Path(cfg.root)  # type: ignore[arg-type]
-    frames = (lambda s: apply_frame_range(s, cfg.frames, f"{cfg.label} frames"))
+
+    def frames(s: Any) -> Any:
+        return apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
+
     if cfg.data == "tartanair":
         s = frames(load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj))
         return [(s, DepthProvider(s, "auto"))]  # depth_left/ when present, else SGBM on the stereo pair
@@ -317,7 +320,10 @@ def _save_kept(path: Path, kept: _Kept) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     n = np.array([len(k[3]) for k in kept], np.int64)
-    cat = (lambda a, w: np.concatenate(a) if a else np.zeros((0, w)))
+
+    def cat(a: list, w: int) -> np.ndarray:
+        return np.concatenate(a) if a else np.zeros((0, w))
+
     with atomic_write(path, "wb") as fh:
         np.savez(fh, pairs=np.array([k[:3] for k in kept], np.int64).reshape(-1, 3),
                  offsets=np.concatenate([[0], np.cumsum(n)]),
