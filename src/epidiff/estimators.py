@@ -1,4 +1,4 @@
-"""Robust relative-pose estimators: RANSAC, MAGSAC and MAGSAC++ (SPEC 3.8).
+"""Robust relative-pose estimators: RANSAC, MAGSAC and MAGSAC++ (the paper's Sec. III).
 
 Each estimator runs ITS OWN robust essential-matrix estimation and then the SAME pose recovery
 (``cv2.recoverPose``: four-solution decomposition of E plus chirality on the estimator's
@@ -8,7 +8,7 @@ inliers), so that the table rows differ only by the estimator:
 - ``"MAGSAC++"``: ``cv2.findEssentialMat(method=cv2.USAC_MAGSAC)`` (OpenCV's USAC MAGSAC++).
 - ``"MAGSAC"``: ``pymagsac.findEssentialMatrix(use_magsac_plus_plus=False)`` (original MAGSAC).
 
-Convention (SPEC 1): ``x0`` are pixels of image i, ``x1`` of image j, and the result satisfies
+Convention (docs/CONVENTIONS.md): ``x0`` are pixels of image i, ``x1`` of image j, and the result satisfies
 ``x1_n^T E x0_n = 0`` with ``E = [t]x R`` and ``X_j = R X_i + t`` (``t`` unit length).
 
 Failures (too few points, no model, degenerate zero motion, chirality failure, a library error)
@@ -85,7 +85,7 @@ class EstimatorResult:
 
 @runtime_checkable
 class Estimator(Protocol):
-    """Interface of every relative-pose estimator (SPEC 3)."""
+    """Interface of every relative-pose estimator (the paper's Sec. III)."""
 
     name: str
 
@@ -111,7 +111,7 @@ class Estimator(Protocol):
 def check_correspondences(
     x0: Any, x1: Any, K: Any, name: str = "estimate"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contiguous float64 copies of ``x0, x1 (N, 2)`` pixels and ``K (3, 3)`` (SPEC 3.8: USAC
+    """Contiguous float64 copies of ``x0, x1 (N, 2)`` pixels and ``K (3, 3)`` (the paper's Sec. III: USAC
     returns None for a K view).
 
     Args:

@@ -1,4 +1,4 @@
-"""KITTI odometry reader (format-exact; SPEC section 2).
+"""KITTI odometry reader (format-exact; docs/CONVENTIONS.md).
 
 Layout::
 
@@ -15,7 +15,7 @@ Choices, documented here and in the README's "Interpretations":
 - Rectified projection matrices are ``P_k = K [I | t_k]`` (all cameras share the rectified
   orientation of camera 0), so ``t_k = K^-1 P_k[:, 3]`` and camera k's centre is ``-t_k`` in
   camera-0 coordinates. The baseline is ``b = t_left[0] - t_right[0]``; for the grey pair
-  (``P0`` has zero translation, ``P1[1:, 3] = 0``) this is exactly SPEC's
+  (``P0`` has zero translation, ``P1[1:, 3] = 0``) this is exactly the
   ``b = -P1[0, 3] / P1[0, 0]``. For the colour pair both ``P2`` and ``P3`` have translations
   (and a small z part), hence the full ``K^-1`` form relative to the left camera.
 - The ground-truth poses are those of camera 0. For ``color=True`` they are moved to camera 2
@@ -28,7 +28,7 @@ Choices, documented here and in the README's "Interpretations":
   missing poses file is an error.
 - Without ``times.txt`` the times are ``0.1 * i`` s (KITTI's nominal 10 Hz).
 - Depth maps (``depth_0/``) are read only when asked for (``depth=True``): KITTI's depth is
-  StereoSGBM by default (SPEC 3.4), the rendered depth is an opt-in exact alternative.
+  StereoSGBM by default (the paper's Sec. III), the rendered depth is an opt-in exact alternative.
 """
 
 from __future__ import annotations

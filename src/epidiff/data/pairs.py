@@ -1,4 +1,4 @@
-"""Frame-pair index over several sequences (temporal baselines 1..B, SPEC 3.1)."""
+"""Frame-pair index over several sequences (temporal baselines 1..B, the paper's Sec. III)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Seeded renderer of textured street scenes seen by a stereo rig, written in the exact
-KITTI odometry and TartanAir v1 layouts (SPEC section 2) so that the readers load it.
+KITTI odometry and TartanAir v1 layouts (docs/CONVENTIONS.md) so that the readers load it.
 
 The scene, trajectories and ray caster are in :mod:`epidiff.data.render_scene`. Ground
 truth is exact: every depth value is the camera-frame z of the first surface hit by the
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 DEFAULT_KITTI_SEQS = tuple(f"{i:02d}" for i in range(11))
-# inverse of the reader's NED -> camera reorder [1, 2, 0, 4, 5, 3, 6] (SPEC section 2)
+# inverse of the reader's NED -> camera reorder [1, 2, 0, 4, 5, 3, 6] (docs/CONVENTIONS.md)
 CAM_TO_NED_COLUMNS = (2, 0, 1, 5, 3, 4, 6)
 RENDERER_VERSION = 1
 _LAYOUT_IDS = {"kitti": 1, "tartanair": 2}
@@ -227,7 +227,7 @@ def plan_sequence(cfg: RenderConfig, layout: str, key: str, color: bool) -> Sequ
 
 def _flow(depth: np.ndarray, K: np.ndarray, T_k_j: np.ndarray) -> np.ndarray:
     """Image motion ``(H, W, 2)`` px of every pixel from frame k to j: lift with ``depth``
-    (``X = z K^-1 x``), map with the point transform ``inv(T_k_j)`` (SPEC 1), project."""
+    (``X = z K^-1 x``), map with the point transform ``inv(T_k_j)`` (docs/CONVENTIONS.md), project."""
     H, W = depth.shape
     Ti = invert_T(T_k_j)
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
@@ -339,7 +339,7 @@ def camera_to_ned_lines(T_w_c: np.ndarray) -> np.ndarray:
     """Camera-frame poses ``(N, 4, 4)`` -> TartanAir pose rows ``(N, 7)`` ``tx ty tz qx qy qz qw``
     in NED: ``T_ned = A^T T_cam A`` with camera axes ``(y_ned, z_ned, x_ned)``, i.e. the
     columns of ``(t, quat_xyzw)`` reordered by :data:`CAM_TO_NED_COLUMNS`, the exact inverse
-    of SPEC section 2's ``[1, 2, 0, 4, 5, 3, 6]``."""
+    of docs/CONVENTIONS.md's ``[1, 2, 0, 4, 5, 3, 6]``."""
     T = np.asarray(T_w_c, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ConfigError(f"T_w_c: expected shape (N, 4, 4), got {T.shape}")

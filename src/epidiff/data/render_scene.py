@@ -1,6 +1,6 @@
 """Textured street scenes, camera trajectories and an exact ray caster (for :mod:`render`).
 
-World frame: SPEC section 1's camera convention applied to the world, x right, y DOWN,
+World frame: docs/CONVENTIONS.md's camera convention applied to the world, x right, y DOWN,
 z forward at the start of the road; the ground is the plane ``y = 0`` ("up" is ``-y``).
 The scene is a ground plane (tiled with textures), box buildings along a curved road and
 small clutter boxes, all made of planar rectangles ("quads"). A pixel ``(u, v)`` (integer
@@ -465,7 +465,7 @@ def raycast(
     """Render one pinhole view of ``scene`` by casting one ray per pixel centre.
 
     Args:
-        T_w_c: ``(4, 4)`` camera-to-world pose (SPEC section 1).
+        T_w_c: ``(4, 4)`` camera-to-world pose (docs/CONVENTIONS.md).
         K: ``(3, 3)`` intrinsics (zero skew); pixel ``(u, v)`` integer at pixel centres.
         hw: image size ``(H, W)``.
         near_m, far_m: hits with depth outside ``(near_m, far_m)`` are ignored (sky).

@@ -10,7 +10,7 @@ and the intrinsics that project a 3-D point straight to that position are
     fy_r = s_y fy,                        cy_r = (cy + 0.5) s_y - 0.5.
 
 :func:`keypoints_to_network` and :func:`keypoints_to_original` apply the same affine map and
-its inverse, so Sampson distances can be reported in ORIGINAL pixels (SPEC 1).
+its inverse, so Sampson distances can be reported in ORIGINAL pixels (docs/CONVENTIONS.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""TartanAir v1 reader (format-exact; SPEC section 2).
+"""TartanAir v1 reader (format-exact; docs/CONVENTIONS.md).
 
 Layout of one trajectory folder ``ENV/Easy|Hard/PXXX/``::
 
@@ -15,7 +15,7 @@ baseline ``b = 0.25`` m (right camera at ``+b`` along x), which the sequence exp
 ``baseline_m`` and ``right_paths`` like a KITTI sequence. A trajectory with neither folder is
 refused when it is loaded.
 
-NED -> camera frame (SPEC 2): TartanAir's body and world axes are NED (x forward, y right,
+NED -> camera frame (docs/CONVENTIONS.md): TartanAir's body and world axes are NED (x forward, y right,
 z down); the camera frame is x right, y down, z forward, i.e. camera axes are
 ``(y_ned, z_ned, x_ned)``. With the permutation ``A`` (rows: camera axes in NED
 coordinates, ``A = [[0,1,0],[0,0,1],[1,0,0]]``, a proper rotation) the camera-frame pose is
@@ -144,7 +144,7 @@ def resolve_tartanair_trajectory(
     """
     root = Path(root)
     if (root / "image_left").is_dir():
-        # SPEC 2: a root that itself holds image_left/ is one trajectory folder (env, difficulty
+        # docs/CONVENTIONS.md: a root that itself holds image_left/ is one trajectory folder (env, difficulty
         # and traj, which notebooks always pass, do not apply to it).
         return root
     given = [v is not None for v in (env, difficulty, traj)]

@@ -1,4 +1,4 @@
-"""Learned relative-pose estimators (SPEC 3.7, 3.8); importing this package registers them in
+"""Learned relative-pose estimators (the paper's Sec. III); importing this package registers them in
 :data:`epidiff.estimators.ESTIMATORS`.
 
 - ``"GraphDiffSVD"``: :mod:`epidiff.estimators_learned.graph_diff_svd` (Stage 3 checkpoint).

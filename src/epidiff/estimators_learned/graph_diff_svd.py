@@ -1,5 +1,5 @@
 """The ``"GraphDiffSVD"`` estimator: a trained :class:`epidiff.models.graph_svd.GraphDiffSVD`
-behind the :class:`epidiff.estimators.Estimator` interface (SPEC 3.5-3.7).
+behind the :class:`epidiff.estimators.Estimator` interface (the paper's Sec. III).
 
 Per pair: the keypoints of image i are lifted with ``depth0`` (the depth of frame i, metres;
 ``lift_keypoints``), the 3-D Steiner and 2-D kNN graphs are built
@@ -76,7 +76,7 @@ class GraphDiffSVDEstimator:
 
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None,
                  depth0: np.ndarray | None = None, scores: np.ndarray | None = None) -> EstimatorResult:
-        """Relative pose of image j w.r.t. image i (SPEC 1: ``x1_n^T E x0_n = 0``, ``X_j = R X_i + t``).
+        """Relative pose of image j w.r.t. image i (docs/CONVENTIONS.md: ``x1_n^T E x0_n = 0``, ``X_j = R X_i + t``).
 
         Args:
             x0: ``(N, 2)`` pixels of image i (ORIGINAL resolution); x1: ``(N, 2)`` of image j.

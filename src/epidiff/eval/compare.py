@@ -1,6 +1,6 @@
 """What a refiner does to the estimator rows: each ``M + R + E`` row beside its ``M + E`` row.
 
-A table row's RRE and RTE are means over the pairs *that row* did not fail (SPEC section 4), so a
+A table row's RRE and RTE are means over the pairs *that row* did not fail (docs/CONVENTIONS.md), so a
 refiner that rescues hard pairs can raise them while every pair got better. This module puts the
 two rows of one estimator on the same pairs, three ways:
 

@@ -22,7 +22,7 @@ from ..matchers.base import Correspondences, Matcher
 
 
 def gt_fundamental(seq: StereoSequence, i: int, j: int) -> np.ndarray:
-    """Ground-truth F of pair (i, j) with ``x_j^T F x_i = 0`` (SPEC section 1)."""
+    """Ground-truth F of pair (i, j) with ``x_j^T F x_i = 0`` (docs/CONVENTIONS.md)."""
     R, t = point_transform(seq.T_i_j(i, j))
     return fundamental_from_essential(essential_from_Rt(R, t), seq.K)
 

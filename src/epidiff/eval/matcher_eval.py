@@ -2,7 +2,7 @@
 
 Per matcher and pair: the number of matches, the robust estimator's inlier ratio (MAGSAC++ by
 default: ``inliers / matches`` of the essential matrix it finds), the ground-truth-F Sampson
-distance of every match (px^2 of the ORIGINAL resolution, SPEC 1 and 4) and the wall time of
+distance of every match (px^2 of the ORIGINAL resolution, docs/CONVENTIONS.md) and the wall time of
 ``matcher.match``. Where the depth of frame i is known (rendered or TartanAir data), also the
 error of every match against its true position ``x1* = K (R z K^-1 x0 + t) / z'`` (original
 pixels), which a Sampson distance alone cannot give: a match anywhere on the epipolar line,
@@ -44,13 +44,13 @@ def _depth_at_nearest(x: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 
 def true_positions(x0: np.ndarray, depth0: np.ndarray, K: np.ndarray, T_i_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact positions in frame j of frame-i pixels from frame i's depth (``P = z K^-1 x``, SPEC 3.4).
+    """Exact positions in frame j of frame-i pixels from frame i's depth (``P = z K^-1 x``, the paper's Sec. III).
 
     Args:
         x0: ``(N, 2)`` pixels of frame i; depth is read at the nearest pixel.
         depth0: ``(H, W)`` metres (NaN / <= 0 unknown).
         K: ``(3, 3)`` intrinsics of both frames.
-        T_i_j: ``(4, 4)`` relative pose (SPEC 1; the point transform is its inverse).
+        T_i_j: ``(4, 4)`` relative pose (docs/CONVENTIONS.md; the point transform is its inverse).
 
     Returns:
         ``x1 (N, 2)`` (NaN where unknown) and ``valid (N,)``: known depth, in front of camera j.

@@ -1,4 +1,4 @@
-"""Row names of the paper's tables and their parts (SPEC section 3).
+"""Row names of the paper's tables and their parts (the paper's Sec. III).
 
 A row is ``matcher [+ refiner] + estimator`` joined by ``" + "``; the evaluation builds a row
 from its name, so a new method is one new part.
@@ -15,7 +15,7 @@ from ..refiners import REFINERS as _REFINER_REGISTRY
 #: Refiner names of the rows, in the order of the refiner registry (DDPM, Consensus).
 REFINERS: tuple[str, ...] = tuple(_REFINER_REGISTRY)
 
-#: Rows whose label is not the parts joined by " + " (SPEC section 3).
+#: Rows whose label is not the parts joined by " + " (the paper's Sec. III).
 ALIASES: dict[str, tuple[str, str | None, str]] = {
     "Deep Fundamental Matrix": ("Sparse Epi Matcher", None, "DFM"),
 }

@@ -1,6 +1,6 @@
-"""The tables' metrics (SPEC 4): RRE, RTE, Sampson, ATE, APE, APE-R, and trajectory helpers.
+"""The tables' metrics (docs/CONVENTIONS.md): RRE, RTE, Sampson, ATE, APE, APE-R, and trajectory helpers.
 
-Conventions (SPEC 1): an estimator returns the point transform ``(R, t)`` of pair (i, j) with
+Conventions (docs/CONVENTIONS.md): an estimator returns the point transform ``(R, t)`` of pair (i, j) with
 ``X_j = R X_i + t``; the relative pose is ``T_i_j = inv([R | t])`` (camera j in camera i) and the
 trajectory is ``T_abs(k) = T_abs(k-1) @ T_rel(k)``, ``T_abs(0) = I`` (paper, Step 6).
 """
@@ -37,7 +37,7 @@ def _as_rot(R: np.ndarray, name: str) -> np.ndarray:
 
 
 def rre_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
-    """Relative rotation error: the rotation angle of ``R_est^T R_gt`` in degrees (SPEC 4).
+    """Relative rotation error: the rotation angle of ``R_est^T R_gt`` in degrees (docs/CONVENTIONS.md).
 
     Args:
         R_est: ``(*, 3, 3)`` estimated rotations.
@@ -51,7 +51,7 @@ def rre_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
 
 
 def rte_m(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
-    """Relative translation error ``||t_est - t_gt||`` in metres (SPEC 4).
+    """Relative translation error ``||t_est - t_gt||`` in metres (docs/CONVENTIONS.md).
 
     Args:
         t_est: ``(*, 3)`` estimated (scaled) translations of the point transform i -> j.
@@ -100,7 +100,7 @@ def accumulate_trajectory(T_rel: np.ndarray) -> np.ndarray:
 
 
 def oracle_scale(t_gt: np.ndarray) -> float:
-    """Ground-truth scale ``||t_gt||`` (``scale=oracle``, SPEC 3.9), metres."""
+    """Ground-truth scale ``||t_gt||`` (``scale=oracle``, the paper's Sec. III), metres."""
     t = np.asarray(t_gt, np.float64).reshape(-1)
     if t.shape != (3,):
         raise ValueError(f"oracle_scale: expected a (3,) translation, got {np.shape(t_gt)}")
@@ -116,7 +116,7 @@ def stereo_scale(
     threshold_px: float = 2.0,
     min_points: int = 3,
 ) -> tuple[float, np.ndarray]:
-    """Metric scale of a unit translation from stereo-lifted points (SPEC 3.4, 3.9).
+    """Metric scale of a unit translation from stereo-lifted points (the paper's Sec. III).
 
     Each metric point ``P_i`` of frame i (stereo depth, ``P = z K^-1 x``) must lie on the ray of its
     match ``x_j`` in image j: with ``u = K^-1 [x_j, 1]`` and ``X_j(s) = R P_i + s t``,
@@ -201,7 +201,7 @@ def scale_translation(t_unit: np.ndarray, scale: float) -> np.ndarray:
 
 
 def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
-    """ATE, APE and APE-R of an estimated trajectory, computed by evo (SPEC 4).
+    """ATE, APE and APE-R of an estimated trajectory, computed by evo (docs/CONVENTIONS.md).
 
     - ``ATE_m``: evo APE translation RMSE after SE(3) Umeyama alignment (no scale correction),
       what ``evo_ape kitti gt.txt est.txt -a`` prints as rmse.
@@ -248,7 +248,7 @@ def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
 
 
 def fundamental_from_Rt(R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """``F = K^-T [t]x R K^-1`` (SPEC 1) of the point transform ``X_j = R X_i + t``, ``(3, 3)``."""
+    """``F = K^-T [t]x R K^-1`` (docs/CONVENTIONS.md) of the point transform ``X_j = R X_i + t``, ``(3, 3)``."""
     E = essential_from_Rt(_as_rot(R, "fundamental_from_Rt: R"), np.asarray(t, np.float64))
     Km = np.asarray(K, np.float64)
     return np.asarray(fundamental_from_essential(E, Km, Km), np.float64)

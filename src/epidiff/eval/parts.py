@@ -1,7 +1,7 @@
 """Build the parts of a row (matcher, refiner, estimator) from names and checkpoint paths.
 
 Learned parts come from the training notebooks; a missing checkpoint stops the evaluation with a
-message naming the notebook that writes it (SPEC section 6).
+message naming the notebook that writes it (docs/CONVENTIONS.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tables I and II as CSV, Markdown and LaTeX, our values beside the paper's (SPEC section 5)."""
+"""Tables I and II as CSV, Markdown and LaTeX, our values beside the paper's (docs/CONVENTIONS.md)."""
 
 from __future__ import annotations
 

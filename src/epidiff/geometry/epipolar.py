@@ -1,6 +1,6 @@
 """Two-view epipolar geometry for numpy arrays and torch tensors alike.
 
-Conventions (SPEC section 1): ``x0`` are points of image i, ``x1`` of image j, ``(R, t)`` is the
+Conventions (docs/CONVENTIONS.md): ``x0`` are points of image i, ``x1`` of image j, ``(R, t)`` is the
 point transform i -> j (``X_j = R X_i + t``), ``E = [t]x R`` and ``x1^T E x0 = 0`` for normalized
 homogeneous points, ``F = K1^-T E K0^-1`` so that ``x1^T F x0 = 0`` in pixels.
 
@@ -165,7 +165,7 @@ def essential_from_Rt(R: Array, t: Array) -> Array:
 
 @exact_geometry()
 def fundamental_from_essential(E: Array, K0: Array, K1: Array | None = None) -> Array:
-    """Fundamental matrix ``F = K1^-T E K0^-1`` (H&Z eq. 9.12; SPEC ``F = K^-T E K^-1`` if K1 = K0).
+    """Fundamental matrix ``F = K1^-T E K0^-1`` (H&Z eq. 9.12; ``F = K^-T E K^-1`` of docs/CONVENTIONS.md if K1 = K0).
 
     Args:
         E: ``(*, 3, 3)`` essential matrix.

@@ -1,5 +1,5 @@
 """Steiner graph over lifted 3-D points and kNN proximity graphs (paper Sec. III "Steiner Graph
-Construction": ``E = E_mst U E_knn``; SPEC 3.5).
+Construction": ``E = E_mst U E_knn``; the paper's Sec. III).
 
 Edges are undirected, returned once as ``(i, j)`` with ``i < j``, int64, sorted
 lexicographically. No Python loops over points or edges.

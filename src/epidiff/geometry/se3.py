@@ -1,4 +1,4 @@
-"""Rigid transforms in numpy, batched over leading dimensions (SPEC section 1).
+"""Rigid transforms in numpy, batched over leading dimensions (docs/CONVENTIONS.md).
 
 ``T_w_c`` is camera-to-world (4x4). The relative pose of a pair is ``T_i_j = inv(T_w_ci) @ T_w_cj``
 (camera j in camera i); the point transform i -> j is ``(R, t) = inv(T_i_j)``, ``X_j = R X_i + t``.
@@ -81,7 +81,7 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
 
     ``R`` is orthonormalised first; the angle is ``atan2(||vee(R - R^T)|| / 2, (tr R - 1) / 2)``,
     which equals ``arccos((tr R - 1) / 2)`` but keeps full precision near 0 and 180 degrees
-    (arccos loses half the digits near 0). Used for RRE (SPEC section 4) with ``R_est^T R_gt``.
+    (arccos loses half the digits near 0). Used for RRE (docs/CONVENTIONS.md) with ``R_est^T R_gt``.
     """
     R = orthonormalize(_as_mats("rotation_angle_deg", "R", R, 3))
     c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0

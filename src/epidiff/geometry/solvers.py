@@ -1,6 +1,6 @@
 """Minimal and least-squares two-view solvers (paper Sec. III "Minimal Solvers"; H&Z ch. 9, 11, 12).
 
-All solves run in float64 (SPEC section 1); torch inputs of another dtype are promoted and the
+All solves run in float64 (docs/CONVENTIONS.md); torch inputs of another dtype are promoted and the
 result cast back. Functions accept numpy or torch (see ``epipolar``); the torch path is batched
 and differentiable, its SVDs going through :func:`safe_svd`, whose backward guards the
 ``1 / (s_j^2 - s_i^2)`` terms. Every solve runs with autocast off

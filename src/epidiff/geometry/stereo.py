@@ -1,4 +1,4 @@
-"""Stereo depth and keypoint lifting (SPEC 3.4; paper Sec. III "Steiner Graph": ``z = f B / d``,
+"""Stereo depth and keypoint lifting (the paper's Sec. III; paper Sec. III "Steiner Graph": ``z = f B / d``,
 ``P = z K^-1 x~``).
 
 Disparities are in pixels of the rectified left image; depth in metres along the camera z axis

@@ -2,7 +2,7 @@
 
 Both writers are atomic and print every number with ``repr`` (the shortest text that reads
 back to the same float64), so a written file round-trips exactly and ``evo_ape kitti`` /
-``evo_ape tum`` read it (SPEC 4). One reader and one writer per format (evo style); the
+``evo_ape tum`` read it (docs/CONVENTIONS.md). One reader and one writer per format (evo style); the
 KITTI reader lives with the dataset reader in :mod:`epidiff.data.kitti`.
 """
 

@@ -1,4 +1,4 @@
-"""Matchers: two images in, correspondences in ORIGINAL pixels out (SPEC 3).
+"""Matchers: two images in, correspondences in ORIGINAL pixels out (the paper's Sec. III).
 
 Importing this package registers the built-in matchers in :data:`MATCHERS`; stages that add a
 matcher ("Sparse Epi Matcher", "XFeat") register it with :func:`register_matcher` in their

@@ -1,7 +1,7 @@
-"""Correspondences, the matcher interface and the matcher registry (SPEC 3).
+"""Correspondences, the matcher interface and the matcher registry (the paper's Sec. III).
 
 A matcher turns two images of ORIGINAL resolution into point correspondences in ORIGINAL pixels
-(SPEC 1: Sampson distances are measured there). Every row of the paper's tables names its
+(docs/CONVENTIONS.md: Sampson distances are measured there). Every row of the paper's tables names its
 matcher by the registry key ("SIFT", later "Sparse Epi Matcher", "XFeat"), and the evaluation
 builds it with :func:`make_matcher`.
 """
@@ -122,7 +122,7 @@ class Correspondences:
 
 @runtime_checkable
 class Matcher(Protocol):
-    """Interface of every matcher (SPEC 3): two images in, correspondences out."""
+    """Interface of every matcher (the paper's Sec. III): two images in, correspondences out."""
 
     name: str
 

@@ -1,9 +1,9 @@
-"""The Sparse Epi Matcher as a matcher (SPEC 3.1), registered as "Sparse Epi Matcher".
+"""The Sparse Epi Matcher as a matcher (the paper's Sec. III), registered as "Sparse Epi Matcher".
 
 Images of any size are resized to the network resolution (``image_hw``, default 480 x 640,
 per-axis scale as :func:`epidiff.data.resize.resize_image_and_K`), matched by
 :class:`epidiff.models.matcher.SparseEpiMatcher` and the keypoints mapped back to ORIGINAL
-pixels with :func:`epidiff.data.resize.keypoints_to_original` (SPEC 1). Inference runs under
+pixels with :func:`epidiff.data.resize.keypoints_to_original` (docs/CONVENTIONS.md). Inference runs under
 ``torch.inference_mode`` on the configured device; :meth:`SparseEpiMatcherRunner.extract_batch`
 describes several frames in one forward pass (features reusable by ``match_features``).
 

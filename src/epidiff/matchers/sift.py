@@ -1,6 +1,6 @@
 """SIFT matcher (OpenCV SIFT, Lowe ratio test, optional mutual check), registered as "SIFT".
 
-The reference rows "SIFT + RANSAC", "SIFT + MAGSAC++", ... (SPEC 3, 4) use this matcher.
+The reference rows "SIFT + RANSAC", "SIFT + MAGSAC++", ... (the paper's Sec. III) use this matcher.
 Nearest neighbours are found by one vectorised brute-force L2 search (numpy, float32 in row
 blocks), so matching is exact and deterministic.
 

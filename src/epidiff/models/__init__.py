@@ -1,4 +1,4 @@
-"""Learned models of the three stages (SPEC 3): Stage 1 is the Sparse Epipolar Matcher.
+"""Learned models of the three stages (the paper's Sec. III): Stage 1 is the Sparse Epipolar Matcher.
 
 :mod:`epidiff.models.registry` names every trained network and rebuilds one from its
 checkpoint (:func:`load_model`) without the training code.

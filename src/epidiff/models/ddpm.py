@@ -1,4 +1,4 @@
-"""Stage 2: DDPM realignment of matched keypoints onto their epipolar geometry (SPEC 3.3).
+"""Stage 2: DDPM realignment of matched keypoints onto their epipolar geometry (the paper's Sec. III).
 
 The diffused quantity is the 4-D correspondence offset of each match,
 ``k0 = [x0_gt - x0, x1_gt - x1] / patch_size`` (both images, pixels of the ORIGINAL resolution
@@ -432,7 +432,7 @@ class KeypointDiffusion(nn.Module):
 
     def loss(self, batch: dict[str, torch.Tensor], net: nn.Module | None = None,
              generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Per-pair losses ``(B,)``: ``total = w1 L_samp + w2 L_ddpm + w3 L_rec`` (SPEC 3.3).
+        """Per-pair losses ``(B,)``: ``total = w1 L_samp + w2 L_ddpm + w3 L_rec`` (the paper's Sec. III).
 
         Args:
             batch: ``cond (B, N, C)``, ``k0 (B, N, 4)`` target offsets / patch_size, ``mask (B, N)``,

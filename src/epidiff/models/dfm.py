@@ -1,4 +1,4 @@
-"""Deep Fundamental Matrix baseline (Ranftl & Koltun, ECCV 2018), in essential-matrix form (SPEC 3.8).
+"""Deep Fundamental Matrix baseline (Ranftl & Koltun, ECCV 2018), in essential-matrix form (the paper's Sec. III).
 
 Iteratively reweighted least squares with learned weights: iteration 0 weighs the
 correspondences with a PointNet-style network on their normalised coordinates; each later

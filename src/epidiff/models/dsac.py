@@ -1,4 +1,4 @@
-"""DSAC baseline (Brachmann et al., CVPR 2017) adapted to the essential matrix (SPEC 3.8).
+"""DSAC baseline (Brachmann et al., CVPR 2017) adapted to the essential matrix (the paper's Sec. III).
 
 Per pair of ``N`` pixel correspondences:
 

@@ -1,5 +1,5 @@
 """Batched graph construction for the Graph Propagation Transformer (paper Sec. III "Steiner Graph
-Construction"; SPEC 3.5): dense boolean attention masks over padded correspondence sets.
+Construction"; the paper's Sec. III): dense boolean attention masks over padded correspondence sets.
 
 Two graphs per correspondence set (nodes = correspondences, in their padded order):
 

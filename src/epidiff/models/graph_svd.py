@@ -1,5 +1,5 @@
 """GraphDiffSVD: Graph Propagation Transformer + weighted differentiable SVD (paper Sec. III, IV
-"Uplifted keypoint Steiner Graph, Graph Transformer and Pose Estimation"; SPEC 3.5-3.7).
+"Uplifted keypoint Steiner Graph, Graph Transformer and Pose Estimation"; the paper's Sec. III).
 
 Per correspondence the network sees the normalised coordinates ``K^-1 x`` of both images, the
 flow between them, the lifted 3-D point of image i (or zeros) with its validity flag, an optional

@@ -1,4 +1,4 @@
-"""ResNet-34 trunk (He et al. 2016) with torchvision's exact parameter names (SPEC 3.1).
+"""ResNet-34 trunk (He et al. 2016) with torchvision's exact parameter names (the paper's Sec. III).
 
 torchvision cannot be imported in this environment and ImageNet weights cannot be downloaded, so
 the network is written here. Its modules carry torchvision's names (``conv1``, ``bn1``,

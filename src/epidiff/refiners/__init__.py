@@ -1,4 +1,4 @@
-"""Refiners: parts that move matched keypoints before the estimator (SPEC 3, "+ DDPM" rows).
+"""Refiners: parts that move matched keypoints before the estimator (the paper's Sec. III, "+ DDPM" rows).
 
 Importing this package registers every refiner in :data:`epidiff.refiners.base.REFINERS`
 (``name -> factory(checkpoint=..., device=...)``; the object's ``refine(img0, img1, corr, K)``

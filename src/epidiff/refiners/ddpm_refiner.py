@@ -1,4 +1,4 @@
-"""The "DDPM" refiner: Stage 2 keypoint realignment from a trained ``"ddpm"`` checkpoint (SPEC 3.3).
+"""The "DDPM" refiner: Stage 2 keypoint realignment from a trained ``"ddpm"`` checkpoint (the paper's Sec. III).
 
 Registered at import as ``REFINERS["DDPM"]`` (:mod:`epidiff.refiners.base`).
 """

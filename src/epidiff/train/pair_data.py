@@ -1,4 +1,4 @@
-"""Training pairs for the Sparse Epi Matcher (Stage 1, SPEC 3.1) from any mix of data roots.
+"""Training pairs for the Sparse Epi Matcher (Stage 1, the paper's Sec. III) from any mix of data roots.
 
 A root is described by a :class:`RootSpec` (``layout`` ``"kitti"`` / ``"render"`` /
 ``"tartanair"``); :func:`load_root_sequences` opens its sequences and their depth sources,
@@ -6,7 +6,7 @@ A root is described by a :class:`RootSpec` (``layout`` ``"kitti"`` / ``"render"`
 baselines ``1..B``, :func:`split_pairs` holds out whole sequences (or the last frames of a
 single sequence) for validation, and :class:`PairDataset` turns each row into network-ready
 tensors: both images resized to ``image_hw`` with ``K`` scaled per axis
-(:func:`epidiff.data.resize.resize_image_and_K`), the relative pose ``T_i_j`` of SPEC 1, the
+(:func:`epidiff.data.resize.resize_image_and_K`), the relative pose ``T_i_j`` of docs/CONVENTIONS.md, the
 ground-truth ``F`` at the network resolution, and the depth of both frames where known.
 
 Depth sources (``RootSpec.depth``):
@@ -15,7 +15,7 @@ Depth sources (``RootSpec.depth``):
   KITTI-layout ``depth_0/``), none otherwise (real KITTI: the loss then uses its depth-free
   Sampson mask);
 - ``"dataset"``: that depth, required; ``"sgbm"``: cached StereoSGBM depth of the stereo pair
-  (:class:`epidiff.data.depth.DepthProvider`, SPEC 3.4); ``"none"``: never.
+  (:class:`epidiff.data.depth.DepthProvider`, the paper's Sec. III); ``"none"``: never.
 
 Everything is deterministic: no augmentation, file reads and resizes only.
 """
@@ -318,7 +318,7 @@ class PairDataset(Dataset):
         (``K0 = K1 = K``: one camera; the names the matcher loss reads);
         ``K_orig``: ``(3, 3)`` float64 at the original resolution;
         ``scale_xy``: ``(2,)`` float64 ``(W_net / W, H_net / H)``;
-        ``T_i_j``, ``T_0_1``: ``(4, 4)`` float64 ``inv(T_w_ci) T_w_cj`` (SPEC 1; the point
+        ``T_i_j``, ``T_0_1``: ``(4, 4)`` float64 ``inv(T_w_ci) T_w_cj`` (docs/CONVENTIONS.md; the point
         transform i -> j is its inverse);
         ``F_gt``: ``(3, 3)`` float64 with ``x_j^T F x_i = 0`` in net pixels
         (``F = K^-T [t]x R K^-1``);

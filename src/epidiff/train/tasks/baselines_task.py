@@ -1,10 +1,10 @@
-"""Training tasks ``"dsac"`` and ``"dfm"``: the learned robust-estimator baselines (SPEC 3.8).
+"""Training tasks ``"dsac"`` and ``"dfm"``: the learned robust-estimator baselines (the paper's Sec. III).
 
 Data: the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs` (frame pairs
 ``(i, j)``, ``1 <= j - i <= max_baseline``, of the training sequences, matched once by
 ``matcher``, default SIFT, kept top ``max_corr`` by score; optionally realigned by the DDPM
 refiner, ``refiner_ckpt``), or ``data="synthetic"`` two-view scenes with exact projections (no
-images). Ground truth from the poses (SPEC 1): ``(R, t) = inv(T_i_j)``, ``E_gt = [t]x R`` scaled
+images). Ground truth from the poses (docs/CONVENTIONS.md): ``(R, t) = inv(T_i_j)``, ``E_gt = [t]x R`` scaled
 to unit Frobenius norm; pairs without motion (``|t| < 1e-6``) or with fewer than ``min_corr``
 matches are dropped. Items are padded to ``max_corr`` with a ``mask``.
 

@@ -1,11 +1,11 @@
-"""Training task ``"ddpm"``: the Stage 2 keypoint realignment (SPEC 3.3) on matched frame pairs.
+"""Training task ``"ddpm"``: the Stage 2 keypoint realignment (the paper's Sec. III) on matched frame pairs.
 
 Data: the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs` (pairs ``(i, j)``,
 ``1 <= j - i <= max_baseline``, of the training sequences, matched once by ``matcher``, default
 SIFT, top ``max_corr`` by score, kept in memory), or ``data="synthetic"`` two-view scenes with
 exact projections (no images; descriptors are zero). Ground-truth ``F = K^-T [t]x R K^-1`` from
-the poses (SPEC 1). Training adds isotropic Gaussian noise of ``sigma_px`` pixels to both matched
-keypoints (the paper's noise model, SPEC 3.3), drawn from torch's global RNG (so the trainer's
+the poses (docs/CONVENTIONS.md). Training adds isotropic Gaussian noise of ``sigma_px`` pixels to both matched
+keypoints (the paper's noise model, the paper's Sec. III), drawn from torch's global RNG (so the trainer's
 seeding and resumption cover it); validation noise is fixed per pair (``data_seed``). The
 pseudo ground truth (``DDPMConfig.target``) and the consensus features are computed on the
 noisy keypoints; the patch descriptors are sampled once, at the matcher's positions.

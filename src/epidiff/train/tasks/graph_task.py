@@ -1,4 +1,4 @@
-"""Training task ``"graph"``: Stage 3, GraphDiffSVD (SPEC 3.4-3.7) on lifted correspondences.
+"""Training task ``"graph"``: Stage 3, GraphDiffSVD (the paper's Sec. III) on lifted correspondences.
 
 Data (``data``): the matched training pairs of :mod:`epidiff.train.tasks.matched_pairs`, with depth
 (:func:`~epidiff.train.tasks.matched_pairs.depth_sequences`):

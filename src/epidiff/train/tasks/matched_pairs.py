@@ -34,7 +34,7 @@ entries hold every match of the matcher (best score first) and are cut to
 of notebook 04 (the same matches, other ``max_corr``, refined) match each pair once; a changed
 checkpoint or parameter gives a new key, never a stale entry. Files are written atomically.
 
-Ground truth from the poses (SPEC 1): ``T_i_j`` maps points of camera j to camera i,
+Ground truth from the poses (docs/CONVENTIONS.md): ``T_i_j`` maps points of camera j to camera i,
 ``(R, t) = inv(T_i_j)`` (``X_j = R X_i + t``), ``F = K^-T [t]x R K^-1``.
 
 Also here: the seeded train/val split (:func:`split_records`), the per-access RNG of the
@@ -169,7 +169,7 @@ class MatchedPair:
         x0, x1: ``(N, 2)`` float64 pixels of images i and j (best score first).
         scores: ``(N,)`` float64 matcher scores.
         K: ``(3, 3)`` intrinsics of both images.
-        T_i_j: ``(4, 4)`` pose of camera j in camera i (SPEC 1).
+        T_i_j: ``(4, 4)`` pose of camera j in camera i (docs/CONVENTIONS.md).
         F_gt: ``(3, 3)`` ground-truth fundamental matrix ``x1^T F x0 = 0``.
         image_hw: ``(H, W)`` of the images.
         seq, i, j: sequence name and frame ids.
@@ -205,7 +205,7 @@ class MatchedPair:
 
 
 def gt_fundamental(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """``F = K1^-T [t]x R K0^-1`` with ``(R, t) = inv(T_i_j)`` (SPEC 1), ``(3, 3)`` float64."""
+    """``F = K1^-T [t]x R K0^-1`` with ``(R, t) = inv(T_i_j)`` (docs/CONVENTIONS.md), ``(3, 3)`` float64."""
     R, t = point_transform(T_i_j)
     return fundamental_from_essential(essential_from_Rt(R, t), K0, K1)
 
