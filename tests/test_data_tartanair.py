@@ -272,7 +272,7 @@ class TestStereoDepth:
         seq = load_tartanair_trajectory(stereo_trajectory(tmp_path / "P000", 3.7))
         cache = depth_cache_dir(tmp_path / "cache", seq)
         first = tartanair_depth(seq, cache_dir=cache)(0)
-        assert (cache / "000000_left.npy").is_file()
+        assert len(list(cache.glob("000000_left-*.npy"))) == 1
         np.testing.assert_array_equal(tartanair_depth(seq, cache_dir=cache)(0), first)
 
     def test_dataset_depth_is_used_when_present(self, tmp_path: Path) -> None:

@@ -16,9 +16,12 @@ import numpy as np
 
 from epidiff.errors import ConfigError, DatasetError
 
-__all__ = ["StereoSequence", "read_image", "LAYOUTS"]
+__all__ = ["StereoSequence", "read_image", "LAYOUTS", "MIN_VALID_DEPTH_FRACTION"]
 
 LAYOUTS = ("kitti", "tartanair")
+
+#: A dataset depth map with fewer finite, positive values than this fraction is refused.
+MIN_VALID_DEPTH_FRACTION = 0.01
 
 
 def read_image(path: Path, color: bool = False, expected_size: tuple[int, int] | None = None) -> np.ndarray:
@@ -155,7 +158,8 @@ class StereoSequence:
 
         Raises:
             DatasetError: no depth in this sequence, or the ``.npy`` file does not load, is not
-                float32, or is not ``image_size`` (message names the file).
+                float32, is not ``image_size``, or fewer than :data:`MIN_VALID_DEPTH_FRACTION`
+                of its values are finite and positive (message names the file).
         """
         k = self._index(i)
         if self.depth_paths is None:
@@ -168,6 +172,12 @@ class StereoSequence:
         if depth.dtype != np.float32 or depth.shape != self.image_size:
             raise DatasetError(
                 f"{path}: depth map is {depth.dtype} {depth.shape}, expected float32 {self.image_size}"
+            )
+        valid = float(np.count_nonzero(np.isfinite(depth) & (depth > 0))) / max(depth.size, 1)
+        if valid < MIN_VALID_DEPTH_FRACTION:
+            raise DatasetError(
+                f"{path}: only {100 * valid:.3g} % of the depth values are finite and positive "
+                f"(at least {100 * MIN_VALID_DEPTH_FRACTION:g} % needed; the rest is NaN, inf or <= 0)"
             )
         return depth
 
