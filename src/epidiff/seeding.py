@@ -10,9 +10,13 @@ import numpy as np
 
 
 def seed_everything(seed: int) -> np.random.Generator:
-    """Seed Python, NumPy, torch (CPU and CUDA) and OpenCV (whose RNG drives its RANSAC-type
-    estimators; pymagsac has no seed: its MAGSAC is marked ``deterministic = False`` and the
-    evaluation can draw it several times, ``EvalConfig.repeats``).
+    """Seed Python, NumPy, torch (CPU and CUDA) and OpenCV's global RNG (``cv2.setRNGSeed``).
+
+    The evaluated rows draw from none of them: ``cv2.findEssentialMat`` (RANSAC and USAC
+    MAGSAC++) samples with a fixed internal seed that ``cv2.setRNGSeed`` does not change (same
+    input, same result), the DDPM refiner and DSAC use their own seeded ``torch.Generator``,
+    and pymagsac has no seed: its MAGSAC is marked ``deterministic = False`` and the evaluation
+    can draw it several times, ``EvalConfig.repeats``.
 
     Returns:
         A fresh ``np.random.Generator`` seeded with ``seed`` for the caller's own draws.

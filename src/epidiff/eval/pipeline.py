@@ -49,8 +49,10 @@ class EvalConfig:
     repeats: int = 1
 
     def __post_init__(self) -> None:
-        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or self.repeats < 1:
-            raise ConfigError(f"EvalConfig.repeats: expected an integer >= 1, got {self.repeats!r}")
+        for name in ("stride", "repeats"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ConfigError(f"{name}: expected an integer >= 1, got {v!r}")
 
 
 @dataclass
@@ -143,6 +145,10 @@ def evaluate_sequence(
         raise ConfigError(f"scale: expected 'stereo' or 'oracle', got {cfg.scale!r}")
     if cfg.scale == "stereo" and depth is None:
         raise ConfigError("scale='stereo' needs a depth provider")
+    pairs = [(i, i + cfg.stride) for i in range(0, len(seq) - cfg.stride, cfg.stride)]
+    if not pairs:
+        raise ConfigError(f"stride: {cfg.stride} leaves no pair in the {len(seq)} frame(s) of {seq.name!r}; "
+                          f"a pair needs stride + 1 = {cfg.stride + 1} frames")
     specs = [parse_method(m) for m in methods]
     if len({s.name for s in specs}) != len(specs):
         raise ConfigError(f"methods: duplicate rows in {list(methods)}")
@@ -160,7 +166,6 @@ def evaluate_sequence(
         cfg.scale == "stereo" or any(getattr(e, "uses_depth", False) for e in estimators.values()))
 
     K = np.ascontiguousarray(seq.K, dtype=np.float64)
-    pairs = [(i, i + cfg.stride) for i in range(0, len(seq) - cfg.stride, cfg.stride)]
     frames = [0] + [j for _, j in pairs]
     T_gt = seq.T_w_c[frames]
     images: dict[int, np.ndarray] = {}
