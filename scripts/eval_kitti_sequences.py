@@ -8,6 +8,10 @@ Each sequence runs `notebooks/05_eval_kitti.ipynb` through papermill in its own 
 metrics.json, trajectories, table files). At the end `OUT/summary.json` and `OUT/summary.md`
 hold every row of every sequence (with the KITTI devkit t_rel / r_rel on long sequences). A
 failing sequence is reported with its notebook and cell; the others still finish.
+
+The parameters are checked before any sequence starts (names against the notebook's
+parameters, values with :func:`epidiff.eval.params.check_eval_params`); a bad one ends the
+command with one line ``error: ...`` and exit status 2.
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ from pathlib import Path
 
 import papermill as pm
 import yaml
+
+from epidiff.cli import ArgumentParser, reports_errors
+from epidiff.errors import ConfigError
+from epidiff.eval.params import check_eval_params
 
 ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks" / "05_eval_kitti.ipynb"
@@ -36,8 +44,52 @@ def _run_one(seq: str, params: dict, out: Path) -> tuple[str, str | None]:
     return seq, None
 
 
+PROG = "scripts/eval_kitti_sequences.py"
+
+
+def _yaml(text: str, what: str):
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        reason = getattr(exc, "problem", None) or " ".join(str(exc).split())
+        raise ConfigError(f"{what}: not valid YAML ({reason})") from None
+
+
+def load_params(profile: str, overrides: list[list[str]]) -> dict:
+    """``params/<profile>/05.yaml`` with the ``-p NAME VALUE`` overrides, checked.
+
+    Raises:
+        ConfigError: a missing or malformed profile file, a value that is not YAML, a name that
+            is not a parameter of notebook 05, or a bad value (named).
+    """
+    path = ROOT / "params" / profile / "05.yaml"
+    if not path.is_file():
+        known = sorted(d.name for d in (ROOT / "params").iterdir() if (d / "05.yaml").is_file())
+        raise ConfigError(f"--profile {profile}: {path} not found; profiles: {known}")
+    base = _yaml(path.read_text(), str(path)) or {}
+    if not isinstance(base, dict):
+        raise ConfigError(f"{path}: expected a mapping of notebook parameters, got {type(base).__name__}")
+    params = dict(base, **{k: _yaml(v, f"-p {k} {v}") for k, v in overrides})
+    known = list(pm.inspect_notebook(str(NB)))
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        raise ConfigError(f"-p {unknown[0]}: not a parameter of {NB.relative_to(ROOT)}; known: {known}")
+    check_eval_params(table="I", **{k: v for k, v in params.items() if k != "seq"})
+    return params
+
+
+def _seq_ids(seqs: list[str]) -> list[str]:
+    out = []
+    for s in seqs:
+        if not s.isdigit():
+            raise ConfigError(f"--seqs: expected sequence numbers like 00 05 09, got {s!r}")
+        out.append(f"{int(s):02d}")
+    return out
+
+
+@reports_errors(PROG)
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seqs", nargs="+", required=True, help="sequence ids, e.g. 00 05 09")
     ap.add_argument("--workers", type=int, default=2, help="parallel processes")
     ap.add_argument("--profile", default="default", help="params/<profile>/05.yaml as the base")
@@ -45,9 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-p", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
                     help="parameter override (value parsed as YAML), like papermill's -p")
     args = ap.parse_args(argv)
-    base = yaml.safe_load((ROOT / "params" / args.profile / "05.yaml").read_text()) or {}
-    params = dict(base, **{k: yaml.safe_load(v) for k, v in args.p})
-    seqs = [f"{int(s):02d}" for s in args.seqs]
+    if args.workers < 1:
+        raise ConfigError(f"--workers: expected an integer >= 1, got {args.workers}")
+    params = load_params(args.profile, args.p)
+    seqs = _seq_ids(args.seqs)
     out = args.out if args.out.is_absolute() else ROOT / args.out
     failures = {}
     with ProcessPoolExecutor(max_workers=args.workers) as pool:

@@ -17,12 +17,12 @@ The same command runs under torchrun, on one node or several::
         --rdzv_id=job1 -m epidiff.train toy --params p.yaml              # 2 nodes x 8 GPUs
 
 Rank 0 prints a JSON summary (best/last checkpoint, best validation loss) on stdout. Exit
-status 2 on a configuration, data or checkpoint error (message on stderr).
+status 2 on a bad argument or a configuration, data or checkpoint error (one line
+``python -m epidiff.train: error: ...`` on stderr).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import importlib
 import json
@@ -34,6 +34,7 @@ from typing import Any
 
 import yaml
 
+from epidiff.cli import ArgumentParser, one_line
 from epidiff.config import from_dict
 from epidiff.errors import ConfigError, EpidiffError
 
@@ -54,9 +55,17 @@ _Loader.add_implicit_resolver(
 )
 
 
-def parse_value(text: str) -> Any:
-    """A ``--set`` value as YAML (``true``, ``3``, ``1e-3``, ``[1, 2]``, ``null``, strings)."""
-    return yaml.load(text, Loader=_Loader)
+def parse_value(text: str, key: str = "value") -> Any:
+    """A ``--set`` value as YAML (``true``, ``3``, ``1e-3``, ``[1, 2]``, ``null``, strings).
+
+    Raises:
+        ConfigError: naming ``key``: the text is not valid YAML.
+    """
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        reason = getattr(exc, "problem", None) or one_line(exc)
+        raise ConfigError(f"--set {key}={text}: the value is not valid YAML ({reason})") from None
 
 
 def load_params(path: str | Path | None) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -107,12 +116,12 @@ def apply_override(train_p: dict[str, Any], task_p: dict[str, Any], item: str) -
         node = node.setdefault(name, {})
         if not isinstance(node, dict):
             raise ConfigError(f"--set {item!r}: {name!r} is not a mapping")
-    node[parts[-1]] = parse_value(text)
+    node[parts[-1]] = parse_value(text, key.strip())
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
-    ap = argparse.ArgumentParser(prog="python -m epidiff.train", description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(prog="python -m epidiff.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="registered task name (matcher, ddpm, graph, toy, ...) or module:name")
     ap.add_argument("--params", help="YAML file with 'train:' and 'task:' mappings")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -139,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         result = train(task, cfg, params=dict(params) if params is not None else task_p,
                        progress=not args.no_progress)
     except EpidiffError as exc:
-        print(f"epidiff.train: error: {exc}", file=sys.stderr)
+        print(f"python -m epidiff.train: error: {one_line(exc)}", file=sys.stderr)
         return 2
     if info.is_main:
         print(json.dumps({"task": task.name, "best_path": str(result.best_path), "last_path": str(result.last_path),
