@@ -30,6 +30,26 @@ normalisation runs in float32, and the keypoint coordinates (soft correspondence
 soft-argmax) are float32 products computed with autocast off
 (:func:`epidiff.geometry.precision.exact_geometry`).
 The wrapper :mod:`epidiff.matchers.epi` maps them to the original image.
+
+Trunk ``"xfeat"`` (``SparseEpiMatcherConfig.trunk``; the paper's architecture is the default
+``"resnet34"`` above): the frozen XFeat network of :mod:`epidiff.models.xfeat_trunk` replaces
+steps 1, 2, 3 and 7.
+
+1'. XFeat's dense 64-d unit descriptors (stride 8), its keypoint heatmap (full resolution) and
+   its reliability map, with the shipped weights, frozen (no gradient, eval mode).
+2'. Coarse tokens: the dense descriptors average-pooled over the ``3 x 4`` windows of a token
+   cell, plus a learnt residual ``adapter`` (3x3 conv-ReLU-1x1 conv, the last layer
+   zero-initialised, so that the untrained matcher uses the pooled XFeat descriptors as they
+   are), L2-normalised; no positional encoding (``pos_enc_weight`` and ``feature_dim`` apply to
+   the ResNet trunk). Scores ``S = F0 F1^T / xfeat_temperature`` (cosine / temperature).
+7'. Patch projection on keypoints: inside every token cell the ``xfeat_keypoints_per_cell``
+   strongest XFeat keypoints (5x5 non-maximum suppression, score heatmap x reliability) are
+   described by bicubic samples of the dense descriptors. The keypoints of an image-0 cell whose
+   token has a mutual match (``P > tau``) are matched to the keypoints of the
+   ``(2 xfeat_search_radius + 1)^2`` cells around the partner token in image 1 (mutual nearest
+   descriptors, one image-1 keypoint per match), so ``x0`` and ``x1`` are detector keypoints at
+   pixel precision, several per matched token. A match's score is the cosine similarity of its
+   two descriptors; the top-K by it are kept (rows ``K = min(top_k, M n)``).
 """
 
 from __future__ import annotations
@@ -47,6 +67,7 @@ from ..errors import ConfigError
 from ..geometry.precision import exact_float, exact_geometry
 from ..paths import resolve
 from .resnet import ResNet34, load_torchvision_weights
+from .xfeat_trunk import XFEAT_DIM, XFeatTrunk, cell_keypoints, match_in_cells, sample_descriptors
 
 __all__ = [
     "SparseEpiMatcherConfig",
@@ -61,6 +82,7 @@ __all__ = [
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 _COARSE_STRIDE = 8  # the stride at which coarse features are fused before pooling to tokens
+_TRUNKS = ("resnet34", "xfeat")
 
 
 @dataclass(frozen=True)
@@ -85,6 +107,11 @@ class SparseEpiMatcherConfig:
     resnet_weights: str | None = None  # torchvision resnet34 state-dict file (relative: to the
     #   repository root); None = random (Kaiming) init
     imagenet_normalize: bool = True  # normalise input with ImageNet mean/std (as torchvision)
+    trunk: str = "resnet34"  # "resnet34" (the paper's, trained) | "xfeat" (frozen XFeat, module docstring)
+    xfeat_temperature: float = 0.05  # xfeat trunk: S = cosine / this
+    xfeat_keypoints_per_cell: int = 4  # xfeat trunk: keypoints matched per token cell
+    xfeat_detection_threshold: float = 0.05  # xfeat trunk: keypoint heatmap threshold (XFeat's)
+    xfeat_search_radius: int = 1  # xfeat trunk: image-1 cells searched around the partner token
 
     def __post_init__(self) -> None:
         for name in ("image_hw", "token_cell_hw"):  # YAML / JSON give lists
@@ -120,6 +147,22 @@ class SparseEpiMatcherConfig:
                 raise ConfigError(f"SparseEpiMatcherConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not 0.0 <= self.tau < 1.0:
             raise ConfigError(f"SparseEpiMatcherConfig.tau: expected in [0, 1), got {self.tau}")
+        if self.trunk not in _TRUNKS:
+            raise ConfigError(f"SparseEpiMatcherConfig.trunk: expected one of {_TRUNKS}, got {self.trunk!r}")
+        if self.trunk == "xfeat":
+            if self.resnet_weights is not None:
+                raise ConfigError("SparseEpiMatcherConfig.resnet_weights: the xfeat trunk takes no ResNet weights")
+            if not float(self.xfeat_temperature) > 0:
+                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_temperature: expected > 0, got {self.xfeat_temperature}")
+            if not 1 <= int(self.xfeat_keypoints_per_cell) <= ch * cw:
+                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_keypoints_per_cell: expected in [1, {ch * cw}], "
+                                  f"got {self.xfeat_keypoints_per_cell}")
+            if not 0.0 <= float(self.xfeat_detection_threshold) < 1.0:
+                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_detection_threshold: expected in [0, 1), "
+                                  f"got {self.xfeat_detection_threshold}")
+            if int(self.xfeat_search_radius) < 0:
+                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_search_radius: expected >= 0, "
+                                  f"got {self.xfeat_search_radius}")
 
     @property
     def grid_hw(self) -> tuple[int, int]:
@@ -299,6 +342,15 @@ class SparseEpiMatcher(nn.Module):
         if not isinstance(cfg, SparseEpiMatcherConfig):
             cfg = from_dict(SparseEpiMatcherConfig, cfg)
         self.cfg = cfg
+        if cfg.dustbin:
+            self.bin_score = nn.Parameter(torch.tensor(float(cfg.dustbin_init)))
+        if cfg.trunk == "xfeat":
+            self.trunk = XFeatTrunk()
+            self.adapter = nn.Sequential(nn.Conv2d(XFEAT_DIM, 2 * XFEAT_DIM, 3, padding=1), nn.ReLU(inplace=True),
+                                         nn.Conv2d(2 * XFEAT_DIM, XFEAT_DIM, 1))
+            nn.init.zeros_(self.adapter[2].weight)
+            nn.init.zeros_(self.adapter[2].bias)
+            return
         d, fd = cfg.feature_dim, cfg.fine_dim
         self.backbone = ResNet34(num_stages=3)
         if cfg.resnet_weights is not None:
@@ -311,8 +363,6 @@ class SparseEpiMatcher(nn.Module):
         self.fine_lateral = nn.Conv2d(fine_in, fd, 1)
         self.fine_top = nn.Conv2d(d, fd, 1)
         self.fine_head = nn.Sequential(_conv_bn_relu(fd, fd), nn.Conv2d(fd, fd, 1))
-        if cfg.dustbin:
-            self.bin_score = nn.Parameter(torch.tensor(float(cfg.dustbin_init)))
         self.register_buffer("_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -327,6 +377,10 @@ class SparseEpiMatcher(nn.Module):
         Returns:
             ``coarse``: ``[B x M x d]`` tokens with positional encoding (``M = h * w``);
             ``fine``: ``[B x fine_dim x H/s x W/s]`` fine features (``s = fine_stride``).
+            Trunk ``"xfeat"``: ``coarse`` ``[B x M x 64]`` unit tokens, ``keypoints``
+            ``[B x M x n x 2]`` (network px), ``keypoint_scores`` ``[B x M x n]`` (0: no
+            keypoint), ``keypoint_descriptors`` ``[B x M x n x 64]`` (``n =
+            xfeat_keypoints_per_cell``).
 
         Raises:
             ValueError: wrong shape or resolution.
@@ -337,6 +391,8 @@ class SparseEpiMatcher(nn.Module):
                 f"SparseEpiMatcher.extract: expected [B x 1|3 x {cfg.image_hw[0]} x {cfg.image_hw[1]}], "
                 f"got {list(image.shape)} (resize with epidiff.data.resize first)"
             )
+        if cfg.trunk == "xfeat":
+            return self._extract_xfeat(image)
         x = image.expand(-1, 3, -1, -1) if image.shape[1] == 1 else image
         if cfg.imagenet_normalize:
             x = (x - self._mean.to(x)) / self._std.to(x)
@@ -354,6 +410,17 @@ class SparseEpiMatcher(nn.Module):
             self.fine_top(m8), size=base.shape[-2:], mode="bilinear", align_corners=False
         )
         return {"coarse": coarse, "fine": self.fine_head(fine)}
+
+    def _extract_xfeat(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        t = self.trunk(image)
+        k = (cfg.token_cell_hw[0] // _COARSE_STRIDE, cfg.token_cell_hw[1] // _COARSE_STRIDE)
+        pooled = F.avg_pool2d(t["dense"], kernel_size=k, stride=k)
+        tokens = pooled + self.adapter(pooled)
+        kp, score = cell_keypoints(t["heatmap"], t["reliability"], cfg.token_cell_hw,
+                                   int(cfg.xfeat_keypoints_per_cell), float(cfg.xfeat_detection_threshold))
+        return {"coarse": F.normalize(tokens.flatten(2).transpose(1, 2), dim=-1), "keypoints": kp,
+                "keypoint_scores": score, "keypoint_descriptors": sample_descriptors(t["dense"], kp, cfg.image_hw)}
 
     def _patch_offsets(self, like: torch.Tensor) -> torch.Tensor:
         """``(P, 2)`` window offsets in network pixels, ``(u - (p - 1) / 2) * fine_stride``."""
@@ -383,6 +450,13 @@ class SparseEpiMatcher(nn.Module):
             ``match_mask [B x K]`` (bool, False for padding when fewer than K matches),
             ``match_indices [B x K]`` (image-0 token of each row),
             ``descriptors0 / descriptors1 [B x K x fine_dim]``: unit fine descriptors at the keypoints.
+
+        Trunk ``"xfeat"`` (``n`` keypoints per cell, ``K = min(top_k, M n)``): the fine outputs of
+        each token are those of its most similar keypoint match (``fine_keypoints0 [B x M x 2]``
+        its image-0 keypoint, ``fine_keypoints1`` its partner; the token centre and the partner
+        token's centre, with ``fine_valid0 [B x M]`` False, where it has none);
+        ``patch_similarity0`` / ``scores`` are descriptor cosine similarities, ``match_indices``
+        the image-0 token of each row, ``descriptors*`` are 64-d.
         """
         cfg = self.cfg
         F0, F1 = f0["coarse"], f1["coarse"]
@@ -390,7 +464,8 @@ class SparseEpiMatcher(nn.Module):
             raise ValueError(f"match_features: coarse features differ: {list(F0.shape)} vs {list(F1.shape)}")
         B, M, d = F0.shape
         N = F1.shape[1]
-        S = torch.einsum("bmd,bnd->bmn", F0, F1) / (math.sqrt(d) * cfg.temperature)
+        scale = cfg.xfeat_temperature if cfg.trunk == "xfeat" else math.sqrt(d) * cfg.temperature
+        S = torch.einsum("bmd,bnd->bmn", F0, F1) / scale
         if S.dtype in (torch.float16, torch.bfloat16):  # Sinkhorn needs float32 under autocast
             S = S.float()
         log_assign = log_sinkhorn(S, cfg.sinkhorn_iters, self.bin_score if cfg.dustbin else None)
@@ -403,6 +478,12 @@ class SparseEpiMatcher(nn.Module):
         with exact_geometry():  # keypoint coordinates: a float32 product, also under autocast
             soft1 = (P @ c) / mass.clamp_min(1e-12)[..., None]
         prob, partner = P.max(dim=2)
+        common = {"scores_matrix": S, "log_assignment": log_assign, "assignment": P, "matches0": matches0,
+                  "matches1": matches1, "matching_scores0": mscores0, "coarse_keypoints0": c0,
+                  "coarse_keypoints1": c.expand(B, N, 2), "soft_keypoints1": soft1, "soft_mass0": mass,
+                  "partner0": partner, "partner_prob0": prob}
+        if cfg.trunk == "xfeat":
+            return {**common, **self._match_keypoints(f0, f1, partner, matches0, c)}
 
         # patch projection: fine soft-argmax around the partner token (batched over B x M)
         off = self._patch_offsets(P)  # (Pw, 2)
@@ -429,18 +510,7 @@ class SparseEpiMatcher(nn.Module):
         desc1 = F.normalize(sample_points(f1["fine"], x1, hw), dim=-1)
         gC = idx[..., None].expand(B, K, center0.shape[-1])
         return {
-            "scores_matrix": S,
-            "log_assignment": log_assign,
-            "assignment": P,
-            "matches0": matches0,
-            "matches1": matches1,
-            "matching_scores0": mscores0,
-            "coarse_keypoints0": c0,
-            "coarse_keypoints1": c.expand(B, N, 2),
-            "soft_keypoints1": soft1,
-            "soft_mass0": mass,
-            "partner0": partner,
-            "partner_prob0": prob,
+            **common,
             "fine_keypoints1": x1,
             "fine_confidence0": weight.max(dim=-1).values,
             "patch_similarity0": psim,
@@ -451,6 +521,51 @@ class SparseEpiMatcher(nn.Module):
             "match_indices": idx,
             "descriptors0": center0.gather(1, gC),
             "descriptors1": desc1.gather(1, gC),
+        }
+
+    def _match_keypoints(self, f0: dict[str, torch.Tensor], f1: dict[str, torch.Tensor], partner: torch.Tensor,
+                         matches0: torch.Tensor, c: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoint matches inside the matched token cells (trunk ``"xfeat"``, module docstring 7')."""
+        cfg = self.cfg
+        kp0, kp1 = f0["keypoints"], f1["keypoints"]
+        B, M, n, _ = kp0.shape
+        target, sim, matched = match_in_cells(partner, cfg.grid_hw, f0["keypoint_descriptors"],
+                                              f0["keypoint_scores"] > 0, f1["keypoint_descriptors"],
+                                              f1["keypoint_scores"] > 0, int(cfg.xfeat_search_radius))
+        matched = matched & (matches0 >= 0)[..., None]
+        C = f0["keypoint_descriptors"].shape[-1]
+        flat1 = kp1.reshape(B, M * n, 2)
+        x1 = flat1.gather(1, target.clamp_min(0).reshape(B, -1, 1).expand(-1, -1, 2)).reshape(B, M, n, 2)
+        d1 = f1["keypoint_descriptors"].reshape(B, M * n, C)
+        d1 = d1.gather(1, target.clamp_min(0).reshape(B, -1, 1).expand(-1, -1, C)).reshape(B, M, n, C)
+        neg = sim.new_full((), -float("inf"))
+        sim = torch.where(matched, sim, neg)
+        # per token: its most similar keypoint match (for the loss and the diagnostics)
+        best, slot = sim.max(dim=2)
+        has = torch.isfinite(best)
+        g = slot[..., None, None].expand(B, M, 1, 2)
+        fine0 = torch.where(has[..., None], kp0.gather(2, g)[:, :, 0], c.expand(B, M, 2))
+        fine1 = torch.where(has[..., None], x1.gather(2, g)[:, :, 0], c[partner])
+        # rows: every (cell, slot), top-K by similarity
+        R = M * n
+        K = min(cfg.top_k, R)
+        flat_sim = sim.reshape(B, R)
+        _, idx = flat_sim.topk(K, dim=1)
+        g2 = idx[..., None].expand(B, K, 2)
+        gC = idx[..., None].expand(B, K, C)
+        return {
+            "fine_keypoints0": fine0,
+            "fine_keypoints1": fine1,
+            "fine_valid0": has,
+            "fine_confidence0": torch.where(has, best, best.new_zeros(())),
+            "patch_similarity0": torch.where(has, best, best.new_full((), -1.0)),
+            "keypoints0": kp0.reshape(B, R, 2).gather(1, g2),
+            "keypoints1": x1.reshape(B, R, 2).gather(1, g2),
+            "scores": torch.where(matched.reshape(B, R), flat_sim, flat_sim.new_full((), -1.0)).gather(1, idx),
+            "match_mask": matched.reshape(B, R).gather(1, idx),
+            "match_indices": torch.div(idx, n, rounding_mode="floor"),
+            "descriptors0": f0["keypoint_descriptors"].reshape(B, R, C).gather(1, gC),
+            "descriptors1": d1.reshape(B, R, C).gather(1, gC),
         }
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

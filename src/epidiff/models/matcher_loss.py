@@ -11,7 +11,10 @@ Terms, each a per-sample ``(B,)`` tensor, all in NETWORK pixels:
   ``m_i = sum_j P_ij`` is the assignment mass (detached, so that the loss cannot be lowered by
   moving mass into the dustbin).
 * ``sampson_fine``: the same for the fine soft-argmax keypoint of each token's partner
-  (patch projection), weighted by the partner's probability ``P_{i, j*}`` (detached).
+  (patch projection), weighted by the partner's probability ``P_{i, j*}`` (detached). Where
+  the model gives ``fine_keypoints0`` (the xfeat trunk: the fine match starts at a detector
+  keypoint, not at the token centre) that point is its image-0 end, and ``fine_valid0`` (when
+  given) zeroes the weight of tokens without a fine match.
 * spatial mask ("spatial mask for incorrect matched correspondences", paper Sec. IV): a match
   can lie on the epipolar line and still be wrong. ``mask_mode``:
   ``"radius"``: needs ``depth0``; the true position ``q*_i`` of ``p_i`` in image 1 is the
@@ -214,7 +217,8 @@ class SparseEpiMatcherLoss:
         soft1, fine1 = out["soft_keypoints1"], out["fine_keypoints1"].to(dt)
         B, M, _ = p0.shape
         d_c = sampson_distance(p0, soft1, Fm)  # (B, M) px^2
-        d_f = sampson_distance(p0, fine1, Fm)
+        p0f = out["fine_keypoints0"].to(dt) if "fine_keypoints0" in out else p0
+        d_f = sampson_distance(p0f, fine1, Fm)
         mode = cfg.mask_mode
         has_depth = "depth0" in batch and batch["depth0"] is not None
         if mode == "auto":
@@ -228,9 +232,13 @@ class SparseEpiMatcherLoss:
             H, W = self.grid_hw[0] * self.cell_hw[0], self.grid_hw[1] * self.cell_hw[1]
             q_true, valid = project_with_depth(p0.detach(), batch["depth0"], batch["K0"].to(dt), batch["K1"].to(dt),
                                                R, t, (H, W), cfg.max_depth_m)
+            q_true_f, valid_f = q_true, valid
+            if p0f is not p0:
+                q_true_f, valid_f = project_with_depth(p0f.detach(), batch["depth0"], batch["K0"].to(dt),
+                                                       batch["K1"].to(dt), R, t, (H, W), cfg.max_depth_m)
         if mode == "radius":
             mask_c = valid & ((soft1.detach() - q_true).norm(dim=-1) < cfg.mask_radius_px)
-            mask_f = valid & ((fine1.detach() - q_true).norm(dim=-1) < cfg.mask_radius_px)
+            mask_f = valid_f & ((fine1.detach() - q_true_f).norm(dim=-1) < cfg.mask_radius_px)
         elif mode == "sampson":
             mask_c = d_c.detach() < cfg.mask_sampson_px2
             mask_f = d_f.detach() < cfg.mask_sampson_px2
@@ -238,6 +246,8 @@ class SparseEpiMatcherLoss:
             mask_c = mask_f = torch.ones_like(d_c, dtype=torch.bool)
         w_c = out["soft_mass0"].detach() * mask_c
         w_f = out["partner_prob0"].detach() * mask_f
+        if "fine_valid0" in out:
+            w_f = w_f * out["fine_valid0"].to(dt)
         L_c = _wmean(huber_sampson(d_c, cfg.huber_px), w_c)
         L_f = _wmean(huber_sampson(d_f, cfg.huber_px), w_f)
         zero = d_c.new_zeros(B)
@@ -254,7 +264,9 @@ class SparseEpiMatcherLoss:
             use = torch.ones_like(valid) if has_bin else valid
             nll = _wmean(-lp, use.to(dt))
             hit = (valid & (out["partner0"] == j_true)).to(dt)
-            fsup = _wmean(huber_sampson(((fine1 - q_true) ** 2).sum(-1), cfg.huber_px), hit)
+            if "fine_valid0" in out:
+                hit = hit * out["fine_valid0"].to(dt)
+            fsup = _wmean(huber_sampson(((fine1 - q_true_f) ** 2).sum(-1), cfg.huber_px), hit * valid_f.to(dt))
         total = (cfg.coarse_weight * L_c + cfg.fine_weight * L_f
                  + cfg.supervised_weight * (nll + cfg.supervised_fine_weight * fsup))
         return {

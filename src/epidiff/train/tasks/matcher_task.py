@@ -19,7 +19,7 @@ checkpoints, the matcher wrapper) can be far worse than the train-mode one. With
 ``precise_bn_pairs > 0`` the task recomputes them, as plain averages, over a fixed,
 evenly spaced set of training pairs (train-mode forward passes without gradients) at the first
 eval-mode :meth:`MatcherTask.loss` call after training steps, i.e. before each epoch's
-validation; the recomputed statistics are what the checkpoint stores. Only the BatchNorm
+validation; the recomputed statistics are what the checkpoint stores. A frozen trunk (a module with ``frozen_trunk = True``, the XFeat trunk) keeps its statistics. Only the BatchNorm
 buffers change (the weights' trajectory, hence resumption, is unaffected: training uses batch
 statistics).
 
@@ -245,7 +245,9 @@ class MatcherTask(TaskBase):
         Returns:
             The number of pairs used (0 when ``precise_bn_pairs`` is 0 or the model has no BatchNorm).
         """
-        bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        frozen = {id(m) for f in model.modules() if getattr(f, "frozen_trunk", False) for m in f.modules()}
+        bns = [m for m in model.modules()
+               if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
         ds = self._build_data()[0]
         n = min(self.cfg.precise_bn_pairs, len(ds))
         self._bn_stale = False
