@@ -453,7 +453,7 @@ class EightPointConfig:
 @register_estimator("8-point")
 class EightPointEstimator:
     """Unweighted Hartley-normalised 8-point on ALL correspondences (H&Z Alg. 11.1), then the
-    chirality test: the non-robust reference that learned weighting must beat (issue 5)."""
+    chirality test: the non-robust reference that learned weighting must beat."""
 
     name = "8-point"
     config_cls: type = EightPointConfig

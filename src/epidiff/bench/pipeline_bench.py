@@ -1,4 +1,4 @@
-"""Pipeline benchmark (issue 7): pairs/s per stage and end to end, against SIFT + MAGSAC++ in
+"""Pipeline benchmark: pairs/s per stage and end to end, against SIFT + MAGSAC++ in
 the same run; peak memory; time against the number of correspondences K and the sequence length.
 
 Data: a TartanAir-layout sequence at 480x640 rendered into ``OUT/_bench_data`` (exact depth, so the
@@ -101,7 +101,7 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         for i in range(pairs):
             ddpm.refine(imgs[i], imgs[i + 1], base_corr[i], K)
         res["stages"]["refiner: DDPM"] = {"pairs_per_s": pairs / (time.perf_counter() - t0), "peak_rss_mb": _peak_rss_mb()}
-    if ddpm is not None:  # DDIM with few steps against full ancestral DDPM sampling (issue 4)
+    if ddpm is not None:  # DDIM with few steps against full ancestral DDPM sampling
         from ..eval.datacheck import gt_fundamental
         from ..geometry.epipolar import sampson_distance
         from ..refiners.ddpm_refiner import DDPMRefiner

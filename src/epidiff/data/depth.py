@@ -1,6 +1,6 @@
 """Per-frame depth of the left camera: the dataset's own depth, or cached StereoSGBM depth.
 
-SPEC 3.4: TartanAir and the rendered data carry depth; for KITTI the depth is StereoSGBM on the
+the paper's Sec. III: TartanAir and the rendered data carry depth; for KITTI the depth is StereoSGBM on the
 rectified pair with hole filling, ``z = f b / d``. SGBM depth is cached as float32 ``.npy``
 files (one per frame, written atomically) so notebooks 01-06 compute it once. A frame's entry
 is named by the content identity of its input images (size and modification time of the left

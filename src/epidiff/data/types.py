@@ -1,6 +1,6 @@
 """The one in-memory description of a stereo sequence that every reader returns.
 
-Conventions (SPEC section 1): camera frame x right / y down / z forward, poses ``T_w_c``
+Conventions (docs/CONVENTIONS.md): camera frame x right / y down / z forward, poses ``T_w_c``
 camera-to-world, relative pose ``T_i_j = inv(T_w_ci) @ T_w_cj`` (camera j in camera i).
 Images are read lazily with OpenCV; only paths, calibration and poses live in memory.
 """
@@ -184,7 +184,7 @@ class StereoSequence:
     def T_i_j(self, i: int, j: int) -> np.ndarray:
         """Relative pose ``T_i_j = inv(T_w_ci) @ T_w_cj`` (camera j in camera i), ``(4, 4)``.
 
-        The point transform from camera i to camera j is ``(R, t) = inv(T_i_j)`` (SPEC 1).
+        The point transform from camera i to camera j is ``(R, t) = inv(T_i_j)`` (docs/CONVENTIONS.md).
 
         Raises:
             DatasetError: the sequence has no ground-truth poses.

@@ -1,4 +1,4 @@
-"""Held-out comparison of matchers on the same frame pairs (notebook 02; issue 3 "Done when").
+"""Held-out comparison of matchers on the same frame pairs (notebook 02).
 
 Per matcher and pair: the number of matches, the robust estimator's inlier ratio (MAGSAC++ by
 default: ``inliers / matches`` of the essential matrix it finds), the ground-truth-F Sampson

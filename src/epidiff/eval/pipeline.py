@@ -1,11 +1,11 @@
-"""Evaluate table rows on one stereo sequence (SPEC sections 3, 4 and 7).
+"""Evaluate table rows on one stereo sequence (the paper's Sec. III).
 
 Every row is matcher -> optional refiner -> estimator. Correspondences of a matcher are computed
 once per pair and shared by every row that uses that matcher (and refiner), so adding an
 estimator row costs only the estimator.
 
 Per pair (i, j = i + stride) a row records RRE, RTE (of the point transform ``X_j = R X_i + t``,
-SPEC section 1), the Sampson distance of the correspondences
+docs/CONVENTIONS.md), the Sampson distance of the correspondences
 it used (its inliers) under its own F and under the ground-truth F, and its status. A row that
 fails on a pair counts a failure; that pair is left out of the relative metrics and the
 trajectory repeats the previous relative motion there (constant velocity; identity at the start),
@@ -86,7 +86,7 @@ class RowResult:
     reruns: list[list[PairRecord]] = field(default_factory=list)
 
     def summarise(self, T_gt: np.ndarray) -> dict:
-        """The metrics.json table row (SPEC section 7); ``T_gt`` starts at identity."""
+        """The metrics.json table row (docs/CONVENTIONS.md); ``T_gt`` starts at identity."""
         ok = [p for p in self.pairs if p.ok]
 
         def mean(key: str) -> float:

@@ -27,10 +27,9 @@ samplers add ``mu`` at the end. ``prior="consensus"`` (default): ``mu`` is the
 consensus correction of :func:`consensus_features` (the same pseudo-ground-truth step towards a
 robust epipolar geometry of the matches themselves, ``DDPMConfig.consensus_model``, clamped to
 ``+-clip_sample``); ``prior="zero"``: ``mu = 0``, the plain process
-``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why (session 3, consensus on F): measured on
-held-out matches, the consensus step alone lowered the ground-truth Sampson distance by 23-58 %, while the
-zero-prior DDPM trained here on CPU, with the same step among its inputs, lowered it by 18 % on
-rendered pairs and raised it by 27 % on the real KITTI excerpt (README, Interpretations).
+``k_t = sqrt(abar_t) k0 + sqrt(1 - abar_t) eps``. Why: on held-out
+matches the consensus step alone lowered the ground-truth Sampson distance more than a zero-prior DDPM
+trained on CPU with the same step among its inputs (docs/DEVIATIONS.md).
 The denoiser is a transformer over the whole SET of correspondences of a pair (self-attention
 across correspondences, key padding mask for variable N) whose tokens carry both keypoints
 normalised by K (``K^-1 x``, resolution independent), ``k_t``, optional local descriptors (grey

@@ -1,5 +1,5 @@
 """Sparse Epipolar Matcher, Stage 1 of EpiDiffVO (paper Sec. III-A "Feature Map based Image
-Matching" and the Sparse Epipolar Matcher equations; SPEC 3.1).
+Matching" and the Sparse Epipolar Matcher equations; the paper's Sec. III).
 
 Pipeline for an image pair at the network resolution ``H x W`` (default 480 x 640):
 

@@ -1,4 +1,4 @@
-"""Stage-1 loss ``F_1 = L_samp`` (paper Sec. IV "Training"; SPEC 3.1) of the Sparse Epi Matcher.
+"""Stage-1 loss ``F_1 = L_samp`` (paper Sec. IV "Training"; the paper's Sec. III) of the Sparse Epi Matcher.
 
 Terms, each a per-sample ``(B,)`` tensor, all in NETWORK pixels:
 
@@ -35,7 +35,7 @@ Terms, each a per-sample ``(B,)`` tensor, all in NETWORK pixels:
 + supervised_weight * (supervised_nll + supervised_fine_weight * supervised_fine)``.
 
 Batch keys (network resolution): ``K0``, ``K1`` ``[B x 3 x 3]``; ``T_0_1`` ``[B x 4 x 4]``,
-the relative pose ``T_i_j = inv(T_w_ci) T_w_cj`` of SPEC 1 (camera 1 in camera 0; the point
+the relative pose ``T_i_j = inv(T_w_ci) T_w_cj`` of docs/CONVENTIONS.md (camera 1 in camera 0; the point
 transform is ``(R, t) = inv(T_0_1)``); optional ``depth0`` ``[B x H x W]`` metres (NaN or <= 0:
 invalid).
 
@@ -126,7 +126,7 @@ def gt_geometry(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.
 
     Returns:
         ``R (B, 3, 3)``, ``t (B, 3)`` with ``X_1 = R X_0 + t`` and ``Fm (B, 3, 3)`` with
-        ``x1^T Fm x0 = 0`` (``F = K1^-T [t]x R K0^-1``, SPEC 1).
+        ``x1^T Fm x0 = 0`` (``F = K1^-T [t]x R K0^-1``, docs/CONVENTIONS.md).
 
     Raises:
         KeyError: a key is missing. ValueError: a shape is wrong.

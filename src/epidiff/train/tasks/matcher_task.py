@@ -1,4 +1,4 @@
-"""Stage 1 training task ``"matcher"``: the Sparse Epi Matcher on frame pairs (SPEC 3.1).
+"""Stage 1 training task ``"matcher"``: the Sparse Epi Matcher on frame pairs (the paper's Sec. III).
 
 Model :class:`epidiff.models.matcher.SparseEpiMatcher`, loss
 :class:`epidiff.models.matcher_loss.SparseEpiMatcherLoss` (``F_1 = L_samp`` with the spatial
