@@ -22,6 +22,9 @@ sinkhorn_iters: 50
 dustbin: false
 mask_mode: auto
 supervised_weight: 0.0
+# If notebook 02 prints "WARNING: Stage-1 collapse" (matches pulled towards zero flow, no translation),
+# the pure Sampson loss has no depth to tell true matches apart: set train_depth: sgbm and
+# supervised_weight: 1.0 (the depth-supervised matching term), then check the warning again.
 precise_bn_pairs: 200
 ckpt_out: outputs/paper/02_train_matcher/matcher.pt
 eval_root: /data/kitti
