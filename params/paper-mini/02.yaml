@@ -23,7 +23,7 @@ ckpt_out: outputs/paper-mini/02_train_matcher/matcher.pt
 eval_root: ../shared/data/kitti_odometry_mini
 eval_layout: kitti
 eval_seq: "06"
-eval_pairs: 3
+eval_pairs: 2
 max_depth_m: 100.0
 device: cpu
 max_steps_per_epoch: 3

@@ -5,7 +5,7 @@ train_root: ../shared/data/kitti_odometry_mini
 train_layout: kitti
 matcher: Sparse Epi Matcher
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
-max_pairs: 12
+max_pairs: 8
 ckpt_out: outputs/paper-mini/03_train_ddpm/ddpm.pt
 eval_root: ../shared/data/kitti_odometry_mini
 eval_seq: "06"
@@ -15,4 +15,5 @@ max_steps_per_epoch: 2
 batch_size: 4
 train_frames: "0:31"
 eval_first_frame: 31
-eval_pairs: 3
+eval_pairs: 2
+other_matchers: ""  # the refiner on other matchers' matches is our extra, not the paper's: none here

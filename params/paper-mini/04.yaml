@@ -6,7 +6,7 @@ train_root: ../shared/data/kitti_odometry_mini
 train_layout: kitti
 matcher: Sparse Epi Matcher
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
-max_pairs: 12
+max_pairs: 8
 n_hyp: 5
 ckpt_out: outputs/paper-mini/04_train_graph_svd/graph.pt
 dsac_ckpt_out: outputs/paper-mini/04_train_graph_svd/dsac.pt
@@ -21,7 +21,7 @@ depth_cache: outputs/paper-mini/cache/sgbm
 batch_size: 4
 train_frames: "0:31"
 eval_first_frame: 31
-eval_frames: 4
+eval_frames: 3
 finetune_root: ../shared/data/tartanair_mini/P000
 finetune_frames: "0:5"
 finetune_test_frames: "5:10"

@@ -2,7 +2,7 @@
 out_dir: outputs/paper-mini/05_eval_kitti
 kitti_root: ../shared/data/kitti_odometry_mini
 seq: "06"
-n_frames: 6
+n_frames: 5
 scale: stereo
 methods: all
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt

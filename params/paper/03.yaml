@@ -12,3 +12,4 @@ eval_seq: "09"
 match_cache: outputs/paper/cache/matches
 device: cuda
 max_steps_per_epoch: 0
+other_matchers: ""  # the refiner on other matchers' matches is our extra, not the paper's: none here
