@@ -359,15 +359,16 @@ def _train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps:
     epochs, per_epoch = _steps_plan(steps, math.ceil(n_train / batch))
     cfg = _train_cfg(stage, s, device, ckpt, epochs, per_epoch, num_workers)
     cuda = device.startswith("cuda")
+    dev = torch.device(device)
     if cuda:
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(dev)
         torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats()
+        torch.cuda.reset_peak_memory_stats(dev)
     log = _StepLog(task, cuda)
     t1 = time.perf_counter()
     res = train(log, cfg, params=task.params, progress=True)
     if cuda:
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(dev)
     wall = time.perf_counter() - t1
     hist = res.history
     batches = np.array(log.batches, float)
@@ -392,8 +393,8 @@ def _train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps:
         "s_per_step": float(sum(t_train) / len(log.batches)),
         "steady_s_per_step": steady_s, "steady_pairs_per_s": float(batch / steady_s),
         "val_s_per_pair": val_pair_s, "epoch_fixed_s": fixed_s, "val_s_per_epoch": float(np.mean(over_s)),
-        "peak_gpu_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else None,
-        "peak_gpu_reserved_mb": torch.cuda.max_memory_reserved() / 2**20 if cuda else None,
+        "peak_gpu_mem_mb": torch.cuda.max_memory_allocated(dev) / 2**20 if cuda else None,
+        "peak_gpu_reserved_mb": torch.cuda.max_memory_reserved(dev) / 2**20 if cuda else None,
         "peak_rss_mb": _peak_rss_mb(), "data_s": data_s, "data_s_per_pair": data_s / (n_train + n_val),
         "train_wall_s": wall,
         "loss_per_step": losses, "history": hist, "checkpoint": str(res.best_path), "plot": str(plot),
@@ -563,7 +564,8 @@ def report_markdown(res: dict) -> str:
                      f"{_fmt(r.get('RRE_deg'), '.3f')} | {_fmt(r.get('RTE_m'), '.4f')} | {r['error'] or ''} |")
     lines += ["", "## Notes", "",
               "- pairs/s (trainer): the trainer's `samples_per_s`, whole epochs (warm-up included); steady: wall "
-              f"clock between consecutive steps, the first {WARMUP_STEPS} steps left out"
+              f"clock between consecutive steps, the first {WARMUP_STEPS} steps left out (none in a run of so few "
+              "steps that nothing would be left)"
               + (", CUDA synchronised at every step." if m["device"].startswith("cuda") else "."),
               "- paper epoch: KITTI 00-08 frame counts through the tasks' pair index, split and caps; validation "
               "= paper validation pairs x measured s per validation pair + the measured rest of the epoch's end "
