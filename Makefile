@@ -19,7 +19,9 @@ $(VENV)/.installed: environment.lock pyproject.toml
 reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (PROFILE=ci|default|paper)
 	$(PY) scripts/reproduce.py --profile $(PROFILE)
 
-test: $(VENV)/.installed  ## the test suite (what CI runs)
+test: $(VENV)/.installed  ## the linters and the test suite (what CI runs)
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check src tests scripts
 	$(PY) -m pytest -q
 
 lab: $(VENV)/.installed  ## JupyterLab on the project's environment
