@@ -27,8 +27,13 @@ test: $(VENV)/.installed  ## the linters and the test suite (what CI runs)
 lab: $(VENV)/.installed  ## JupyterLab on the project's environment
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
 
-bench: $(VENV)/.installed  ## speed benchmarks (not tests); results under outputs/bench
-	$(PY) -m epidiff.bench.render_bench --out outputs/bench
+BENCH_ARGS ?= --device cpu --steps 3 --frames 12 --image-hw 240 320 --train-frames 40 --pairs 48 --val-pairs 16
+bench: $(VENV)/.installed  ## GPU check of the paper path (BENCH_ARGS="--device cuda" on a GPU) -> figures/bench/, README speed tables
+	$(PY) -m epidiff.bench.gpu_check --out outputs/bench/gpu_check $(BENCH_ARGS)
+	mkdir -p figures/bench/gpu_check/plots
+	cp outputs/bench/gpu_check/results.json outputs/bench/gpu_check/REPORT.md figures/bench/gpu_check/
+	cp outputs/bench/gpu_check/plots/*.png figures/bench/gpu_check/plots/
+	$(PY) -m epidiff.plotting.readme
 
 lock:  ## regenerate environment.lock from the current .venv
 	$(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//' > environment.lock

@@ -518,6 +518,20 @@ def _fmt(v: Any, spec: str = ".3g") -> str:
     return format(v, spec)
 
 
+def _portable(obj: Any) -> Any:
+    """``obj`` with every path under the repository written relative to it (results travel)."""
+    from ..paths import repo_root
+
+    prefix = str(repo_root()) + "/"
+    if isinstance(obj, str):
+        return obj[len(prefix):] if obj.startswith(prefix) else obj
+    if isinstance(obj, dict):
+        return {k: _portable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_portable(v) for v in obj]
+    return obj
+
+
 def report_markdown(res: dict) -> str:
     """REPORT.md: machine, command, per-stage and per-row tables."""
     m, a = res["machine"], res["settings"]
@@ -652,7 +666,7 @@ def run_check(out: Path, device: str, steps: int, frames: int, image_hw: Sequenc
     res["overrides"]["eval"] = {"kitti_root": data["root"], "repeats": 1, "n_frames": frames, "depth": "dataset",
                                 "device": device}
     res["wall_s"] = time.perf_counter() - t_start
-    atomic_save_json(out / "results.json", res)
+    atomic_save_json(out / "results.json", _portable(res))  # repository-relative paths
     (out / "REPORT.md").write_text(report_markdown(res))
     return res
 

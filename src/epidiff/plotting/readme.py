@@ -76,31 +76,44 @@ def _fmt(v: Any, nd: int = 2) -> str:
     return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
 
+def _machine(res: dict[str, Any]) -> str:
+    m = res.get("machine", {})
+    return f"{m.get('device_name', m.get('device', '?'))} (torch {m.get('torch', '?')})"
+
+
 def speed_block(res: dict[str, Any]) -> str:
     """Per-stage training speed and per-row evaluation time of one GPU-check run."""
-    lines = [f"Run: `{res['command']}` on {res['device_name']} (torch {res['torch']}).", "",
-             "| stage | batch | input | pairs/s | s / step | peak GPU memory (MB) |", "|---|---|---|---|---|---|"]
+    lines = [f"Run: `{res['command']}` on {_machine(res)}.", "",
+             "| stage | batch | input | pairs/s | s / step | peak GPU memory (MB) | peak RSS (MB) |",
+             "|---|---|---|---|---|---|---|"]
     for name, st in res["stages"].items():
-        lines.append(f"| {name} | {st.get('batch_size', '-')} | {st.get('image_hw') and 'x'.join(map(str, st['image_hw'])) or '-'} "
-                     f"| {_fmt(st.get('pairs_per_s'))} | {_fmt(st.get('seconds_per_step'), 3)} | "
-                     f"{_fmt(st.get('peak_gpu_mem_mb'), 0)} |")
+        hw = "x".join(str(v) for v in st.get("image_hw") or []) or "-"
+        lines.append(f"| {name} | {st.get('batch_size', '-')} | {hw} | {_fmt(st.get('steady_pairs_per_s'))} | "
+                     f"{_fmt(st.get('s_per_step'), 3)} | {_fmt(st.get('peak_gpu_mem_mb'), 0)} | "
+                     f"{_fmt(st.get('peak_rss_mb'), 0)} |")
     rows = res.get("eval", {}).get("rows", {})
     if rows:
-        lines += ["", "| row (evaluation) | s / pair | failures |", "|---|---|---|"]
+        base = rows.get("SIFT + MAGSAC++", {}).get("seconds_per_pair")
+        lines += ["", "| row (evaluation, rendered seq 09) | s / pair | vs SIFT + MAGSAC++ | failures |",
+                  "|---|---|---|---|"]
         for name, r in rows.items():
-            lines.append(f"| {name} | {_fmt(r.get('seconds_per_pair'), 3)} | {r.get('failures', '-')} / {r.get('pairs', '-')} |")
+            t = r.get("seconds_per_pair")
+            ratio = f"{t / base:.1f}x" if t and base else "-"
+            lines.append(f"| {name} | {_fmt(t, 3)} | {ratio} | {r.get('failures', '-')} / {r.get('pairs', '-')} |")
     return "\n".join(lines) + "\n"
 
 
 def epoch_times_block(res: dict[str, Any]) -> str:
-    """Seconds per epoch of each stage over the paper's training pairs, from the measured pairs/s."""
-    proj = res["projection"]
-    lines = [f"Time of one `paper` epoch per stage ({proj['train_pairs']} training pairs of KITTI 00-08), "
-             f"projected from the pairs/s measured by `{res['command']}` on {res['device_name']}:", "",
-             "| stage | pairs/s | one epoch (h) | the paper's epochs | all epochs (h) |", "|---|---|---|---|---|"]
-    for name, p in proj["stages"].items():
-        lines.append(f"| {name} | {_fmt(p.get('pairs_per_s'))} | {_fmt(p.get('epoch_hours'))} | {p.get('epochs', '-')} | "
-                     f"{_fmt(p.get('total_hours'), 1)} |")
+    """Time of one `paper` epoch per stage over KITTI 00-08, from the measured rates of one run."""
+    lines = [f"One `paper` epoch per stage over KITTI 00-08, projected from the rates that `{res['command']}` "
+             f"measured on {_machine(res)} (`python -m epidiff.bench.gpu_check --device cuda` gives the GPU's):",
+             "", "| stage | training pairs | one epoch (h) | the paper's epochs | all epochs (h) | data build, once (h) |",
+             "|---|---|---|---|---|---|"]
+    for name, p in res["projection"].items():
+        build = p.get("data_build_s")
+        lines.append(f"| {name} | {p.get('train_pairs', '-')} | {_fmt(p['s_per_epoch'] / 3600.0)} | "
+                     f"{p.get('paper_epochs', '-')} | {_fmt(p.get('hours_paper_epochs'), 1)} | "
+                     f"{_fmt(None if build is None else build / 3600.0, 1)} |")
     return "\n".join(lines) + "\n"
 
 
