@@ -133,5 +133,6 @@ def test_real_tables_have_every_row_and_column(mini_run, nb, rows):
 def test_figures_of_the_real_run(mini_run):
     report = (OUT / "figures" / "REPORT.md").read_text()
     assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report
+    assert str(ROOT) not in report and str(ROOT.parent) not in report  # no machine paths in a generated file
     for stem in ("fig_sampson_per_frame", "fig_matches_sparse", "fig_trajectories_kitti", "fig_trajectories_tartanair"):
         assert (OUT / "figures" / f"{stem}.png").stat().st_size > 5_000, stem

@@ -111,6 +111,7 @@ def test_figures_and_report(ci_run):
                  "fig_trajectories_tartanair", "fig_trajectories_kitti", "fig_block_diagram", "fig_noise"):
         assert (figs / f"{stem}.png").stat().st_size > 5_000 and (figs / f"{stem}.pdf").is_file(), stem
     report = (figs / "REPORT.md").read_text()
+    assert str(ROOT) not in report  # repository-relative paths only: no machine paths in a generated file
     assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report and "Not available" not in report
     assert "Sparse Epi Matcher + DDPM + GraphDiffSVD" in report
     assert report.count("**DDPM vs no refiner, same matcher and estimator**") == 2  # Tables I and II

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..data.kitti import read_kitti_poses
 from ..eval.compare import refiner_effect_markdown, repeats_markdown
+from ..paths import repo_root
 from ..eval.methods import slugify
 from ..io.atomic import atomic_write, remove_stale_temps
 
@@ -148,6 +149,18 @@ def _training_summary(key: str, m: dict) -> list[str]:
     return out
 
 
+def _shown(path: object) -> str:
+    """A path as the report shows it: relative to the repository when it lies inside it, and
+    without the machine-specific part otherwise (the folder's last two names)."""
+    if not path:
+        return "-"
+    p = Path(str(path)).resolve()
+    try:
+        return str(p.relative_to(repo_root().resolve()))
+    except ValueError:
+        return str(Path(*p.parts[-2:]))
+
+
 def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], figures: Mapping[str, list[Path]],
                  readme: Path, commands: list[str]) -> Path:
     """Write ``REPORT.md``: data, both tables beside the paper, training summaries, figures, commands."""
@@ -158,7 +171,7 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
     m01 = metrics.get("01")
     lines += ["## Data", ""]
     if m01:
-        lines += [f"- dataset `{m01['dataset']}` at `{m01['root']}`; checked sequence `{m01['sequence']}`: "
+        lines += [f"- dataset `{m01['dataset']}` at `{_shown(m01['root'])}`; checked sequence `{m01['sequence']}`: "
                   f"{m01['frames']} frames, {m01['image_size'][0]}x{m01['image_size'][1]} px, baseline "
                   f"{m01['baseline_m']:.4f} m, fx {m01['fx']:.2f}",
                   f"- ground-truth-F Sampson of SIFT matches (median over pairs): {m01['gt_sampson_median_px2']:.4f} px^2",
@@ -174,7 +187,7 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
         md = Path(m["files"][".md"])
         lines += [md.read_text().strip() if md.is_file() else f"_table file {md} missing_", ""]
         d = m["dataset"]
-        lines += [f"Data: `{d.get('root')}`, {d['frames']} frames, {d['pairs']} pairs, scale `{d['scale']}`. "
+        lines += [f"Data: `{_shown(d.get('root'))}`, {d['frames']} frames, {d['pairs']} pairs, scale `{d['scale']}`. "
                   f"Wall time {m['timing']['wall_s']:.1f} s for all rows."]
         if m.get("not_implemented"):
             lines += ["", f"Rows not built by this library version: {', '.join(m['not_implemented'])}."]
