@@ -6,7 +6,8 @@
 # images, the frozen XFeat trunk does. Coarse tokens are the pooled XFeat descriptors plus a
 # learnt residual adapter (token Sinkhorn with tau, dustbin, supervised term as before); the fine
 # stage matches the 8 strongest XFeat keypoints of every matched token cell, so tau is lowered
-# to 0.2 (more gated cells) and top_k to 1024 matches per pair. Only the adapter and the dustbin
+# to 0.2 (more gated cells); top_k keeps the best 512 matches per pair (on the real KITTI 06
+# excerpt as accurate as 1024, at half the refinement cost). Only the adapter and the dustbin
 # score train: 2 short epochs (a few minutes on a 2-core CPU); the notebook defaults are the
 # paper's ResNet-34 trunk.
 out_dir: outputs/default/02_train_matcher
@@ -24,7 +25,7 @@ precise_bn_pairs: 0
 image_height: 480
 image_width: 640
 tau: 0.2
-top_k: 1024
+top_k: 512
 sinkhorn_iters: 50
 supervised_weight: 1.0
 ckpt_out: outputs/default/02_train_matcher/matcher.pt
