@@ -19,7 +19,7 @@ never substitutes another estimator. Malformed inputs (wrong shapes, a bad K) do
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -27,6 +27,7 @@ import numpy as np
 from .config import config_or_default, from_dict
 from .errors import ConfigError, EpidiffError
 from .geometry.epipolar import fundamental_from_essential, sampson_distance
+from .registry import registrar
 
 __all__ = [
     "EstimatorResult",
@@ -314,20 +315,8 @@ class MagsacConfig:
 #: Registry of estimator classes by row-name part; each class has ``config_cls``.
 ESTIMATORS: dict[str, type] = {}
 
-T = TypeVar("T", bound=type)
-
-
-def register_estimator(name: str) -> Callable[[T], T]:
-    """Class decorator adding an estimator (with a ``config_cls``) to :data:`ESTIMATORS`."""
-
-    def deco(cls: T) -> T:
-        old = ESTIMATORS.get(name)
-        if old is not None and old is not cls:
-            raise ConfigError(f"estimator name {name!r} is already registered to {old!r}")
-        ESTIMATORS[name] = cls
-        return cls
-
-    return deco
+#: Class decorator adding an estimator (with a ``config_cls``) to :data:`ESTIMATORS`.
+register_estimator = registrar(ESTIMATORS, "estimator")
 
 
 class _OpenCVEssential:

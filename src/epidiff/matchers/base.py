@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..config import from_dict
 from ..errors import ConfigError
+from ..registry import registrar
 
 __all__ = [
     "Correspondences",
@@ -162,24 +163,9 @@ def check_image(img: np.ndarray, name: str = "img") -> np.ndarray:
 #: taking keyword arguments and returning a :class:`Matcher`.
 MATCHERS: dict[str, Callable[..., Matcher]] = {}
 
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def register_matcher(name: str) -> Callable[[F], F]:
-    """Class/function decorator adding a matcher factory to :data:`MATCHERS` under ``name``.
-
-    Raises:
-        ConfigError: ``name`` is already registered to another factory.
-    """
-
-    def deco(factory: F) -> F:
-        old = MATCHERS.get(name)
-        if old is not None and old is not factory:
-            raise ConfigError(f"matcher name {name!r} is already registered to {old!r}")
-        MATCHERS[name] = factory
-        return factory
-
-    return deco
+#: Class/function decorator adding a matcher factory to :data:`MATCHERS` under ``name``
+#: (ConfigError when ``name`` is registered to another factory).
+register_matcher = registrar(MATCHERS, "matcher")
 
 
 def make_matcher(name: str, **cfg: Any) -> Matcher:
