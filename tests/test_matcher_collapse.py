@@ -84,3 +84,15 @@ def test_uniform_assignment_sampson_forward_motion_is_zero():
     assert uniform_assignment_sampson_px2(_Seq(), [(0, 1), (1, 2)], (10, 10)) == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(ConfigError):
         uniform_assignment_sampson_px2(_Seq(), [], (10, 10))
+
+
+def test_slow_but_accurate_matches_are_not_a_collapse():
+    """Rendered data give the true match: matches within a few pixels of it are right, whatever their flow."""
+    from epidiff.eval.collapse import stage1_collapse
+
+    row = {"matches_per_pair": 512.0, "median_flow_px": 4.18, "median_gt_sampson_px2": 0.13, "pairs": 10,
+           "median_true_error_px": 1.15}
+    sift = {"median_flow_px": 11.4}
+    assert stage1_collapse(row, sift, supervised_weight=1.0) is None
+    wrong = dict(row, median_true_error_px=28.8)  # the same flow, far from the truth: the collapse
+    assert "median flow" in stage1_collapse(wrong, sift, supervised_weight=1.0)

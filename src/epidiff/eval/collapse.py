@@ -112,6 +112,12 @@ def _remedy(supervised_weight: float) -> str:
             "and train longer (epochs, max_steps_per_epoch 0).")
 
 
+#: A matcher whose held-out matches lie within this many pixels of their true position (known
+#: where the data have depth) has not collapsed, however little they move: the flow check is
+#: then skipped (far points of a forward-moving camera move little and are still right).
+MAX_TRUE_ERROR_PX = 3.0
+
+
 def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None = None, *,
                     uniform_sampson_px2: float | None = None, supervised_weight: float = 0.0,
                     min_matches: float = MIN_MATCHES, min_flow_ratio: float = MIN_FLOW_RATIO,
@@ -123,7 +129,8 @@ def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None 
     Args:
         row: the matcher's summary of :func:`~epidiff.eval.matcher_eval.evaluate_matchers`
             (``matches_per_pair``, ``median_flow_px``, ``median_gt_sampson_px2``, ``pairs``,
-            ``estimator_failures``; a missing or NaN value skips its check).
+            ``estimator_failures``, ``median_true_error_px``; a missing or NaN value skips its
+            check; a true error of at most :data:`MAX_TRUE_ERROR_PX` skips the flow check).
         reference: the summary of a reference matcher on the same pairs (SIFT), for the flow
             check; None skips it.
         uniform_sampson_px2: :func:`uniform_assignment_sampson_px2` on the same pairs; None
@@ -156,7 +163,10 @@ def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None 
         found.append(f"the pose estimator failed on {int(fails)} of {int(pairs)} pairs (> {max_failure_fraction:.0%})")
     flow = _num(row, "median_flow_px")
     ref_flow = _num(reference, "median_flow_px") if isinstance(reference, Mapping) else float("nan")
-    if math.isfinite(flow) and math.isfinite(ref_flow) and ref_flow > 0 and flow < min_flow_ratio * ref_flow:
+    true_err = _num(row, "median_true_error_px")  # where depth gives the true match (rendered data)
+    accurate = math.isfinite(true_err) and true_err <= MAX_TRUE_ERROR_PX  # slow matches that are right
+    if (not accurate and math.isfinite(flow) and math.isfinite(ref_flow) and ref_flow > 0
+            and flow < min_flow_ratio * ref_flow):
         found.append(f"median flow of the matches {flow:.3g} px, {flow / ref_flow:.2f} x the reference's "
                      f"{ref_flow:.3g} px on the same pairs (< {min_flow_ratio:g} x): the matches are pulled towards "
                      "x1 = x0, which lies on the epipolar line under forward motion and carries no translation")
