@@ -26,7 +26,7 @@ eval_seq: "06"
 eval_pairs: 2
 max_depth_m: 100.0
 device: cpu
-max_steps_per_epoch: 3
+max_steps_per_epoch: 2
 train_frames: "0:31"
 eval_first_frame: 31
 depth_cache: outputs/paper-mini/cache/sgbm

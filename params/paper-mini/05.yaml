@@ -2,7 +2,7 @@
 out_dir: outputs/paper-mini/05_eval_kitti
 kitti_root: ../shared/data/kitti_odometry_mini
 seq: "06"
-n_frames: 5
+n_frames: 4
 scale: stereo
 methods: all
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
@@ -12,6 +12,6 @@ dsac_ckpt: outputs/paper-mini/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper-mini/04_train_graph_svd/dfm.pt
 depth_cache: outputs/paper-mini/cache/sgbm
 table_out: outputs/paper-mini/05_eval_kitti/table1_kitti
-repeats: 2
+repeats: 1
 device: cpu
 first_frame: 31

@@ -13,6 +13,6 @@ graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph_tartanair.pt
 dsac_ckpt: outputs/paper-mini/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/paper-mini/04_train_graph_svd/dfm.pt
 table_out: outputs/paper-mini/06_eval_tartanair/table2_tartanair
-repeats: 2
+repeats: 1
 device: cpu
 first_frame: 5
