@@ -21,21 +21,23 @@ from types import SimpleNamespace
 
 import pytest
 
-from epidiff.io import atomic
 from epidiff.io.atomic import recover_run_folders, run_folder
+from epidiff.io.atomic_files import pid_alive
 
 ROOT = Path(__file__).resolve().parents[1]
-ATOMIC_PY = ROOT / "src" / "epidiff" / "io" / "atomic.py"
+IO_DIR = ROOT / "src" / "epidiff" / "io"
 
-# A child run: loads atomic.py alone (fast start), writes `n` row files and a manifest through a
-# run folder, optionally a checkpoint in place, then commits; it stops at `pause` (prints
-# "paused" and sleeps) so that the test can SIGKILL it exactly there.
+# A child run: loads atomic_files.py and run_folders.py alone (fast start), writes `n` row files
+# and a manifest through a run folder, optionally a checkpoint in place, then commits; it stops
+# at `pause` (prints "paused" and sleeps) so that the test can SIGKILL it exactly there.
 CHILD = r"""
-import importlib.util, json, os, sys, time
+import importlib, json, os, sys, time, types
 from pathlib import Path
-spec = importlib.util.spec_from_file_location("atomic_child", sys.argv[1])
-atomic = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(atomic)
+pkg = types.ModuleType("io_child")  # a package of the two files alone: not epidiff.io's imports
+pkg.__path__ = [sys.argv[1]]
+sys.modules["io_child"] = pkg
+af = importlib.import_module("io_child.atomic_files")
+rf = importlib.import_module("io_child.run_folders")
 cfg = json.loads(sys.argv[2])
 out, tag, pause = Path(cfg["out"]), cfg["tag"], cfg.get("pause")
 
@@ -47,8 +49,8 @@ def step(name):
     time.sleep(cfg.get("delay", 0))
 
 if cfg.get("fallback"):  # no renameat2: the two-rename commit
-    atomic._exchange = lambda a, b: False
-_rename, _rmtree, n_ren = os.rename, atomic._rmtree, [0]
+    rf._exchange = lambda a, b: False
+_rename, _rmtree, n_ren = os.rename, rf._rmtree, [0]
 def rename(a, b):
     _rename(a, b)
     n_ren[0] += 1
@@ -56,26 +58,26 @@ def rename(a, b):
 def rmtree(p):
     step("swapped")
     _rmtree(p)
-os.rename, atomic._rmtree = rename, rmtree
+os.rename, rf._rmtree = rename, rmtree
 
 for k in range(cfg.get("runs", 1)):
     ckpt = out / "model.last.pt"
-    run = atomic.run_folder(out, keep=[ckpt] if cfg.get("ckpt") else [])
+    run = rf.run_folder(out, keep=[ckpt] if cfg.get("ckpt") else [])
     step("started")
     files = []
     for i in range(cfg["n"]):
         p = run.path / "rows" / f"{tag}_row{i}.txt"
         p.parent.mkdir(exist_ok=True)
-        with atomic.atomic_write(p) as fh:
+        with af.atomic_write(p) as fh:
             fh.write(tag)
         files.append(f"rows/{p.name}")
         step(f"row{i}")
     if cfg.get("ckpt"):
         out.mkdir(exist_ok=True)
-        with atomic.atomic_write(ckpt) as fh:
+        with af.atomic_write(ckpt) as fh:
             fh.write(tag)
         step("ckpt")
-    atomic.atomic_save_json(run.path / "manifest.json", {"tag": tag, "files": files})
+    af.atomic_save_json(run.path / "manifest.json", {"tag": tag, "files": files})
     step("manifest")
     run.commit()
     step("committed")
@@ -84,7 +86,7 @@ for k in range(cfg.get("runs", 1)):
 
 def _start(out: Path, tag: str, n: int, **kw) -> subprocess.Popen:
     cfg = dict(out=str(out), tag=tag, n=n, **kw)
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(ATOMIC_PY), json.dumps(cfg)],
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(IO_DIR), json.dumps(cfg)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -331,7 +333,7 @@ def test_real_notebook_05_killed_midway_keeps_previous_run(tmp_path):
         proc.kill()
         proc.wait(timeout=60)
     for _ in range(200):  # the kernel, reparented, is reaped by init
-        if not atomic._pid_alive(kernel):
+        if not pid_alive(kernel):
             break
         time.sleep(0.05)
     after = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
