@@ -1,16 +1,15 @@
-"""Learned relative-pose estimators (the paper's Sec. III); importing this package registers them in
-:data:`epidiff.estimators.ESTIMATORS`.
+"""Old import path of :mod:`epidiff.estimators.learned` (the learned estimators); importing it registers them.
 
-- ``"GraphDiffSVD"``: :mod:`epidiff.estimators_learned.graph_diff_svd` (Stage 3 checkpoint).
-- ``"DSAC"``: :mod:`epidiff.estimators_learned.dsac_estimator` (Brachmann et al. 2017).
-- ``"DFM"``: :mod:`epidiff.estimators_learned.dfm_estimator` (Deep Fundamental Matrix, Ranftl & Koltun 2018).
-
-Layering: above ``models`` (networks are rebuilt with :func:`epidiff.models.load_model`), below
-``eval``; nothing here imports ``train``.
+``epidiff.estimators_learned.dfm_estimator``, ``.dsac_estimator`` and ``.graph_diff_svd`` are the
+modules of :mod:`epidiff.estimators.learned`.
 """
 
-from . import dfm_estimator  # noqa: F401  registers "DFM"
-from . import dsac_estimator  # noqa: F401  registers "DSAC"
-from .graph_diff_svd import GraphDiffSVDEstimator, GraphDiffSVDEstimatorConfig
+import sys
+
+from epidiff.estimators.learned import GraphDiffSVDEstimator, GraphDiffSVDEstimatorConfig
+from epidiff.estimators.learned import dfm_estimator, dsac_estimator, graph_diff_svd
+
+for _mod in (dfm_estimator, dsac_estimator, graph_diff_svd):
+    sys.modules[f"{__name__}.{_mod.__name__.rsplit('.', 1)[1]}"] = _mod
 
 __all__ = ["GraphDiffSVDEstimator", "GraphDiffSVDEstimatorConfig"]

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from epidiff.checks import is_number
 from epidiff.errors import ConfigError
-from epidiff.estimators import EstimatorResult, check_correspondences, precheck_motion, register_estimator
 from epidiff.models.dfm import DeepFundamentalMatrix, weighted_count
 
-from .dsac_estimator import MIN_POINTS, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
-from ..config import config_or_default
+from ..base import EstimatorResult, checked_input, register_estimator
+from .baseline import MIN_POINTS, BaselineEstimator, BaselineEstimatorConfig, finish, to_batch
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -40,31 +40,29 @@ class DFMEstimatorConfig(BaselineEstimatorConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.inlier_px is not None and (not isinstance(self.inlier_px, (int, float)) or self.inlier_px <= 0):
+        if self.inlier_px is not None and (not is_number(self.inlier_px) or self.inlier_px <= 0):
             raise ConfigError(f"DFMEstimatorConfig.inlier_px: expected None or a number > 0, got {self.inlier_px!r}")
 
 
 @register_estimator("DFM")
-class DFMEstimator:
+class DFMEstimator(BaselineEstimator):
     """Trained Deep Fundamental Matrix (see the module docstring)."""
 
     name = "DFM"
     config_cls = DFMEstimatorConfig
+    model_name = "dfm"
+    model: DeepFundamentalMatrix
 
-    def __init__(self, cfg: DFMEstimatorConfig | None = None) -> None:
-        self.cfg = config_or_default(cfg, DFMEstimatorConfig, "DFMEstimator")
-        over = {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
-        self.model: DeepFundamentalMatrix = load_baseline_model(
-            self.cfg.checkpoint, "dfm", self.cfg.device, over)  # type: ignore[assignment]
-        self.device = torch.device(self.cfg.device)
+    def model_overrides(self) -> dict:
+        """The Sampson inlier threshold, when ``cfg.inlier_px`` is set."""
+        return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
     def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
                  image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
         """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
-        a, b, Km = check_correspondences(x0, x1, K)
-        reason = precheck_motion(a, b, self.cfg.min_flow_px, MIN_POINTS)
-        if reason is not None:
-            return EstimatorResult.failure(len(a), reason)
+        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px, MIN_POINTS)
+        if failure is not None:
+            return failure
         try:
             with torch.no_grad():
                 out = self.model(*to_batch(a, b, Km, self.device))

@@ -15,15 +15,17 @@ returned as ``ok=False`` with a readable status, never as NaN or an exception. M
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 import torch
 
-from ..errors import ConfigError
-from ..estimators import EstimatorResult, register_estimator
-from ..geometry.stereo import lift_keypoints
-from ..models.graph_batch import sample_graph_masks
-from ..models.graph_svd import GraphDiffSVD
-from ..models.registry import load_model
+from ...checks import is_int
+from ...errors import ConfigError
+from ...geometry.stereo import lift_keypoints
+from ...models.graph_batch import sample_graph_masks
+from ...models.graph_svd import GraphDiffSVD
+from ...models.registry import load_model
+from ..base import EstimatorResult, checked_input, register_estimator
 
 __all__ = ["GraphDiffSVDEstimatorConfig", "GraphDiffSVDEstimator"]
 
@@ -53,7 +55,7 @@ class GraphDiffSVDEstimatorConfig:
                               f"notebooks/04_train_graph_svd.ipynb), got {self.checkpoint!r}")
         if self.inlier_weight is not None and not 0 < self.inlier_weight < 1:
             raise ConfigError(f"GraphDiffSVD.inlier_weight: expected in (0, 1), got {self.inlier_weight!r}")
-        if isinstance(self.max_corr, bool) or not isinstance(self.max_corr, int) or self.max_corr < 8:
+        if not is_int(self.max_corr) or self.max_corr < 8:
             raise ConfigError(f"GraphDiffSVD.max_corr: expected an integer >= 8, got {self.max_corr!r}")
 
 
@@ -85,18 +87,11 @@ class GraphDiffSVDEstimator:
             depth0: ``(H, W)`` depth of image i in metres (NaN / <= 0 unknown), or None.
             scores: ``(N,)`` matcher scores (used when the model was trained with them).
         """
-        a = np.ascontiguousarray(x0, np.float64)
-        b = np.ascontiguousarray(x1, np.float64)
-        if a.ndim != 2 or a.shape[1] != 2 or b.shape != a.shape:
-            raise ConfigError(f"GraphDiffSVD.estimate: x0, x1 must both be (N, 2), got {a.shape}, {b.shape}")
-        Km = np.ascontiguousarray(K, np.float64)
-        if Km.shape != (3, 3) or not np.isfinite(Km).all() or Km[0, 0] <= 0 or Km[1, 1] <= 0:
-            raise ConfigError(f"GraphDiffSVD.estimate: K must be a finite (3, 3) intrinsics matrix, got {K!r}")
+        # zero motion is the network's own check (fail code 2): no flow floor here
+        a, b, Km, failure = checked_input(x0, x1, K, 0.0, self.mcfg.min_active, "GraphDiffSVD.estimate")
+        if failure is not None:
+            return failure
         n = len(a)
-        if n < self.mcfg.min_active:
-            return EstimatorResult.failure(n, f"too few correspondences ({n} < {self.mcfg.min_active})")
-        if not (np.isfinite(a).all() and np.isfinite(b).all()):
-            return EstimatorResult.failure(n, "non-finite correspondences")
         if depth0 is not None:
             P, valid = lift_keypoints(a, depth0, Km)
         else:

@@ -1,0 +1,105 @@
+"""What the trained-baseline estimators (DSAC, DFM) share: configuration, model loading, input and finish.
+
+A baseline estimator rebuilds its network from a checkpoint (:func:`load_baseline_model`), checks its
+input with :func:`epidiff.estimators.base.checked_input` (the 8-point minimum, :data:`MIN_POINTS`),
+runs the network on one batch (:func:`to_batch`) and hands the network's E and inliers to
+:func:`finish` (checks, then the shared pose recovery ``recover_pose_cv2``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ...checks import is_number
+from ...config import config_or_default
+from ...errors import ConfigError
+from ...models.registry import load_model
+from ..base import EstimatorResult, recover_pose_cv2
+
+__all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "load_baseline_model", "to_batch",
+           "finish"]
+
+#: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
+MIN_POINTS = 8
+
+
+def load_baseline_model(path: str | None, name: str, device: str, overrides: dict | None = None) -> torch.nn.Module:
+    """Rebuild a DSAC / DFM network from a checkpoint holding model ``name`` (strict weights).
+
+    Read with :func:`epidiff.models.load_model`: the architecture comes from the stored
+    configuration (plus ``overrides`` of inference-only fields); the training data are not touched.
+
+    Raises:
+        ConfigError: no checkpoint given. CheckpointError: unreadable file, a checkpoint of
+            another model, or weights that do not fit.
+    """
+    from epidiff.paths import resolve
+
+    if not path:
+        raise ConfigError(f"{name.upper()} estimator: 'checkpoint' is required (train it with "
+                          f"`python -m epidiff.train {name}` or notebooks/04_train_graph_svd.ipynb)")
+    return load_model(resolve(path), device, expect=name, overrides=overrides).model
+
+
+def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``(1, N, 2)``, ``(1, N, 2)``, ``(1, 3, 3)`` float64 and an all-True ``(1, N)`` mask on ``device``."""
+    t = lambda a: torch.from_numpy(a)[None].to(device)  # noqa: E731
+    return t(x0), t(x1), t(K), torch.ones(1, len(x0), dtype=torch.bool, device=device)
+
+
+def finish(name: str, E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, inliers: np.ndarray,
+           threshold_px: float) -> EstimatorResult:
+    """Checks on the model's E and inliers, then the shared pose recovery."""
+    n = len(x0)
+    if not np.isfinite(E).all():
+        return EstimatorResult.failure(n, f"{name}: non-finite essential matrix")
+    s = np.linalg.svd(E, compute_uv=False)
+    if s[0] <= 0 or s[1] <= 1e-9 * s[0]:
+        return EstimatorResult.failure(n, f"{name}: degenerate essential matrix (singular values {s.tolist()})")
+    if int(inliers.sum()) < MIN_POINTS:
+        return EstimatorResult.failure(n, f"{name}: only {int(inliers.sum())} inliers (< {MIN_POINTS})", inliers)
+    return recover_pose_cv2(E, x0, x1, K, inliers, threshold_px)
+
+
+@dataclass(frozen=True)
+class BaselineEstimatorConfig:
+    """Fields shared by the trained-baseline estimators (DSAC, DFM).
+
+    Attributes:
+        checkpoint: training checkpoint of the baseline's task (required).
+        device: torch device of the model (``"cpu"``, ``"cuda"``).
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+    checkpoint: str | None = None
+    device: str = "cpu"
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not is_number(self.min_flow_px) or self.min_flow_px < 0:
+            raise ConfigError(f"{type(self).__name__}.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
+
+
+class BaselineEstimator:
+    """Shared construction of a trained-baseline estimator: its configuration, network and device.
+
+    Subclasses set ``name``, ``config_cls``, ``model_name`` (the checkpoint's model) and may
+    return inference-only model overrides from :meth:`model_overrides`.
+    """
+
+    name = ""
+    config_cls: type = BaselineEstimatorConfig
+    model_name = ""
+
+    def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
+        self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
+        self.model = load_baseline_model(self.cfg.checkpoint, self.model_name, self.cfg.device,
+                                         self.model_overrides())
+        self.device = torch.device(self.cfg.device)
+
+    def model_overrides(self) -> dict:
+        """Inference-only fields of the stored model configuration replaced from ``cfg``."""
+        return {}

@@ -1,0 +1,105 @@
+"""The two ``cv2.findEssentialMat`` estimators: ``"RANSAC"`` and ``"MAGSAC++"`` (the paper's Sec. III).
+
+- ``"RANSAC"``: ``cv2.findEssentialMat(method=cv2.RANSAC)`` (Nister five-point + RANSAC).
+- ``"MAGSAC++"``: ``cv2.findEssentialMat(method=cv2.USAC_MAGSAC)`` (OpenCV's USAC MAGSAC++).
+
+Both then recover the pose with :func:`epidiff.estimators.base.recover_pose_cv2`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..config import config_or_default
+from .base import EstimatorResult, check_robust_params, checked_input, recover_pose_cv2, register_estimator
+
+__all__ = ["RansacConfig", "MagsacPPConfig", "RansacEstimator", "MagsacPPEstimator"]
+
+
+@dataclass(frozen=True)
+class _OpenCVEssentialConfig:
+    """Fields shared by the two ``cv2.findEssentialMat`` estimators (see the subclasses)."""
+
+    prob: float = 0.999
+    threshold_px: float = 1.0
+    max_iters: int = 1000
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        check_robust_params(type(self).__name__, self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
+
+
+@dataclass(frozen=True)
+class RansacConfig(_OpenCVEssentialConfig):
+    """OpenCV RANSAC on the five-point solver (``cv2.RANSAC``).
+
+    Attributes:
+        prob: required confidence.
+        threshold_px: maximum point-to-epipolar-line distance of an inlier, pixels.
+        max_iters: iteration limit.
+        min_flow_px: below this median flow ``|x1 - x0|`` (px) the pair is degenerate (ok=False).
+    """
+
+
+@dataclass(frozen=True)
+class MagsacPPConfig(_OpenCVEssentialConfig):
+    """OpenCV USAC MAGSAC++ (``cv2.USAC_MAGSAC``).
+
+    Attributes:
+        prob: required confidence.
+        threshold_px: OpenCV's threshold (maximum noise scale of MAGSAC++), pixels.
+        max_iters: iteration limit.
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+
+class _OpenCVEssential:
+    """Shared body of the two ``cv2.findEssentialMat`` estimators."""
+
+    name = ""
+    method = 0
+    config_cls: type = RansacConfig
+
+    def __init__(self, cfg: Any = None) -> None:
+        self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
+
+    def estimate(
+        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
+    ) -> EstimatorResult:
+        """See :class:`~epidiff.estimators.base.Estimator`; ``image_size_hw`` is unused by OpenCV."""
+        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px)
+        if failure is not None:
+            return failure
+        try:
+            E, mask = cv2.findEssentialMat(
+                a, b, Km, method=self.method, prob=self.cfg.prob,
+                threshold=self.cfg.threshold_px, maxIters=self.cfg.max_iters,
+            )  # fmt: skip
+        except cv2.error as exc:
+            return EstimatorResult.failure(len(a), f"{self.name}: cv2.findEssentialMat failed: {exc}")
+        if E is None or mask is None or np.size(E) == 0:
+            return EstimatorResult.failure(len(a), f"{self.name}: no essential matrix found")
+        inl = np.asarray(mask).reshape(-1).astype(bool)
+        return recover_pose_cv2(E, a, b, Km, inl, self.cfg.threshold_px)
+
+
+@register_estimator("RANSAC")
+class RansacEstimator(_OpenCVEssential):
+    """``cv2.findEssentialMat(method=cv2.RANSAC)`` + ``cv2.recoverPose``."""
+
+    name = "RANSAC"
+    method = cv2.RANSAC
+    config_cls = RansacConfig
+
+
+@register_estimator("MAGSAC++")
+class MagsacPPEstimator(_OpenCVEssential):
+    """``cv2.findEssentialMat(method=cv2.USAC_MAGSAC)`` (MAGSAC++) + ``cv2.recoverPose``."""
+
+    name = "MAGSAC++"
+    method = cv2.USAC_MAGSAC
+    config_cls = MagsacPPConfig
