@@ -251,7 +251,7 @@ def _reference_item(ds: ddpm_task.DDPMPairDataset, idx: int) -> dict[str, np.nda
 
 @pytest.mark.parametrize("sigma,train", [(1.0, True), (0.0, True), (1.0, False)])
 def test_ddpm_items_are_unchanged_and_the_fixed_consensus_is_fitted_once(sigma, train, monkeypatch):
-    import epidiff.models.ddpm as ddpm_mod
+    import epidiff.models.ddpm.conditioning as ddpm_mod
 
     m = DDPMConfig(d_model=32, n_layers=1, n_heads=4)
     recs = ddpm_task.synthetic_records(4, 64, 0, m.desc_dim)

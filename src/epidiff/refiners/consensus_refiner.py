@@ -2,8 +2,8 @@
 
 Every correspondence moves by the pseudo-ground-truth step (:func:`epidiff.models.ddpm.offset_targets`)
 towards a robust epipolar geometry estimated from the matches themselves
-(:func:`epidiff.models.ddpm.consensus_offsets`: OpenCV USAC_MAGSAC on the calibrated essential
-matrix by default, or on F), clamped per coordinate.
+(:func:`epidiff.models.ddpm.consensus.consensus_offsets`: OpenCV USAC_MAGSAC on the calibrated
+essential matrix by default, or on F), clamped per coordinate.
 With the defaults this is exactly the prior mean of the default DDPM (``DDPMConfig.prior``), so a
 row "X + Consensus + E" beside "X + DDPM + E" shows what the learned denoiser adds to its prior.
 
@@ -16,7 +16,8 @@ import numpy as np
 
 from epidiff.errors import ConfigError
 from epidiff.matchers.base import Correspondences
-from epidiff.models.ddpm import CONSENSUS_MODELS, TARGETS, DDPMConfig, consensus_offsets
+from epidiff.models.ddpm.config import CONSENSUS_MODELS, TARGETS, DDPMConfig
+from epidiff.models.ddpm.consensus import consensus_offsets
 
 from .base import register_refiner
 
