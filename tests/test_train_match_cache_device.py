@@ -22,6 +22,7 @@ from epidiff.models.ddpm import POSITIONS, DDPMConfig, offset_targets, pair_cond
 from epidiff.models.graph_batch import sample_graph_masks
 from epidiff.train.tasks import ddpm_task
 from epidiff.train.tasks import matched_pairs as mp
+from epidiff.train.tasks import pair_matching as pm
 from epidiff.train.tasks.graph_task import GraphPairDataset, PackedMask, make_record, synthetic_pair
 
 #: torch warns about TF32 of Intel GPUs when the oneDNN flags are toggled
@@ -78,7 +79,7 @@ def test_matcher_gets_the_device_when_its_config_has_one(root, monkeypatch):
     for cfg in (_epi_cfg(root, device="cuda:1"), _cfg(root, device="cuda:1"),
                 _cfg(root, matcher="Sparse Epi Matcher", matcher_params={"device": "cpu"}, device="cuda")):
         with pytest.raises(Stop):
-            mp._build_matcher(cfg)
+            pm.build_matcher(cfg)
     assert seen[0][1]["device"] == "cuda:1"
     assert "device" not in seen[1][1]  # SIFT has no device parameter
     assert seen[2][1]["device"] == "cpu"  # an explicit matcher_params device is kept
@@ -101,7 +102,7 @@ def test_refiner_is_built_once_on_the_device(root, monkeypatch):
     seqs = mp.depth_sequences(cfg)
     x = np.ones((3, 2))
     raw = [(0, 0, 1, x, x, np.ones(3)), (0, 0, 2, x, x, np.ones(3)), (0, 1, 2, x, x, np.ones(3))]
-    out = mp._refine_pairs(cfg, seqs, raw, "test")
+    out = pm.refine_pairs(cfg, seqs, raw, "test")
     assert built == [("unused.pt", "cuda:1")]
     assert [o[:3] for o in out] == [r[:3] for r in raw]
     np.testing.assert_array_equal(out[0][3], x + 1.0)
@@ -145,7 +146,7 @@ def test_extract_batch_equals_per_image_in_eval_mode(one_thread):
 
 def _per_pair(monkeypatch):
     """Force the per-pair path (``matcher.match`` on the two images of every pair)."""
-    monkeypatch.setattr(mp, "_frame_describer", lambda matcher: None)
+    monkeypatch.setattr(pm, "frame_describer", lambda matcher: None)
 
 
 def _instrument(monkeypatch) -> dict:
@@ -184,16 +185,16 @@ def test_batched_matching_describes_each_frame_once_and_equals_the_per_pair_path
     index = build_pair_index([len(s) for s, _ in seqs], cfg.max_baseline)  # 6 frames, 9 pairs
     with torch.backends.mkldnn.flags(enabled=False):  # batch-independent convolutions: exact equality
         stats = _instrument(monkeypatch)
-        batched = mp._match_pairs(cfg, seqs, index, "batched")
+        batched = pm.match_pairs(cfg, seqs, index, "batched")
         assert stats["calls"] == 2 and stats["frames"] == 6  # every frame once, 3 per forward pass
         assert stats["live_max"] <= cfg.match_batch + cfg.max_baseline + 1
         subset = index[[0, 4, 8]]  # a sparse subset (as max_pairs gives): only its frames
         stats.update(calls=0, frames=0)
-        sub = mp._match_pairs(cfg, seqs, subset, "subset")
+        sub = pm.match_pairs(cfg, seqs, subset, "subset")
         assert stats["frames"] == len({(s, k) for s, i, j in subset.tolist() for k in (i, j)})
         monkeypatch.undo()
         _per_pair(monkeypatch)
-        ref = mp._match_pairs(cfg, seqs, index, "per pair")
+        ref = pm.match_pairs(cfg, seqs, index, "per pair")
     assert sum(len(k[3]) for k in ref) > 0
     _assert_same_kept(batched, ref)
     _assert_same_kept(sub, [ref[0], ref[4], ref[8]])
@@ -208,9 +209,9 @@ def test_batched_matching_on_real_kitti_matches_the_per_pair_path(kitti_root, mo
         max_baseline=2, max_pairs=None, min_corr=8, match_batch=4))
     seqs = [(load_kitti_sequence(kitti_root, "06", n_frames=8), None)]
     index = build_pair_index([8], 2)
-    batched = mp._match_pairs(cfg, seqs, index, "batched")
+    batched = pm.match_pairs(cfg, seqs, index, "batched")
     _per_pair(monkeypatch)
-    ref = mp._match_pairs(cfg, seqs, index, "per pair")
+    ref = pm.match_pairs(cfg, seqs, index, "per pair")
     assert [k[:3] for k in batched] == [k[:3] for k in ref]
     scale = np.array([128 / seqs[0][0].image_size[1], 96 / seqs[0][0].image_size[0]])  # original -> network px
     same = 0
@@ -228,9 +229,9 @@ def test_split_matcher_path_is_unchanged(root, monkeypatch):
     cfg = _cfg(root)
     seqs = mp.depth_sequences(cfg)
     index = build_pair_index([len(s) for s, _ in seqs], cfg.max_baseline)
-    got = mp._match_pairs(cfg, seqs, index, "split")
+    got = pm.match_pairs(cfg, seqs, index, "split")
     _per_pair(monkeypatch)
-    _assert_same_kept(got, mp._match_pairs(cfg, seqs, index, "per pair"))
+    _assert_same_kept(got, pm.match_pairs(cfg, seqs, index, "per pair"))
 
 
 # ------------------------------------------------------------------------ DDPM items once

@@ -27,15 +27,16 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig
 from epidiff.models.dsac import DSAC, DSACConfig
 
-from ..trainer import TaskBase, register_task
-from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, corrupt, item_rng, matches_sha256,
-                            split_records, synthetic_two_view)
+from ..trainer import register_task
+from .corruption import corrupt, item_rng
+from .matched_pairs import MatchedPairsConfig, build_matched_pairs
+from .pair_task import MatchedPairsTask
+from .synthetic import BoxScene, two_view_set
 
 __all__ = ["BaselineTaskConfig", "BaselinePair", "BaselinePairDataset", "synthetic_pairs", "corrupt",
            "DSACTask", "DFMTask", "make_dsac_task", "make_dfm_task"]
@@ -45,11 +46,8 @@ __all__ = ["BaselineTaskConfig", "BaselinePair", "BaselinePairDataset", "synthet
 class BaselineTaskConfig(MatchedPairsConfig):
     """Parameters of the ``"dsac"`` and ``"dfm"`` tasks (stored in checkpoints).
 
-    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
-    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
-    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
-    ``max_corr``, ``min_corr`` (in ``[8, max_corr]``), ``sigma_px``, ``val_fraction``,
-    ``data_seed``, ``synthetic_pairs``, ``synthetic_points``).
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`,
+    with ``min_corr`` in ``[8, max_corr]``.
 
     Attributes:
         model: :class:`DSACConfig` (task ``"dsac"``) or :class:`DFMConfig` (``"dfm"``) fields.
@@ -86,15 +84,12 @@ class BaselinePair:
 
 
 def synthetic_pairs(n_pairs: int, n_points: int, seed: int) -> list[BaselinePair]:
-    """Two-view scenes with exact projections (:func:`synthetic_two_view`): 640x480, f = 500 px, points
-    4-40 m ahead of camera i, camera j ~1 m forward with a few degrees of rotation (``R = exp(w)``,
-    ``w ~ N(0, 0.05^2)``)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n_pairs):
-        x0, x1, K, R, t = synthetic_two_view(rng, n_points, rot_sigma=0.05, t_sigma=0.3, y_half=6.0)
-        out.append(BaselinePair(x0, x1, K, R, t, (480, 640), f"synthetic/{k}"))
-    return out
+    """Two-view scenes with exact projections (:func:`~epidiff.train.tasks.synthetic.two_view`,
+    :class:`~epidiff.train.tasks.synthetic.BoxScene`): 640x480, f = 500 px, points 4-40 m ahead of
+    camera i, ``|y| < 6`` m, camera j ~1 m forward with a few degrees of rotation (``R = exp(w)``,
+    ``w ~ N(0, 0.05^2)``, ``t_sigma = 0.3``)."""
+    return [BaselinePair(v.x0, v.x1, v.K, v.R, v.t, v.image_hw, v.name)
+            for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=6.0), rot_sigma=0.05, t_sigma=0.3)]
 
 
 class BaselinePairDataset(Dataset):
@@ -138,23 +133,14 @@ class BaselinePairDataset(Dataset):
                 "t_gt": torch.from_numpy(p.t / np.linalg.norm(p.t))}
 
 
-class _BaselineTask(TaskBase):
-    """Shared data handling of the two baseline tasks; datasets are built on first use, so that
-    rebuilding the model from a checkpoint (``build_model``) never runs the matcher."""
+class _BaselineTask(MatchedPairsTask):
+    """Shared data handling of the two baseline tasks (:class:`MatchedPairsTask`)."""
 
     name = "baseline"
+    config_cls = BaselineTaskConfig
+    usable = " and non-zero motion"
 
-    def __init__(self, params: dict[str, Any] | None = None) -> None:
-        self.cfg = from_dict(BaselineTaskConfig, params)
-        self.mcfg = self._model_config(self.cfg.model)
-        self.params = to_dict(self.cfg)
-        self._split: tuple[list[BaselinePair], list[BaselinePair]] | None = None
-        self._desc: dict = {}
-
-    def _model_config(self, d: dict) -> Any:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-    def _pairs(self) -> list[BaselinePair]:
+    def _records(self) -> list[BaselinePair]:
         c = self.cfg
         if c.data == "synthetic":
             return synthetic_pairs(c.synthetic_pairs, c.synthetic_points, c.data_seed)
@@ -166,67 +152,36 @@ class _BaselineTask(TaskBase):
                 out.append(BaselinePair(r.x0, r.x1, r.K, R, t, r.image_hw, r.name))
         return out
 
-    def split(self) -> tuple[list[BaselinePair], list[BaselinePair]]:
-        """``(train, val)`` pairs (matched once, seeded permutation)."""
-        if self._split is None:
-            self._split = split_records(self._pairs(), self.cfg.val_fraction, self.cfg.data_seed,
-                                        f"{self.name} task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches "
-                                        "and non-zero motion)")
-        return self._split
-
     def _dataset(self, train: bool) -> BaselinePairDataset:
         c = self.cfg
         return BaselinePairDataset(self.split()[0 if train else 1], c.max_corr, c.sigma_px, c.outlier_fraction,
                                    train, c.data_seed)
 
-    def train_dataset(self) -> Dataset:
-        """Training pairs, fresh corruption at every access."""
-        return self._dataset(True)
-
-    def val_dataset(self) -> Dataset:
-        """Held-out pairs, fixed corruption."""
-        return self._dataset(False)
-
     def loss(self, model: torch.nn.Module, batch: Any) -> dict[str, torch.Tensor]:
         """The model's per-pair losses; the forward pass runs as ``model(...)``."""
-        inner = model.module if hasattr(model, "module") else model
         out = model(batch["x0"], batch["x1"], batch["K"], batch["mask"])
-        return inner.loss(out, batch)
+        return self.unwrapped(model).loss(out, batch)
 
     def describe_data(self) -> dict:
         """Data source, matcher, corruption, pair names of both splits and a SHA-256 of the matches."""
-        tr, va = self.split()
         c = self.cfg
-        return {"kind": f"{self.name} estimator pairs ({c.data})", "root": c.root, "matcher": c.matcher,
-                "max_baseline": c.max_baseline, "sigma_px": c.sigma_px, "outlier_fraction": c.outlier_fraction,
-                **self._desc, "train_pairs": [p.name for p in tr], "val_pairs": [p.name for p in va],
-                "sha256": matches_sha256(tr + va)}
+        return self._describe_split(f"{self.name} estimator pairs ({c.data})", outlier_fraction=c.outlier_fraction)
 
 
 class DSACTask(_BaselineTask):
     """Task ``"dsac"``: :class:`epidiff.models.dsac.DSAC` on the expected pose loss."""
 
     name = "dsac"
-
-    def _model_config(self, d: dict) -> DSACConfig:
-        return from_dict(DSACConfig, d)
-
-    def build_model(self) -> torch.nn.Module:
-        """:class:`DSAC` with the task's ``model`` configuration."""
-        return DSAC(self.mcfg)
+    model_config_cls = DSACConfig
+    model_cls = DSAC
 
 
 class DFMTask(_BaselineTask):
     """Task ``"dfm"``: :class:`epidiff.models.dfm.DeepFundamentalMatrix`, every iteration supervised."""
 
     name = "dfm"
-
-    def _model_config(self, d: dict) -> DFMConfig:
-        return from_dict(DFMConfig, d)
-
-    def build_model(self) -> torch.nn.Module:
-        """:class:`DeepFundamentalMatrix` with the task's ``model`` configuration."""
-        return DeepFundamentalMatrix(self.mcfg)
+    model_config_cls = DFMConfig
+    model_cls = DeepFundamentalMatrix
 
 
 @register_task("dsac")

@@ -27,15 +27,17 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from epidiff.config import from_dict, to_dict
+from epidiff.config import to_dict
 from epidiff.errors import ConfigError
-from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, normalize_with_K, sampson_distance
+from epidiff.geometry.epipolar import normalize_with_K, sampson_distance
 from epidiff.models.ddpm import (POSITIONS, DDPMConfig, KeypointDiffusion, consensus_features, offset_targets,
                                  pair_condition)
 
-from ..trainer import TaskBase, register_task
-from .matched_pairs import (MatchedPairsConfig, build_matched_pairs, item_rng, matches_sha256, split_records,
-                            synthetic_two_view)
+from ..trainer import register_task
+from .corruption import add_noise, item_rng
+from .matched_pairs import MatchedPairsConfig, build_matched_pairs
+from .pair_task import MatchedPairsTask, length_mask, pad_stack
+from .synthetic import BoxScene, two_view_set
 
 __all__ = ["DDPMTaskConfig", "DDPMTask", "PairRecord", "DDPMPairDataset", "collate_pairs",
            "synthetic_records", "evaluate_refinement", "make_ddpm_task", "checkpoint_ddpm_task"]
@@ -45,11 +47,7 @@ __all__ = ["DDPMTaskConfig", "DDPMTask", "PairRecord", "DDPMPairDataset", "colla
 class DDPMTaskConfig(MatchedPairsConfig):
     """Parameters of the ``"ddpm"`` task (stored in checkpoints).
 
-    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
-    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
-    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
-    ``max_corr``, ``min_corr``, ``val_fraction``, ``data_seed``, ``synthetic_pairs``,
-    ``synthetic_points``).
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`.
 
     Attributes:
         model: :class:`epidiff.models.ddpm.DDPMConfig` fields.
@@ -100,16 +98,13 @@ class PairRecord:
 
 
 def synthetic_records(n_pairs: int, n_points: int, seed: int, desc_dim: int) -> list[PairRecord]:
-    """Two-view scenes with exact projections (:func:`synthetic_two_view`: 640x480, f = 500 px,
-    points 4-40 m ahead, camera j ~1 m forward with a few degrees of rotation). ``desc`` is zero."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n_pairs):
-        x0, x1, K, R, t = synthetic_two_view(rng, n_points, rot_sigma=0.03, t_sigma=0.2, y_half=4.0)
-        F = fundamental_from_essential(essential_from_Rt(R, t), K, K)
-        out.append(PairRecord(x0, x1, np.ones(n_points), np.zeros((n_points, desc_dim), np.float32), K, K, F,
-                              f"synthetic/{k}"))
-    return out
+    """Two-view scenes with exact projections (:func:`~epidiff.train.tasks.synthetic.two_view`,
+    :class:`~epidiff.train.tasks.synthetic.BoxScene`: 640x480, f = 500 px, points 4-40 m ahead,
+    ``|y| < 4`` m, camera j ~1 m forward with a few degrees of rotation, ``rot_sigma = 0.03``,
+    ``t_sigma = 0.2``). ``desc`` is zero."""
+    return [PairRecord(v.x0, v.x1, np.ones(n_points), np.zeros((n_points, desc_dim), np.float32), v.K, v.K, v.F,
+                       v.name)
+            for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=4.0), rot_sigma=0.03, t_sigma=0.2)]
 
 
 #: Columns of the consensus features in :func:`pair_condition` (after the four positions).
@@ -134,8 +129,7 @@ class DDPMPairDataset(Dataset):
 
     def _noisy(self, r: PairRecord, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """The keypoints with this access's noise (the first two draws of ``rng``)."""
-        return (r.x0 + self.sigma * rng.standard_normal(r.x0.shape),
-                r.x1 + self.sigma * rng.standard_normal(r.x1.shape))
+        return add_noise(r.x0, r.x1, self.sigma, rng)
 
     def _fixed_consensus(self) -> list[np.ndarray] | None:
         """Per item the ``(N, 5)`` consensus features when no access changes them, else None."""
@@ -179,31 +173,25 @@ class DDPMPairDataset(Dataset):
 def collate_pairs(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """Pad the per-pair tensors to the largest N; ``mask (B, N)`` is True for real entries."""
     n = max(int(it["k0"].shape[0]) for it in items)
-    out: dict[str, torch.Tensor] = {}
-    for key in ("cond", "k0", "x0", "x1"):
-        out[key] = torch.stack([torch.nn.functional.pad(it[key], (0, 0, 0, n - it[key].shape[0])) for it in items])
-    out["mask"] = torch.stack([torch.arange(n) < it["k0"].shape[0] for it in items])
+    out = {key: pad_stack(items, key, n) for key in ("cond", "k0", "x0", "x1")}
+    out["mask"] = length_mask(items, "k0", n)
     out["F"] = torch.stack([it["F"] for it in items])
     return out
 
 
-class DDPMTask(TaskBase):
-    """The ``"ddpm"`` task (see module docstring); datasets are built on first use."""
+class DDPMTask(MatchedPairsTask):
+    """The ``"ddpm"`` task (see module docstring; :class:`MatchedPairsTask`)."""
 
     name = "ddpm"
+    config_cls = DDPMTaskConfig
+    model_config_cls = DDPMConfig
+    model_cls = KeypointDiffusion
 
     def __init__(self, params: dict[str, Any] | None = None) -> None:
-        self.cfg = from_dict(DDPMTaskConfig, params)
-        self.mcfg = from_dict(DDPMConfig, self.cfg.model)
+        super().__init__(params)
         # every model field stored explicitly, so that a checkpoint keeps its meaning when a
         # default changes (a checkpoint without "prior" predates it: see checkpoint_ddpm_task)
         self.params = {**to_dict(self.cfg), "model": to_dict(self.mcfg)}
-        self._split: tuple[list[PairRecord], list[PairRecord]] | None = None
-        self._desc: dict = {}
-
-    def build_model(self) -> torch.nn.Module:
-        """:class:`KeypointDiffusion` with the task's ``model`` configuration."""
-        return KeypointDiffusion(self.mcfg)
 
     def _records(self) -> list[PairRecord]:
         c, m = self.cfg, self.mcfg
@@ -219,21 +207,10 @@ class DDPMTask(TaskBase):
         return [PairRecord(r.x0, r.x1, r.scores, r.desc if r.desc is not None else np.zeros((len(r.x0), 0), np.float32),
                            r.K, r.K, r.F_gt, r.name) for r in pairs]
 
-    def split(self) -> tuple[list[PairRecord], list[PairRecord]]:
-        """``(train, val)`` records (built once, seeded permutation)."""
-        if self._split is None:
-            self._split = split_records(self._records(), self.cfg.val_fraction, self.cfg.data_seed,
-                                        f"ddpm task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches)")
-        return self._split
-
-    def train_dataset(self) -> Dataset:
-        """Training pairs with fresh noise at every access."""
-        return DDPMPairDataset(self.split()[0], self.mcfg, self.cfg.sigma_px, True, self.cfg.data_seed,
-                               float(self.cfg.pos_shift))
-
-    def val_dataset(self) -> Dataset:
-        """Held-out pairs with fixed noise."""
-        return DDPMPairDataset(self.split()[1], self.mcfg, self.cfg.sigma_px, False, self.cfg.data_seed)
+    def _dataset(self, train: bool) -> DDPMPairDataset:
+        c = self.cfg
+        return DDPMPairDataset(self.split()[0 if train else 1], self.mcfg, c.sigma_px, train, c.data_seed,
+                               float(c.pos_shift))
 
     def collate(self, items: list) -> Any:
         """:func:`collate_pairs`."""
@@ -242,7 +219,7 @@ class DDPMTask(TaskBase):
     def loss(self, model: torch.nn.Module, batch: Any) -> dict[str, torch.Tensor]:
         """Per-pair losses of :meth:`KeypointDiffusion.loss` (forward run through ``model(...)``);
         in eval mode the mean over ``val_draws`` fixed (timestep, noise) draws."""
-        inner = model.module if hasattr(model, "module") else model
+        inner = self.unwrapped(model)
         if model.training:
             return inner.loss(batch, net=model)
         g = torch.Generator().manual_seed(self.cfg.data_seed + 7919)
@@ -251,11 +228,7 @@ class DDPMTask(TaskBase):
 
     def describe_data(self) -> dict:
         """Data source, matcher, pair names of both splits and a SHA-256 of the matches."""
-        tr, va = self.split()
-        c = self.cfg
-        return {"kind": f"ddpm realignment pairs ({c.data})", "root": c.root, "matcher": c.matcher,
-                "max_baseline": c.max_baseline, "sigma_px": c.sigma_px, **self._desc,
-                "train_pairs": [r.name for r in tr], "val_pairs": [r.name for r in va], "sha256": matches_sha256(tr + va)}
+        return self._describe_split(f"ddpm realignment pairs ({self.cfg.data})")
 
 
 @torch.no_grad()

@@ -34,22 +34,21 @@ import hashlib
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
-from epidiff.geometry.se3 import so3_exp
-from epidiff.geometry.stereo import lift_keypoints
 from epidiff.models.graph_batch import pad_masks, sample_graph_masks
 from epidiff.models.graph_svd import GraphDiffSVD, GraphSVDConfig, graph_svd_losses
 
-from ..trainer import TaskBase, register_task
-from . import matched_pairs as mp
-from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences, item_rng, split_records
+from ..trainer import register_task
+from . import corruption
+from .corruption import item_rng
+from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences
+from .pair_task import MatchedPairsTask, length_mask, pad_stack
+from .synthetic import DepthMapScene, two_view, two_view_set
 
 __all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "PackedMask", "GraphPairDataset", "collate_graph",
            "synthetic_pair", "corrupt", "make_record", "make_graph_task"]
@@ -59,11 +58,8 @@ __all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "PackedMask", "GraphPa
 class GraphTaskConfig(MatchedPairsConfig):
     """Parameters of the ``"graph"`` task (stored in checkpoints).
 
-    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`
-    (``data``, ``root``, ``env``/``difficulty``/``traj``, ``matcher``/``matcher_params``/
-    ``matcher_ckpt``, ``refiner_ckpt``, ``max_baseline``, ``stride``, ``max_pairs``,
-    ``max_corr``, ``min_corr`` (>= 8), ``sigma_px``, ``val_fraction``, ``data_seed``,
-    ``synthetic_pairs``, ``synthetic_points``).
+    The data fields are those of :class:`epidiff.train.tasks.matched_pairs.MatchedPairsConfig`,
+    with ``min_corr >= 8`` (defaults here: ``max_corr`` 256, ``synthetic_pairs`` 256).
 
     Attributes:
         model: :class:`epidiff.models.graph_svd.GraphSVDConfig` fields.
@@ -89,6 +85,10 @@ class GraphTaskConfig(MatchedPairsConfig):
         for f in ("outlier_ratio", "synthetic_invalid_depth"):
             if not 0 <= getattr(self, f) < 1:
                 raise ConfigError(f"graph task {f}: expected in [0, 1), got {getattr(self, f)!r}")
+
+
+#: The synthetic pairs: scene, motion and border of :func:`~epidiff.train.tasks.synthetic.two_view`.
+_SYNTHETIC = dict(scene=DepthMapScene(), rot_sigma=0.03, t_sigma=0.2, border_px=1.0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -179,42 +179,31 @@ def make_record(x0: np.ndarray, x1: np.ndarray, scores: np.ndarray, P: np.ndarra
 
 def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int, int] = (480, 640),
                    f: float = 500.0) -> dict[str, np.ndarray]:
-    """Exact two-view correspondences from a smooth random depth map (KITTI-like forward motion).
+    """Exact two-view correspondences from a smooth random depth map (KITTI-like forward motion):
+    :func:`~epidiff.train.tasks.synthetic.two_view` of a
+    :class:`~epidiff.train.tasks.synthetic.DepthMapScene`.
 
     Depth: a 4 x 6 grid of log-uniform depths in [5, 40] m, bicubically upsampled to the image.
     Camera j: ~1 m forward with ~2 deg rotation (``X_j = R X_i + t``). Keypoints ``x0`` uniform
-    in image i, lifted with ``lift_keypoints``, projected into image j; kept when inside it.
+    in image i, lifted with ``lift_keypoints``, projected into image j; kept when inside it
+    (1 px from its far edges).
 
     Returns:
         dict ``x0, x1 (n, 2)`` px, ``P (n, 3)`` m, ``K``, ``R``, ``t``, ``depth (H, W)`` float32.
     """
-    H, W = image_hw
-    K = np.array([[f, 0, W / 2.0], [0, f, H / 2.0], [0, 0, 1.0]])
-    coarse = np.exp(rng.uniform(np.log(5.0), np.log(40.0), (4, 6))).astype(np.float32)
-    depth = np.clip(cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC), 3.0, None)
-    R = so3_exp(rng.normal(scale=0.03, size=3))
-    t = np.array([0.0, 0.0, -1.0]) + rng.normal(scale=0.2, size=3)
-    out: list[np.ndarray] = []
-    while sum(len(o) for o in out) < n_points:
-        x0 = rng.uniform([1, 1], [W - 2, H - 2], (4 * n_points, 2))
-        P, _ = lift_keypoints(x0, depth, K)
-        Xj = P @ R.T + t
-        x1 = Xj[:, :2] / Xj[:, 2:] * f + [W / 2.0, H / 2.0]
-        ok = (Xj[:, 2] > 1) & np.all((x1 > 0) & (x1 < [W - 1, H - 1]), 1)
-        out.append(np.concatenate([x0[ok], x1[ok], P[ok]], 1))
-    a = np.concatenate(out)[:n_points]
-    return {"x0": a[:, :2], "x1": a[:, 2:4], "P": a[:, 4:], "K": K, "R": R, "t": t, "depth": depth}
+    v = two_view(rng, n_points, **_SYNTHETIC, image_hw=image_hw, f=f)
+    return {"x0": v.x0, "x1": v.x1, "P": v.P, "K": v.K, "R": v.R, "t": v.t, "depth": v.depth}
 
 
 def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px: float, outlier_ratio: float,
             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise on both keypoints and ``round(ratio N)`` outliers (``x1`` uniform in ``[0, W-1) x [0, H-1)``);
-    :func:`epidiff.train.tasks.matched_pairs.corrupt` with ``border_px=1``.
+    :func:`epidiff.train.tasks.corruption.corrupt` with ``border_px=1``.
 
     Returns:
         ``x0, x1`` corrupted and the ``(N,)`` bool outlier flags.
     """
-    return mp.corrupt(x0, x1, image_hw, sigma_px, outlier_ratio, rng, border_px=1.0)
+    return corruption.corrupt(x0, x1, image_hw, sigma_px, outlier_ratio, rng, border_px=1.0)
 
 
 class GraphPairDataset(Dataset):
@@ -239,13 +228,8 @@ class GraphPairDataset(Dataset):
 def collate_graph(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """Pad to the largest N of the batch; ``mask (B, N)`` True for real correspondences."""
     n = max(int(it["x0"].shape[0]) for it in items)
-    pad = torch.nn.functional.pad
-    out: dict[str, torch.Tensor] = {}
-    for key in ("x0", "x1", "P"):
-        out[key] = torch.stack([pad(it[key], (0, 0, 0, n - it[key].shape[0])) for it in items])
-    for key in ("valid", "scores"):
-        out[key] = torch.stack([pad(it[key], (0, n - it[key].shape[0])) for it in items])
-    out["mask"] = torch.stack([torch.arange(n) < it["x0"].shape[0] for it in items])
+    out = {key: pad_stack(items, key, n) for key in ("x0", "x1", "P", "valid", "scores")}
+    out["mask"] = length_mask(items, "x0", n)
     for key in ("mask3d", "mask2d"):
         out[key] = pad_masks([it[key] for it in items], n)
     for key in ("K", "F", "E"):
@@ -253,32 +237,23 @@ def collate_graph(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tenso
     return out
 
 
-class GraphTask(TaskBase):
-    """The ``"graph"`` task (module docstring); datasets are built on first use."""
+class GraphTask(MatchedPairsTask):
+    """The ``"graph"`` task (module docstring; :class:`MatchedPairsTask`)."""
 
     name = "graph"
-
-    def __init__(self, params: dict[str, Any] | None = None) -> None:
-        self.cfg = from_dict(GraphTaskConfig, params)
-        self.mcfg = from_dict(GraphSVDConfig, self.cfg.model)
-        self.params = to_dict(self.cfg)
-        self._split: tuple[list[GraphRecord], list[GraphRecord]] | None = None
-        self._desc: dict = {}
-
-    def build_model(self) -> torch.nn.Module:
-        """:class:`GraphDiffSVD` with the task's ``model`` configuration."""
-        return GraphDiffSVD(self.mcfg)
+    config_cls = GraphTaskConfig
+    model_config_cls = GraphSVDConfig
+    model_cls = GraphDiffSVD
 
     def _records(self) -> list[GraphRecord]:
         c, m = self.cfg, self.mcfg
         if c.data == "synthetic":
             rng = np.random.default_rng(c.data_seed)
-            recs = []
-            for k in range(c.synthetic_pairs):
-                p = synthetic_pair(rng, c.synthetic_points)
-                valid = rng.random(len(p["x0"])) >= c.synthetic_invalid_depth
-                recs.append(make_record(p["x0"], p["x1"], np.ones(len(p["x0"])), p["P"], valid, p["K"], p["R"],
-                                        p["t"], (480, 640), f"synthetic/{k}", m.k_knn, m.k_knn_2d))
+            recs = []  # the validity draws of a scene follow it in the one stream
+            for v in two_view_set(rng, c.synthetic_pairs, c.synthetic_points, **_SYNTHETIC):
+                valid = rng.random(len(v.x0)) >= c.synthetic_invalid_depth
+                recs.append(make_record(v.x0, v.x1, np.ones(len(v.x0)), v.P, valid, v.K, v.R, v.t, v.image_hw,
+                                        v.name, m.k_knn, m.k_knn_2d))
             self._desc = {"data": "synthetic", "pairs": len(recs)}
             return recs
         seqs = depth_sequences(c, c.seqs, c.depth_cache)
@@ -288,22 +263,9 @@ class GraphTask(TaskBase):
         self._desc = {"data": c.data, "matcher": c.matcher, "pairs": len(recs), **desc}
         return recs
 
-    def split(self) -> tuple[list[GraphRecord], list[GraphRecord]]:
-        """``(train, val)`` records (built once, seeded permutation)."""
-        if self._split is None:
-            self._split = split_records(self._records(), self.cfg.val_fraction, self.cfg.data_seed,
-                                        f"graph task: {{n}} usable pair(s) (>= {self.cfg.min_corr} matches)")
-        return self._split
-
-    def train_dataset(self) -> Dataset:
-        """Training pairs, fresh corruption at every access."""
+    def _dataset(self, train: bool) -> GraphPairDataset:
         c = self.cfg
-        return GraphPairDataset(self.split()[0], c.sigma_px, c.outlier_ratio, True, c.data_seed)
-
-    def val_dataset(self) -> Dataset:
-        """Held-out pairs, fixed corruption."""
-        c = self.cfg
-        return GraphPairDataset(self.split()[1], c.sigma_px, c.outlier_ratio, False, c.data_seed)
+        return GraphPairDataset(self.split()[0 if train else 1], c.sigma_px, c.outlier_ratio, train, c.data_seed)
 
     def collate(self, items: list) -> Any:
         """:func:`collate_graph`."""
