@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from epidiff.checks import is_int
+from epidiff.data.reading import first_poses, frame_count, numeric_rows, parse_numbers
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
 
@@ -54,22 +56,6 @@ KITTI_FRAME_RATE_HZ = 10.0  # nominal rate used when times.txt is absent
 FIRST_TEST_SEQUENCE = 11  # sequences >= 11 have no public ground-truth poses
 _MATRIX_KEYS = ("P0", "P1", "P2", "P3", "Tr")
 _ORTHO_TOL = 1e-3  # KITTI poses are printed with 7 significant digits
-
-
-def _parse_numbers(path: Path, lineno: int, label: str, fields: list[str]) -> np.ndarray:
-    try:
-        return np.array([float(f) for f in fields], dtype=np.float64)
-    except ValueError:
-        bad = next(f for f in fields if not _is_float(f))
-        raise DatasetError(f"{path}: line {lineno} {label}has a non-numeric value {bad!r}") from None
-
-
-def _is_float(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
 
 
 def read_kitti_calib(path: str | Path) -> dict[str, np.ndarray]:
@@ -100,7 +86,7 @@ def read_kitti_calib(path: str | Path) -> dict[str, np.ndarray]:
             raise DatasetError(f"{path}: line {lineno} {line[:30]!r} is not 'KEY: numbers'")
         if key in out:
             raise DatasetError(f"{path}: line {lineno} repeats key {key!r}")
-        values = _parse_numbers(path, lineno, f"'{key}:' ", rest.split())
+        values = parse_numbers(path, lineno, f"'{key}:' ", rest.split())
         if key in _MATRIX_KEYS:
             if values.size != 12:
                 raise DatasetError(f"{path}: line {lineno} '{key}:' has {values.size} numbers, expected 12")
@@ -127,14 +113,7 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: pose file not found (expected 12 numbers per line, row-major 3x4 T_w_c)")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields:
-            continue
-        if len(fields) != 12:
-            raise DatasetError(f"{path}: line {lineno} has {len(fields)} numbers, expected 12 (row-major 3x4 pose)")
-        rows.append(_parse_numbers(path, lineno, "", fields))
+    rows = numeric_rows(path, 12, "12 (row-major 3x4 pose)")
     if not rows:
         raise DatasetError(f"{path}: no poses found (expected 12 numbers per line)")
     M = np.stack(rows)
@@ -155,22 +134,13 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
 def read_kitti_times(path: str | Path) -> np.ndarray:
     """Read ``times.txt``: one time in seconds per line -> ``(N,)`` float64."""
     path = Path(path)
-    values = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields:
-            continue
-        if len(fields) != 1:
-            raise DatasetError(f"{path}: line {lineno} has {len(fields)} values, expected 1 time in seconds")
-        values.append(_parse_numbers(path, lineno, "", fields)[0])
+    values = [row[0] for row in numeric_rows(path, 1, "1 time in seconds", noun="values")]
     return np.asarray(values, dtype=np.float64)
 
 
 def normalize_seq_id(seq: str | int) -> str:
     """``9``, ``"9"`` or ``"09"`` -> ``"09"`` (papermill turns ``-p seq 09`` into the int 9)."""
-    if isinstance(seq, bool):
-        raise ConfigError(f"seq: expected a sequence number like 9 or '09', got {seq!r}")
-    if isinstance(seq, (int, np.integer)):
+    if is_int(seq):
         value = int(seq)
     elif isinstance(seq, str) and seq.strip().isdigit():
         value = int(seq.strip())
@@ -267,12 +237,7 @@ def load_kitti_sequence(
     pose_path = root / "poses" / f"{sid}.txt"
     T_w_c: np.ndarray | None
     if pose_path.is_file():
-        T_w_c = read_kitti_poses(pose_path)
-        if len(T_w_c) < n_all:
-            raise DatasetError(
-                f"{pose_path}: {len(T_w_c)} poses, expected at least {n_all} (one per image in {seq_dir / left_name})"
-            )
-        T_w_c = T_w_c[:n_all]
+        T_w_c = first_poses(read_kitti_poses(pose_path), n_all, pose_path, seq_dir / left_name)
         T_c0_cl = np.eye(4)
         T_c0_cl[:3, 3] = -t_l
         if np.any(t_l != 0):
@@ -305,14 +270,7 @@ def load_kitti_sequence(
     read_image(right[0], color=False, expected_size=img_l.shape[:2])
     image_size = (int(img_l.shape[0]), int(img_l.shape[1]))
 
-    if n_frames is None:
-        n = n_all
-    elif isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= n_all:
-        raise ConfigError(
-            f"n_frames: expected an int in 1..{n_all} (images in {seq_dir / left_name}) or None, got {n_frames!r}"
-        )
-    else:
-        n = int(n_frames)
+    n = frame_count(n_frames, n_all, seq_dir / left_name)
     return StereoSequence(
         name=f"kitti/{sid}" + ("/color" if color else ""),
         root=seq_dir,

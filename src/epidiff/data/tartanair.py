@@ -34,7 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from epidiff.checks import is_int
 from epidiff.data.depth import DepthProvider
+from epidiff.data.reading import first_poses, frame_count, numeric_rows
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.stereo import SGBMConfig
@@ -77,17 +79,7 @@ def read_tartanair_poses(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: pose file not found (expected 'tx ty tz qx qy qz qw' per line, NED)")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields:
-            continue
-        if len(fields) != 7:
-            raise DatasetError(f"{path}: line {lineno} has {len(fields)} numbers, expected 7 (tx ty tz qx qy qz qw)")
-        try:
-            rows.append([float(f) for f in fields])
-        except ValueError:
-            raise DatasetError(f"{path}: line {lineno} has a non-numeric value: {line.strip()[:80]!r}") from None
+    rows = numeric_rows(path, 7, "7 (tx ty tz qx qy qz qw)")
     if not rows:
         raise DatasetError(f"{path}: no poses found (expected 'tx ty tz qx qy qz qw' per line)")
     ned = np.asarray(rows, dtype=np.float64)
@@ -106,9 +98,7 @@ def read_tartanair_poses(path: str | Path) -> np.ndarray:
 
 
 def _traj_name(traj: str | int) -> str:
-    if isinstance(traj, bool):
-        raise ConfigError(f"traj: expected 'P000' or an int like 0, got {traj!r}")
-    if isinstance(traj, (int, np.integer)):
+    if is_int(traj):
         if traj < 0:
             raise ConfigError(f"traj: expected a non-negative trajectory number, got {traj}")
         return f"P{int(traj):03d}"
@@ -222,24 +212,13 @@ def load_tartanair_trajectory(
                 raise DatasetError(f"{p}: {what} not found (expected one per left image)")
 
     pose_path = folder / "pose_left.txt"
-    T_w_c = read_tartanair_poses(pose_path)
-    if len(T_w_c) < len(left):
-        raise DatasetError(
-            f"{pose_path}: {len(T_w_c)} poses, expected at least {len(left)} (one per image in {left_dir})"
-        )
-    T_w_c = T_w_c[: len(left)]
+    T_w_c = first_poses(read_tartanair_poses(pose_path), len(left), pose_path, left_dir)
 
     read_image(left[0], color=False, expected_size=TARTANAIR_IMAGE_SIZE)
     if right is not None:
         read_image(right[0], color=False, expected_size=TARTANAIR_IMAGE_SIZE)
 
-    n_all = len(left)
-    if n_frames is None:
-        n = n_all
-    elif isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= n_all:
-        raise ConfigError(f"n_frames: expected an int in 1..{n_all} (images in {left_dir}) or None, got {n_frames!r}")
-    else:
-        n = int(n_frames)
+    n = frame_count(n_frames, len(left), left_dir)
     root = Path(root)
     rel = folder.relative_to(root).parts if folder != root else (folder.name,)
     name = "tartanair/" + "/".join(rel)

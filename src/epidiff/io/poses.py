@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from epidiff.data.kitti import read_kitti_poses
+from epidiff.data.reading import numeric_rows
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.se3 import R_to_quat_xyzw, quat_xyzw_to_R
 from epidiff.io.atomic import atomic_write
@@ -84,23 +85,12 @@ def read_tum_poses(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray
     """Read a TUM trajectory (``#`` comments allowed) -> ``(times (N,), T_w_c (N, 4, 4))``.
 
     Raises:
-        DatasetError: missing file, no poses, or a line without 8 numbers.
+        DatasetError: missing file, no poses, or a line without 8 numbers (or with a non-numeric one).
     """
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: TUM trajectory file not found (expected 't tx ty tz qx qy qz qw' lines)")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
-        try:
-            values = [float(f) for f in fields]
-        except ValueError:
-            raise DatasetError(f"{path}: line {lineno} has a non-numeric value") from None
-        if len(values) != 8:
-            raise DatasetError(f"{path}: line {lineno} has {len(values)} numbers, expected 8 (t tx ty tz qx qy qz qw)")
-        rows.append(values)
+    rows = numeric_rows(path, 8, "8 (t tx ty tz qx qy qz qw)", comments=True)
     if not rows:
         raise DatasetError(f"{path}: no poses found")
     M = np.asarray(rows)
