@@ -118,6 +118,13 @@ def _check_same_n(fn: str, x0: Array, x1: Array) -> None:
         )
 
 
+def _check_pair(fn: str, x0: Array, x1: Array, names: tuple[str, str] = ("x0", "x1")) -> None:
+    """Two point sets ``(*, N, 2)`` with the same N (``names``: the arguments, for messages)."""
+    _check_points(fn, names[0], x0)
+    _check_points(fn, names[1], x1)
+    _check_same_n(fn, x0, x1)
+
+
 def _unit_frobenius(m: Array) -> Array:
     """``m / ||m||_F`` over the last two axes (zero matrices stay zero)."""
     norm = _sqrt((m * m).sum(-1).sum(-1))
@@ -200,6 +207,14 @@ def normalize_with_K(x: Array, K: Array) -> Array:
     return xn[..., :2] / xn[..., 2:3]
 
 
+def _epipolar_inputs(fn: str, x0: Array, x1: Array, Fm: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """``x0, x1, Fm`` on one backend and checked, then ``(x0, x1, Fm / |Fm|_F, x0 homogeneous, x1 homogeneous)``."""
+    x0, x1, Fm = _common(x0, x1, Fm)
+    _check_pair(fn, x0, x1)
+    _check_mat(fn, "Fm", Fm)
+    return x0, x1, _unit_frobenius(Fm), to_homogeneous(x0), to_homogeneous(x1)
+
+
 @exact_geometry()
 def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) -> Array:
     """Squared Sampson distance of correspondences (paper Sec. III, ``d_S``; H&Z eq. 11.9).
@@ -221,13 +236,7 @@ def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) 
     Returns:
         ``(*, N)`` squared distances in the squared units of the points (px^2 for pixels).
     """
-    x0, x1, Fm = _common(x0, x1, Fm)
-    _check_points("sampson_distance", "x0", x0)
-    _check_points("sampson_distance", "x1", x1)
-    _check_same_n("sampson_distance", x0, x1)
-    _check_mat("sampson_distance", "Fm", Fm)
-    Fn = _unit_frobenius(Fm)
-    x0h, x1h = to_homogeneous(x0), to_homogeneous(x1)
+    x0, x1, Fn, x0h, x1h = _epipolar_inputs("sampson_distance", x0, x1, Fm)
     Fx0 = x0h @ _mT(Fn)  # rows (F x0)^T, (*, N, 3)
     Ftx1 = x1h @ Fn  # rows (F^T x1)^T
     num = (x1h * Fx0).sum(-1) ** 2
@@ -260,13 +269,7 @@ def epipolar_line_projection(
     Returns:
         ``(x0_gt, x1_gt)``, each ``(*, N, 2)`` in the units of the inputs.
     """
-    x0, x1, Fm = _common(x0, x1, Fm)
-    _check_points("epipolar_line_projection", "x0", x0)
-    _check_points("epipolar_line_projection", "x1", x1)
-    _check_same_n("epipolar_line_projection", x0, x1)
-    _check_mat("epipolar_line_projection", "Fm", Fm)
-    Fn = _unit_frobenius(Fm)
-    x0h, x1h = to_homogeneous(x0), to_homogeneous(x1)
+    x0, x1, Fn, x0h, x1h = _epipolar_inputs("epipolar_line_projection", x0, x1, Fm)
     l1 = x0h @ _mT(Fn)  # (*, N, 3): F x0, lines in image j
     l0 = x1h @ Fn  # F^T x1, lines in image i
     r1 = (l1 * x1h).sum(-1) / (l1[..., 0] ** 2 + l1[..., 1] ** 2 + eps)

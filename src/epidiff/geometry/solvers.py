@@ -19,8 +19,8 @@ from ..errors import ConfigError
 from .epipolar import (
     Array,
     _check_mat,
+    _check_pair,
     _check_points,
-    _check_same_n,
     _common,
     _is_torch,
     _mT,
@@ -233,9 +233,7 @@ def weighted_eight_point(
         essential matrix projected to singular values ``(1, 1, 0)``. Same kind as ``x0``.
     """
     (x0, x1, w, K0, K1), dtype = _f64(x0, x1, w, K0, K1)
-    _check_points("weighted_eight_point", "x0", x0)
-    _check_points("weighted_eight_point", "x1", x1)
-    _check_same_n("weighted_eight_point", x0, x1)
+    _check_pair("weighted_eight_point", x0, x1)
     if x0.shape[-2] < 8:
         raise ConfigError(f"weighted_eight_point: needs N >= 8 correspondences, got N = {x0.shape[-2]}")
     if w is None:
@@ -348,9 +346,7 @@ def triangulate(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
     (P0, P1, x0, x1), dtype = _f64(P0, P1, x0, x1)
     _check_mat("triangulate", "P0", P0, 3, 4)
     _check_mat("triangulate", "P1", P1, 3, 4)
-    _check_points("triangulate", "x0", x0)
-    _check_points("triangulate", "x1", x1)
-    _check_same_n("triangulate", x0, x1)
+    _check_pair("triangulate", x0, x1)
     Xh = _triangulate_h(P0, P1, x0, x1)
     return _cast(Xh[..., :3] / Xh[..., 3:4], dtype)
 
@@ -376,9 +372,7 @@ def recover_pose(
     """
     (E, x0n, x1n), dtype = _f64(E, x0n, x1n)
     _check_mat("recover_pose", "E", E)
-    _check_points("recover_pose", "x0n", x0n)
-    _check_points("recover_pose", "x1n", x1n)
-    _check_same_n("recover_pose", x0n, x1n)
+    _check_pair("recover_pose", x0n, x1n, ("x0n", "x1n"))
     Rs, ts = decompose_essential(E)  # (*, 4, 3, 3), (*, 4, 3)
     tor = _is_torch(E)
     Rd, td = (Rs.detach(), ts.detach()) if tor else (Rs, ts)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Callable, Iterable, Iterator, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -25,6 +25,7 @@ __all__ = [
     "register_matcher",
     "make_matcher",
     "check_image",
+    "consecutive_pairs",
 ]
 
 
@@ -41,7 +42,7 @@ class Correspondences:
         desc1: optional ``(N, D)`` descriptors of the ``x1`` keypoints.
 
     Raises:
-        ValueError: a shape, a length or a value (non-finite coordinates) is not as described.
+        ConfigError: a shape, a length or a value (non-finite coordinates) is not as described.
     """
 
     x0: np.ndarray
@@ -54,16 +55,16 @@ class Correspondences:
         x0 = np.ascontiguousarray(self.x0, dtype=np.float64)
         x1 = np.ascontiguousarray(self.x1, dtype=np.float64)
         if x0.ndim != 2 or x0.shape[1] != 2:
-            raise ValueError(f"Correspondences.x0: expected shape (N, 2), got {x0.shape}")
+            raise ConfigError(f"Correspondences.x0: expected shape (N, 2), got {x0.shape}")
         if x1.shape != x0.shape:
-            raise ValueError(
+            raise ConfigError(
                 f"Correspondences.x1: expected shape {x0.shape} like x0, got {x1.shape}"
             )
         if not (np.isfinite(x0).all() and np.isfinite(x1).all()):
-            raise ValueError("Correspondences: x0 and x1 must be finite pixel coordinates")
+            raise ConfigError("Correspondences: x0 and x1 must be finite pixel coordinates")
         scores = np.ascontiguousarray(self.scores, dtype=np.float64).reshape(-1)
         if scores.shape != (len(x0),):
-            raise ValueError(
+            raise ConfigError(
                 f"Correspondences.scores: expected shape ({len(x0)},), got {np.shape(self.scores)}"
             )
         object.__setattr__(self, "x0", x0)
@@ -75,12 +76,12 @@ class Correspondences:
                 continue
             d = np.asarray(d)
             if d.ndim != 2 or d.shape[0] != len(x0):
-                raise ValueError(
+                raise ConfigError(
                     f"Correspondences.{name}: expected shape ({len(x0)}, D), got {d.shape}"
                 )
             object.__setattr__(self, name, d)
         if (self.desc0 is None) != (self.desc1 is None):
-            raise ValueError("Correspondences: give both desc0 and desc1 or neither")
+            raise ConfigError("Correspondences: give both desc0 and desc1 or neither")
 
     def __len__(self) -> int:
         return int(self.x0.shape[0])
@@ -97,14 +98,14 @@ class Correspondences:
         m = np.asarray(mask)
         if m.dtype == bool:
             if m.shape != (len(self),):
-                raise ValueError(f"subset: bool mask must have shape ({len(self)},), got {m.shape}")
+                raise ConfigError(f"subset: bool mask must have shape ({len(self)},), got {m.shape}")
         elif np.issubdtype(m.dtype, np.integer):
             if m.ndim != 1:
-                raise ValueError(f"subset: index array must be 1-D, got shape {m.shape}")
+                raise ConfigError(f"subset: index array must be 1-D, got shape {m.shape}")
             if m.size and (m.min() < -len(self) or m.max() >= len(self)):
-                raise ValueError(f"subset: index out of range for {len(self)} correspondences")
+                raise ConfigError(f"subset: index out of range for {len(self)} correspondences")
         else:
-            raise ValueError(f"subset: expected a bool mask or integer indices, got {m.dtype}")
+            raise ConfigError(f"subset: expected a bool mask or integer indices, got {m.dtype}")
         return Correspondences(
             x0=self.x0[m],
             x1=self.x1[m],
@@ -144,18 +145,42 @@ def check_image(img: np.ndarray, name: str = "img") -> np.ndarray:
     """Check a matcher input image and return it as an ``(H, W)`` or ``(H, W, 3)`` uint8 array.
 
     Raises:
-        ValueError: not uint8, or not of shape ``(H, W)`` / ``(H, W, 1)`` / ``(H, W, 3)``.
+        ConfigError: not uint8, or not of shape ``(H, W)`` / ``(H, W, 1)`` / ``(H, W, 3)``.
     """
     a = np.asarray(img)
     if a.dtype != np.uint8:
-        raise ValueError(f"{name}: expected a uint8 image, got dtype {a.dtype}")
+        raise ConfigError(f"{name}: expected a uint8 image, got dtype {a.dtype}")
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
-        raise ValueError(f"{name}: expected shape (H, W) grey or (H, W, 3) RGB, got {a.shape}")
+        raise ConfigError(f"{name}: expected shape (H, W) grey or (H, W, 3) RGB, got {a.shape}")
     if a.shape[0] < 2 or a.shape[1] < 2:
-        raise ValueError(f"{name}: image of shape {a.shape} is too small")
+        raise ConfigError(f"{name}: image of shape {a.shape} is too small")
     return a
+
+
+_F = TypeVar("_F")
+
+
+def consecutive_pairs(
+    images: Iterable[np.ndarray],
+    extract: Callable[[np.ndarray], _F],
+    match_features: Callable[[_F, _F], Correspondences],
+) -> Iterator[Correspondences]:
+    """Correspondences of the consecutive pairs ``(k-1, k)`` of an image sequence, each image described once.
+
+    The features ``extract(image k)`` serve as ``f1`` of pair ``(k-1, k)`` and as ``f0`` of pair
+    ``(k, k+1)``; images are consumed lazily (an iterator of loaded frames works).
+
+    Yields:
+        ``match_features(f_{k-1}, f_k)``, ``N - 1`` for ``N`` images.
+    """
+    prev: _F | None = None
+    for img in images:
+        cur = extract(img)
+        if prev is not None:
+            yield match_features(prev, cur)
+        prev = cur
 
 
 #: Registry of matcher factories by row-name part ("SIFT", ...). A factory is either a class with a

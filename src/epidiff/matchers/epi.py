@@ -28,7 +28,7 @@ from ..config import config_or_default, from_dict
 from ..data.resize import keypoints_to_original, resize_image_and_K
 from ..errors import CheckpointError, ConfigError
 from ..paths import resolve
-from .base import Correspondences, check_image, register_matcher
+from .base import Correspondences, check_image, consecutive_pairs, register_matcher
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
@@ -234,9 +234,4 @@ class SparseEpiMatcherRunner:
         Yields:
             One :class:`Correspondences` per consecutive pair, ``N - 1`` for ``N`` images.
         """
-        prev: EpiFeatures | None = None
-        for img in images:
-            cur = self.extract(img)
-            if prev is not None:
-                yield self.match_features(prev, cur)
-            prev = cur
+        return consecutive_pairs(images, self.extract, self.match_features)

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
-from .base import Correspondences, check_image, register_matcher
+from .base import Correspondences, check_image, consecutive_pairs, register_matcher
 from ..config import config_or_default
 
 __all__ = ["SiftConfig", "SiftFeatures", "SiftMatcher", "ratio_mutual_match"]
@@ -103,7 +103,7 @@ def ratio_mutual_match(
     d0 = np.ascontiguousarray(desc0, dtype=np.float32)
     d1 = np.ascontiguousarray(desc1, dtype=np.float32)
     if d0.ndim != 2 or d1.ndim != 2 or d0.shape[1] != d1.shape[1]:
-        raise ValueError(
+        raise ConfigError(
             f"ratio_mutual_match: expected (N0, D) and (N1, D) descriptors, got {d0.shape}, {d1.shape}"
         )
     n0, n1 = d0.shape[0], d1.shape[0]
@@ -212,9 +212,4 @@ class SiftMatcher:
         Yields:
             One :class:`Correspondences` per consecutive pair, ``N - 1`` for ``N`` images.
         """
-        prev: SiftFeatures | None = None
-        for img in images:
-            cur = self.detect(img)
-            if prev is not None:
-                yield self.match_features(prev, cur)
-            prev = cur
+        return consecutive_pairs(images, self.detect, self.match_features)

@@ -25,7 +25,7 @@ import torch
 
 from ..errors import CheckpointError, ConfigError
 from ..models.xfeat_trunk import xfeat_weights_file
-from .base import Correspondences, check_image, register_matcher
+from .base import Correspondences, check_image, consecutive_pairs, register_matcher
 from ..config import config_or_default
 
 __all__ = ["XFeatConfig", "XFeatFeatures", "XFeatMatcher", "xfeat_weights_path"]
@@ -140,9 +140,4 @@ class XFeatMatcher:
 
     def match_sequence(self, images: Iterable[np.ndarray]) -> Iterator[Correspondences]:
         """Correspondences of consecutive pairs ``(k-1, k)``; each frame is detected once."""
-        prev: XFeatFeatures | None = None
-        for img in images:
-            cur = self.extract(img)
-            if prev is not None:
-                yield self.match_features(prev, cur)
-            prev = cur
+        return consecutive_pairs(images, self.extract, self.match_features)
