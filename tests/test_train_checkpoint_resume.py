@@ -31,6 +31,8 @@ TRAIN = {"epochs": 3, "batch_size": 8, "lr": 0.01, "lr_schedule": "cosine", "wei
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    # tests/ on the path: `--import toy_crash` (the crashing toy task lives with the tests)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).parent), env.get("PYTHONPATH")) if p)
     return env
 
 
@@ -56,8 +58,8 @@ def test_sigkill_then_resume_equals_uninterrupted(trained, tmp_path, one_thread)
     params.write_text(yaml.safe_dump({"train": TRAIN, "task": TASK}))
     out = tmp_path / "run" / "toy.pt"
     proc = subprocess.run(
-        [sys.executable, "-m", "epidiff.train", "toy", "--params", str(params), "--no-progress",
-         "--set", f"train.ckpt_out={out}", "--set", "task.die_after_epoch=1"],
+        [sys.executable, "-m", "epidiff.train", "toy_crash", "--import", "toy_crash", "--params", str(params),
+         "--no-progress", "--set", f"train.ckpt_out={out}", "--set", "task.die_after_epoch=1"],
         env=_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     killed = load_checkpoint(out.with_name("toy.last.pt"))

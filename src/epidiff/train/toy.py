@@ -15,10 +15,7 @@ Run it from the command line::
 from __future__ import annotations
 
 import hashlib
-import os
-import signal
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,7 +25,7 @@ from torch.utils.data import Dataset, TensorDataset
 from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 
-from .trainer import TaskBase, register_task
+from .task_registry import TaskBase, register_task
 
 __all__ = ["ToyConfig", "ToyRegressionTask"]
 
@@ -46,9 +43,6 @@ class ToyConfig:
         noise: standard deviation of the additive target noise.
         dropout: dropout probability after the hidden layer (exercises the RNG in training).
         data_seed: seed of the data and of the true ``W, b``.
-        die_after_epoch: test hook, not a model parameter: once the checkpoint of this epoch is
-            written the process SIGKILLs itself at its next training step (a hard crash in the
-            middle of the following epoch). Not stored in checkpoints.
     """
 
     n_train: int = 64
@@ -59,7 +53,6 @@ class ToyConfig:
     noise: float = 0.05
     dropout: float = 0.0
     data_seed: int = 0
-    die_after_epoch: int | None = None
 
     def __post_init__(self) -> None:
         for f in ("n_train", "n_val", "dim_in", "dim_out", "hidden"):
@@ -70,8 +63,6 @@ class ToyConfig:
             raise ConfigError(f"ToyConfig.noise: expected a number >= 0, got {self.noise!r}")
         if not isinstance(self.dropout, (int, float)) or not 0 <= self.dropout < 1:
             raise ConfigError(f"ToyConfig.dropout: expected a number in [0, 1), got {self.dropout!r}")
-        if self.die_after_epoch is not None and (not isinstance(self.die_after_epoch, int) or self.die_after_epoch < 1):
-            raise ConfigError(f"ToyConfig.die_after_epoch: expected None or an integer >= 1, got {self.die_after_epoch!r}")
 
 
 class ToyRegressionTask(TaskBase):
@@ -81,7 +72,7 @@ class ToyRegressionTask(TaskBase):
 
     def __init__(self, params: dict[str, Any] | None = None) -> None:
         self.cfg = from_dict(ToyConfig, params)
-        self.params = {k: v for k, v in to_dict(self.cfg).items() if k != "die_after_epoch"}
+        self.params = to_dict(self.cfg)
         c = self.cfg
         rng = np.random.default_rng(c.data_seed)
         self.W = rng.normal(size=(c.dim_in, c.dim_out))
@@ -89,7 +80,6 @@ class ToyRegressionTask(TaskBase):
         self._x = {s: rng.normal(size=(n, c.dim_in)) for s, n in (("train", c.n_train), ("val", c.n_val))}
         self._y = {s: np.tanh(x) @ self.W + self.b + c.noise * rng.normal(size=(len(x), c.dim_out))
                    for s, x in self._x.items()}
-        self._armed = False
 
     def _dataset(self, split: str) -> Dataset:
         return TensorDataset(torch.from_numpy(self._x[split]).float(), torch.from_numpy(self._y[split]).float())
@@ -114,8 +104,6 @@ class ToyRegressionTask(TaskBase):
         Returns:
             ``total`` = ``mse`` (B,) mean squared error over outputs, and ``mae`` (B,).
         """
-        if self._armed and model.training:
-            os.kill(os.getpid(), signal.SIGKILL)
         x, y = batch
         err = model(x) - y
         mse = err.square().mean(dim=1)
@@ -128,11 +116,6 @@ class ToyRegressionTask(TaskBase):
             h.update(np.ascontiguousarray(self._x[s]).tobytes())
             h.update(np.ascontiguousarray(self._y[s]).tobytes())
         return {"kind": "synthetic regression y = tanh(x) W + b + noise", **self.params, "sha256": h.hexdigest()}
-
-    def on_epoch_end(self, epoch: int, last_path: Path) -> None:
-        """Arms the ``die_after_epoch`` crash once that epoch's checkpoint exists."""
-        if self.cfg.die_after_epoch == epoch:
-            self._armed = True
 
 
 @register_task("toy")
