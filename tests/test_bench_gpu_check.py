@@ -64,7 +64,7 @@ def test_paper_epoch_pairs_follow_the_pair_index():
 
 def test_steps_plan_gives_exactly_the_asked_steps():
     for steps, full in ((300, 148), (300, 1000), (7, 3), (2, 1), (300, 17)):
-        e, s = gpu_check._steps_plan(steps, full)
+        e, s = gpu_check.steps_plan(steps, full)
         assert e * s == steps and s <= full
 
 
