@@ -22,8 +22,9 @@ Loss (per pair, mean over the ``D`` iterations, each iteration supervised as in 
   exactly consistent with ``E_gt``), ``mean_i min(sqrt(d_S(x0_i, x1v_i; F_d)), gamma) / gamma``
   with ``d_S`` the pixel Sampson distance under ``F_d = K^-T E_d K^-1`` (``gamma = virt_clip_px``).
 
-The module also holds the pieces DSAC (:mod:`epidiff.models.dsac`) shares: the weight network
-with masked context normalisation, :func:`essential_distance`, :func:`pixel_sampson`.
+The pieces DSAC (:mod:`epidiff.models.dsac`) shares, the weight network with masked context
+normalisation, :func:`essential_distance` and :func:`pixel_sampson`, are
+:mod:`epidiff.models.baseline_parts`'s (importable from here too).
 Shapes: ``B`` pairs, ``N`` (padded) correspondences, ``mask (B, N)`` True for real ones.
 Precision: only the weight networks run under ``torch.autocast``; the solves, residuals and
 losses are float64 with autocast off (:func:`epidiff.geometry.precision.exact_geometry`).
@@ -31,33 +32,21 @@ losses are float64 with autocast off (:func:`epidiff.geometry.precision.exact_ge
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 
 from epidiff.errors import ConfigError
-from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from_essential, normalize_with_K
-from epidiff.geometry.epipolar import sampson_distance
+from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from_essential
 from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
-from epidiff.config import config_or_default
+
+from .baseline_parts import (PointSetModel, WeightNet, check_batch, check_pos_int, check_pos_num, essential_distance,
+                             masked_context_norm, pixel_sampson, point_features)
 
 __all__ = ["DFMConfig", "DeepFundamentalMatrix", "WeightNet", "masked_context_norm", "essential_distance",
            "pixel_sampson", "virtual_loss", "check_batch", "weighted_count"]
-
-
-def _pos_int(name: str, v: Any) -> None:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ConfigError(f"{name}: expected an integer >= 1, got {v!r}")
-
-
-def _pos_num(name: str, v: Any, zero_ok: bool = False) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if zero_ok else v > 0)
-    if not ok:
-        raise ConfigError(f"{name}: expected a number {'>=' if zero_ok else '>'} 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -94,110 +83,13 @@ class DFMConfig:
 
     def __post_init__(self) -> None:
         for f in ("iterations", "hidden", "blocks"):
-            _pos_int(f"DFMConfig.{f}", getattr(self, f))
+            check_pos_int(f"DFMConfig.{f}", getattr(self, f))
         for f in ("residual_scale_px2", "virt_clip_px", "inlier_px", "weight_floor"):
-            _pos_num(f"DFMConfig.{f}", getattr(self, f))
+            check_pos_num(f"DFMConfig.{f}", getattr(self, f))
         for f in ("e_weight", "virt_weight"):
-            _pos_num(f"DFMConfig.{f}", getattr(self, f), zero_ok=True)
+            check_pos_num(f"DFMConfig.{f}", getattr(self, f), zero_ok=True)
         if not isinstance(self.detach_residuals, bool):
             raise ConfigError(f"DFMConfig.detach_residuals: expected true or false, got {self.detach_residuals!r}")
-
-
-def masked_context_norm(h: torch.Tensor, mask: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
-    """Context normalisation (Yi et al. 2018): per pair and channel, zero mean / unit variance
-    over the valid points. ``h (B, N, C)``, ``mask (B, N)`` bool -> ``(B, N, C)``."""
-    m = mask[..., None].to(h.dtype)
-    n = m.sum(1, keepdim=True).clamp(min=1.0)
-    mu = (h * m).sum(1, keepdim=True) / n
-    var = (((h - mu) ** 2) * m).sum(1, keepdim=True) / n
-    return (h - mu) / torch.sqrt(var + eps)
-
-
-class _Block(nn.Module):
-    """``h + ReLU(CN(W2 ReLU(CN(W1 h))))`` on ``(B, N, C)``."""
-
-    def __init__(self, c: int) -> None:
-        super().__init__()
-        self.l1, self.l2 = nn.Linear(c, c), nn.Linear(c, c)
-
-    def forward(self, h: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        y = torch.relu(masked_context_norm(self.l1(h), mask))
-        return h + torch.relu(masked_context_norm(self.l2(y), mask))
-
-
-class WeightNet(nn.Module):
-    """PointNet-style per-correspondence network with context normalisation (global context).
-
-    Args:
-        in_dim: features per correspondence.
-        hidden: channels.
-        blocks: residual blocks.
-
-    ``forward(f (B, N, in_dim), mask (B, N)) -> logits (B, N)`` (float32; padded entries are
-    returned as ``-inf``-free finite numbers, callers mask them).
-    """
-
-    def __init__(self, in_dim: int, hidden: int, blocks: int) -> None:
-        super().__init__()
-        self.inp = nn.Linear(in_dim, hidden)
-        self.blocks = nn.ModuleList([_Block(hidden) for _ in range(blocks)])
-        self.out = nn.Linear(hidden, 1)
-
-    def forward(self, f: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        h = self.inp(f)
-        for b in self.blocks:
-            h = b(h, mask)
-        return self.out(h)[..., 0]
-
-
-def check_batch(fn: str, x0: Any, x1: Any, K: Any, mask: Any) -> None:
-    """Raise ConfigError unless ``x0, x1 (B, N, 2)``, ``K (B, 3, 3)``, ``mask (B, N)`` bool tensors."""
-    for name, v in (("x0", x0), ("x1", x1), ("K", K), ("mask", mask)):
-        if not isinstance(v, torch.Tensor):
-            raise ConfigError(f"{fn}: {name} must be a torch.Tensor, got {type(v).__name__}")
-    if x0.ndim != 3 or x0.shape[-1] != 2 or x1.shape != x0.shape:
-        raise ConfigError(f"{fn}: x0, x1 must both be (B, N, 2), got {tuple(x0.shape)} and {tuple(x1.shape)}")
-    if K.shape != (x0.shape[0], 3, 3):
-        raise ConfigError(f"{fn}: K must be (B, 3, 3) = {(x0.shape[0], 3, 3)}, got {tuple(K.shape)}")
-    if mask.shape != x0.shape[:2] or mask.dtype != torch.bool:
-        raise ConfigError(f"{fn}: mask must be a bool (B, N) = {tuple(x0.shape[:2])} tensor, got "
-                          f"{mask.dtype} {tuple(mask.shape)}")
-
-
-@exact_geometry()
-def point_features(x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Network input ``(B, N, 4)`` float32: both points in ``K^-1``-normalised coordinates."""
-    x0n = normalize_with_K(x0.double(), K.double())
-    x1n = normalize_with_K(x1.double(), K.double())
-    return torch.cat([x0n, x1n], -1).float()
-
-
-@exact_geometry()
-def pixel_sampson(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Sampson distance (px^2) of pixel correspondences under ``F = K^-T E K^-1``.
-
-    Args:
-        x0, x1: ``(*, N, 2)`` pixels (float64).
-        E: ``(*, 3, 3)`` essential matrices, ``x1n^T E x0n = 0``.
-        K: ``(*, 3, 3)`` intrinsics (both images).
-
-    Returns:
-        ``(*, N)`` float64.
-    """
-    Fm = fundamental_from_essential(E.double(), K.double())
-    return sampson_distance(x0.double(), x1.double(), Fm)
-
-
-@exact_geometry()
-def essential_distance(E: torch.Tensor, E_gt: torch.Tensor) -> torch.Tensor:
-    """``min(||E^ - G^||_F, ||E^ + G^||_F)`` of unit-Frobenius ``E^, G^``: ``(*, 3, 3) -> (*)``."""
-    def unit(M: torch.Tensor) -> torch.Tensor:
-        return M / M.flatten(-2).norm(dim=-1).clamp(min=1e-12)[..., None, None]
-
-    a, b = unit(E.double()), unit(E_gt.double())
-    dm = (a - b).flatten(-2).norm(dim=-1)
-    dp = (a + b).flatten(-2).norm(dim=-1)
-    return torch.minimum(dm, dp)
 
 
 @exact_geometry()
@@ -220,16 +112,17 @@ def weighted_count(w: torch.Tensor, floor: float) -> torch.Tensor:
     return (torch.isfinite(w) & (w >= floor)).sum(-1)
 
 
-class DeepFundamentalMatrix(nn.Module):
+class DeepFundamentalMatrix(PointSetModel):
     """D-iteration learned IRLS for the essential matrix (see the module docstring).
 
     Args:
         cfg: :class:`DFMConfig`.
     """
 
+    config_cls = DFMConfig
+
     def __init__(self, cfg: DFMConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = config_or_default(cfg, DFMConfig, "DeepFundamentalMatrix")
+        super().__init__(cfg)
         c = self.cfg
         # network 0: points only; networks 1..D-1: points + previous weight + log residual
         self.nets = nn.ModuleList([WeightNet(4 if d == 0 else 6, c.hidden, c.blocks) for d in range(c.iterations)])
@@ -247,10 +140,7 @@ class DeepFundamentalMatrix(nn.Module):
             weights in (0, 1) (0 on padding), ``residual (D, B, N)`` float64
             Sampson distances (px^2) under each iteration's E.
         """
-        check_batch("DeepFundamentalMatrix", x0, x1, K, mask)
-        if int(mask.sum(-1).min()) < 8:
-            raise ConfigError(f"DeepFundamentalMatrix: every pair needs >= 8 valid correspondences, got "
-                              f"{mask.sum(-1).tolist()}")
+        self.check_inputs(x0, x1, K, mask)
         x0, x1, K = x0.double(), x1.double(), K.double()
         feat = point_features(x0, x1, K)
         Es, ws, rs = [], [], []

@@ -2,7 +2,7 @@
 
 Per pair of ``N`` pixel correspondences:
 
-1. A learned per-correspondence network (:class:`epidiff.models.dfm.WeightNet` on the
+1. A learned per-correspondence network (:class:`epidiff.models.baseline_parts.WeightNet` on the
    ``K^-1``-normalised points, context normalisation for global context) gives weights
    ``w_i = sigmoid(l_i)``. They serve twice: as sampling probabilities
    ``q_i = (1 - u) w_i / sum w + u / N`` (``u = uniform_mix``, keeps every point reachable) and
@@ -25,7 +25,7 @@ Learned: the weight network (through the soft score, the refinement and the samp
     L = sum_h p_h d_E(E_h, E_gt) + refine_weight d_E(E_ref, E_gt) + sampling_grad_weight * S
 
 with ``d_E`` the sign-invariant distance of unit-Frobenius essential matrices
-(:func:`epidiff.models.dfm.essential_distance`; hypotheses carry no gradient, only ``p_h`` does)
+(:func:`epidiff.models.baseline_parts.essential_distance`; hypotheses carry no gradient, only ``p_h`` does)
 and ``S`` the score-function (REINFORCE) surrogate for the sampling distribution, as in NG-DSAC
 (Brachmann & Rother 2019): ``S = mean_h (d_h - mean d) log q(sample_h)`` with ``d_h`` detached,
 added value-neutrally (``S - S.detach()``), so the reported loss is the expected loss itself.
@@ -46,8 +46,8 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
-from .dfm import WeightNet, _pos_int, _pos_num, check_batch, essential_distance, pixel_sampson, point_features
-from ..config import config_or_default
+from .baseline_parts import (PointSetModel, WeightNet, check_pos_int, check_pos_num, essential_distance, pixel_sampson,
+                             point_features)
 
 __all__ = ["DSACConfig", "DSAC", "sample_minimal_sets"]
 
@@ -92,13 +92,13 @@ class DSACConfig:
 
     def __post_init__(self) -> None:
         for f in ("hypotheses", "hypotheses_eval", "hidden", "blocks"):
-            _pos_int(f"DSACConfig.{f}", getattr(self, f))
+            check_pos_int(f"DSACConfig.{f}", getattr(self, f))
         if not isinstance(self.refine_steps, int) or isinstance(self.refine_steps, bool) or self.refine_steps < 0:
             raise ConfigError(f"DSACConfig.refine_steps: expected an integer >= 0, got {self.refine_steps!r}")
         for f in ("inlier_px", "softness", "alpha_init", "min_soft_inliers"):
-            _pos_num(f"DSACConfig.{f}", getattr(self, f))
+            check_pos_num(f"DSACConfig.{f}", getattr(self, f))
         for f in ("refine_weight", "sampling_grad_weight"):
-            _pos_num(f"DSACConfig.{f}", getattr(self, f), zero_ok=True)
+            check_pos_num(f"DSACConfig.{f}", getattr(self, f), zero_ok=True)
         if not isinstance(self.uniform_mix, (int, float)) or not 0 <= self.uniform_mix <= 1:
             raise ConfigError(f"DSACConfig.uniform_mix: expected a number in [0, 1], got {self.uniform_mix!r}")
         if not isinstance(self.learn_alpha, bool):
@@ -131,16 +131,17 @@ def sample_minimal_sets(q: torch.Tensor, H: int, k: int = 8,
     return idx, log_q
 
 
-class DSAC(nn.Module):
+class DSAC(PointSetModel):
     """Differentiable RANSAC for the essential matrix (see the module docstring).
 
     Args:
         cfg: :class:`DSACConfig`.
     """
 
+    config_cls = DSACConfig
+
     def __init__(self, cfg: DSACConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = config_or_default(cfg, DSACConfig, "DSAC")
+        super().__init__(cfg)
         c = self.cfg
         self.net = WeightNet(4, c.hidden, c.blocks)
         la = torch.tensor(math.log(c.alpha_init), dtype=torch.float32)
@@ -171,10 +172,7 @@ class DSAC(nn.Module):
             ``E (B, 3, 3)`` final (refined) estimate, ``soft_inliers (B, N)`` memberships under
             ``E`` (0 on padding), all geometry float64.
         """
-        check_batch("DSAC", x0, x1, K, mask)
-        n_valid = mask.sum(-1)
-        if int(n_valid.min()) < 8:
-            raise ConfigError(f"DSAC: every pair needs >= 8 valid correspondences, got {n_valid.tolist()}")
+        self.check_inputs(x0, x1, K, mask)
         c = self.cfg
         H = hypotheses or (c.hypotheses if self.training else c.hypotheses_eval)
         if generator is None and not self.training:
