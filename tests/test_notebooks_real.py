@@ -22,18 +22,22 @@ PROFILE_DATA = ROOT.parent / "shared" / "data"  # the roots params/paper-mini na
 COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
 
 #: Keys that may differ between params/paper and params/paper-mini: sizes of the run...
-SIZE_KEYS = {"epochs", "epochs_baselines", "max_steps_per_epoch", "batch_size", "max_pairs", "max_val_pairs",
-             "precise_bn_pairs", "eval_pairs", "eval_frames", "n_frames", "check_pairs", "repeats",
-             "image_height", "image_width", "train_frames", "eval_first_frame", "first_frame",
-             "finetune_frames", "finetune_test_frames", "finetune_epochs",
+#: (a key of a `train:` / `task:` mapping is named by its dotted path, a list item by its index)
+SIZE_KEYS = {"epochs_baselines", "eval_pairs", "eval_frames", "n_frames", "check_pairs", "repeats",
+             "eval_first_frame", "first_frame", "finetune_frames", "finetune_test_frames",
+             "finetune_epochs",
+             "train.epochs", "train.max_steps_per_epoch", "train.batch_size", "task.max_pairs",
+             "task.max_val_pairs", "task.precise_bn_pairs", "task.image_hw", "task.frames",
+             "task.roots.0.frames",
              # top_k counts matches: it scales with the token grid of the image size (K / tokens is kept)
-             "top_k"}
+             "task.model.top_k"}
 #: ... where the data and the outputs are (roots, sequences, files) ...
-ROOT_KEYS = {"out_dir", "root", "train_root", "eval_root", "kitti_root", "tartanair_root", "finetune_root", "seq",
-             "train_seqs", "eval_seq", "env", "difficulty", "traj", "ckpt_out", "dsac_ckpt_out", "dfm_ckpt_out",
-             "finetune_ckpt_out", "matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "dfm_ckpt", "refiner_ckpt",
-             "match_cache",
-             "depth_cache", "table_out", "outputs_root", "figures_dir", "profile"}
+ROOT_KEYS = {"out_dir", "root", "eval_root", "kitti_root", "tartanair_root", "finetune_root", "seq",
+             "eval_seq", "env", "difficulty", "traj", "dsac_ckpt_out", "dfm_ckpt_out",
+             "finetune_ckpt_out", "matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "dfm_ckpt",
+             "depth_cache", "table_out", "outputs_root", "figures_dir", "profile",
+             "train.ckpt_out", "task.root", "task.roots.0.root", "task.roots.0.seqs", "task.matcher_ckpt",
+             "task.refiner_ckpt", "task.match_cache", "task.depth_cache"}
 #: ... and the device (CI has no GPU); nothing of the method.
 DEVICE_KEYS = {"device"}
 
@@ -42,9 +46,23 @@ def _profile(name: str, nb: str) -> dict:
     return yaml.safe_load((ROOT / "params" / name / f"{nb}.yaml").read_text()) or {}
 
 
+def _flat(values: dict, prefix: str = "") -> dict:
+    """A profile's values by dotted path: nested mappings and lists of mappings flattened."""
+    out = {}
+    for k, v in values.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{name}."))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            out.update(_flat({str(i): x for i, x in enumerate(v)}, f"{name}."))
+        else:
+            out[name] = v
+    return out
+
+
 @pytest.mark.parametrize("nb", [f"0{k}" for k in range(1, 8)])
 def test_paper_mini_differs_from_paper_only_in_sizes_roots_and_device(nb):
-    paper, mini = _profile("paper", nb), _profile("paper-mini", nb)
+    paper, mini = _flat(_profile("paper", nb)), _flat(_profile("paper-mini", nb))
     differ = {k for k in set(paper) | set(mini) if paper.get(k, "<unset>") != mini.get(k, "<unset>")}
     assert differ <= SIZE_KEYS | ROOT_KEYS | DEVICE_KEYS, sorted(differ - SIZE_KEYS - ROOT_KEYS - DEVICE_KEYS)
     assert paper.get("device") == "cuda" and mini.get("device") == "cpu"
@@ -52,11 +70,12 @@ def test_paper_mini_differs_from_paper_only_in_sizes_roots_and_device(nb):
 
 def test_paper_profile_trains_full_epochs_with_a_selecting_top_k():
     p02 = _profile("paper", "02")
-    assert p02["max_steps_per_epoch"] == 0  # 0: every training pair once per epoch
-    tokens = (p02["image_height"] // 24) * (p02["image_width"] // 32)
-    assert p02["top_k"] < tokens
+    assert p02["train"]["max_steps_per_epoch"] is None  # None: every training pair once per epoch
+    height, width = p02["task"]["image_hw"]
+    tokens = (height // 24) * (width // 32)
+    assert p02["task"]["model"]["top_k"] < tokens
     for nb in ("03", "04"):
-        assert _profile("paper", nb).get("max_steps_per_epoch", 0) == 0
+        assert _profile("paper", nb)["train"].get("max_steps_per_epoch") is None
 
 
 @pytest.mark.parametrize("profile", ["paper", "paper-mini"])

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import io
+import tokenize
 from pathlib import Path
 
 import nbformat
@@ -11,7 +13,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
-PROFILES = ("ci", "default", "paper")
+PROFILES = ("ci", "default", "paper", "paper-mini")
 COMMON = {"out_dir", "device", "seed"}
 
 
@@ -42,15 +44,33 @@ def test_notebook_committed_without_outputs(nb_path):
             assert "def " not in c.source and "class " not in c.source, f"{nb_path.name}: logic belongs in the library"
 
 
+def _keys_with_lines(node: ast.AST, prefix: str):
+    """(dotted name, line) of every key of a dict literal, nested dicts included."""
+    if isinstance(node, ast.Dict):
+        for k, v in zip(node.keys, node.values):
+            name = f"{prefix}.{ast.literal_eval(k)}"
+            yield name, k.lineno
+            yield from _keys_with_lines(v, name)
+
+
 @pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)
 def test_parameters_cell_and_common_contract(nb_path):
+    """Every parameter, and every key of a mapping parameter, has a comment on its line or on
+    the comment line(s) just above it."""
     params = parameters_of(nb_path)
     assert COMMON <= set(params), f"{nb_path.name}: missing {COMMON - set(params)}"
     nb = nbformat.read(nb_path, as_version=4)
     src = next(c.source for c in nb.cells if "parameters" in c.metadata.get("tags", []))
-    for line in src.splitlines()[1:]:
-        if line.strip():
-            assert "#" in line, f"{nb_path.name}: parameter line without a comment: {line!r}"
+    lines = src.splitlines()
+    commented = {tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(src).readline)
+                 if tok.type == tokenize.COMMENT}
+    items = []
+    for node in ast.parse(src).body:
+        items.append((node.targets[0].id, node.lineno))
+        items.extend(_keys_with_lines(node.value, node.targets[0].id))
+    for name, line in items:
+        above = line - 1 >= 1 and lines[line - 2].lstrip().startswith("#")
+        assert line in commented or above, f"{nb_path.name}: parameter {name} without a comment"
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -59,8 +79,26 @@ def test_params_files_name_only_defined_parameters(nb_path, profile):
     pfile = ROOT / "params" / profile / f"{nb_path.name[:2]}.yaml"
     assert pfile.is_file(), f"{pfile} missing"
     values = yaml.safe_load(pfile.read_text()) or {}
-    unknown = set(values) - set(parameters_of(nb_path))
+    defaults = parameters_of(nb_path)
+    unknown = set(values) - set(defaults)
     assert not unknown, f"{pfile}: names parameters the notebook does not define: {sorted(unknown)}"
+    # papermill assigns a mapping parameter whole: a profile that gives one gives all its keys
+    for name, value in values.items():
+        if isinstance(defaults[name], dict):
+            missing = _missing_keys(defaults[name], value, name)
+            assert not missing, f"{pfile}: {name} lacks {missing} (the notebook default is replaced whole)"
+
+
+def _missing_keys(default: dict, given: object, prefix: str) -> list[str]:
+    if not isinstance(given, dict):
+        return [prefix]
+    out = []
+    for k, v in default.items():
+        if k not in given:
+            out.append(f"{prefix}.{k}")
+        elif isinstance(v, dict):
+            out.extend(_missing_keys(v, given[k], f"{prefix}.{k}"))
+    return out
 
 
 @pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)

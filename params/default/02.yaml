@@ -11,31 +11,40 @@
 # score train: 2 short epochs (a few minutes on a 2-core CPU); the notebook defaults are the
 # paper's ResNet-34 trunk.
 out_dir: outputs/default/02_train_matcher
-epochs: 2
-batch_size: 2
-lr: 0.001
-grad_clip: 1.0
-train_root: data/rendered/kitti
-train_layout: kitti
-train_depth: auto
-max_baseline: 3
-val_fraction: 0.2
-max_val_pairs: 6
-precise_bn_pairs: 0
-image_height: 480
-image_width: 640
-tau: 0.2
-top_k: 512
-sinkhorn_iters: 50
-supervised_weight: 1.0
-ckpt_out: outputs/default/02_train_matcher/matcher.pt
-max_steps_per_epoch: 30
+train:
+  epochs: 2
+  batch_size: 2
+  lr: 0.001
+  weight_decay: 0.0
+  grad_clip: 1.0
+  num_workers: 0
+  ckpt_out: outputs/default/02_train_matcher/matcher.pt
+  resume: false
+  max_steps_per_epoch: 30
+  log_every: 1
+task:
+  roots:
+    - {layout: kitti, root: data/rendered/kitti, depth: auto}
+  image_hw: [480, 640]
+  max_baseline: 3
+  val_fraction: 0.2
+  max_pairs: null
+  max_val_pairs: 6
+  precise_bn_pairs: 0
+  resnet_weights: null
+  model:
+    tau: 0.2
+    top_k: 512
+    sinkhorn_iters: 50
+    dustbin: true
+    trunk: xfeat
+    xfeat_keypoints_per_cell: 8
+  loss:
+    mask_mode: auto
+    supervised_weight: 1.0
+    max_depth_m: 100.0
 eval_root: data/rendered/kitti
 eval_layout: kitti
 eval_seq: "10"
 eval_pairs: 10
 eval_baseline: 1
-dustbin: true
-max_depth_m: 100.0
-trunk: xfeat
-keypoints_per_cell: 8

@@ -1,14 +1,37 @@
+# default: the embedded demo on the rendering of notebook 01, the default Stage-1 and Stage-2
+# checkpoints.
 out_dir: outputs/default/04_train_graph_svd
-train_root: data/rendered
-train_layout: render
-matcher: Sparse Epi Matcher
-matcher_ckpt: outputs/default/02_train_matcher/matcher.pt
-ckpt_out: outputs/default/04_train_graph_svd/graph.pt
+train:
+  epochs: 4
+  batch_size: 8
+  lr: 0.001
+  ckpt_out: outputs/default/04_train_graph_svd/graph.pt
+  resume: false
+  max_steps_per_epoch: null
+task:
+  data: render
+  root: data/rendered
+  matcher: Sparse Epi Matcher
+  matcher_ckpt: outputs/default/02_train_matcher/matcher.pt
+  refiner_ckpt: outputs/default/03_train_ddpm/ddpm.pt
+  frames: null
+  max_baseline: 3
+  max_pairs: 400
+  match_cache: outputs/cache/matches
+  max_corr: 256
+  sigma_px: 0.5
+  outlier_ratio: 0.2
+  depth_cache: outputs/cache/sgbm
+  model:
+    n_hyp: 5
+    k_knn: 8
+    d_model: 64
+    n_layers: 2
+    w_align: 1.0
+    w_epi: 1.0
+    w_svd: 1.0
+epochs_baselines: 3
 dsac_ckpt_out: outputs/default/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt
 eval_root: data/rendered/kitti
 eval_seq: "10"
-refiner_ckpt: outputs/default/03_train_ddpm/ddpm.pt
-max_pairs: 400
-epochs: 4
-epochs_baselines: 3

@@ -1,32 +1,41 @@
 # paper-mini: params/paper/02.yaml on the real excerpts (sizes, roots, device changed).
 out_dir: outputs/paper-mini/02_train_matcher
-epochs: 1
-batch_size: 2
-lr: 0.0001
-train_root: ../shared/data/kitti_odometry_mini
-train_layout: kitti
-train_seqs: "06"
-train_depth: auto
-max_baseline: 3
-val_fraction: 0.12
-max_val_pairs: 2
-image_height: 240
-image_width: 320
-tau: 0.65
-top_k: 50  # half of the 10 x 10 tokens at 240x320, the ratio of the paper profile (200 of 400)
-sinkhorn_iters: 50
-dustbin: false
-mask_mode: auto
-supervised_weight: 0.0
-precise_bn_pairs: 2
-ckpt_out: outputs/paper-mini/02_train_matcher/matcher.pt
+device: cpu
+train:
+  epochs: 1
+  batch_size: 2
+  lr: 0.0001
+  weight_decay: 0.0
+  grad_clip: 1.0
+  num_workers: 0
+  ckpt_out: outputs/paper-mini/02_train_matcher/matcher.pt
+  resume: false
+  max_steps_per_epoch: 2
+  log_every: 1
+task:
+  roots:
+    - {layout: kitti, root: ../shared/data/kitti_odometry_mini, seqs: ["06"], frames: [0, 31],
+       depth: auto}
+  image_hw: [240, 320]
+  max_baseline: 3
+  val_fraction: 0.12
+  max_pairs: null
+  max_val_pairs: 2
+  precise_bn_pairs: 2
+  resnet_weights: null
+  model:
+    tau: 0.65
+    # half of the 10 x 10 tokens at 240x320, the ratio of the paper profile (200 of 400)
+    top_k: 50
+    sinkhorn_iters: 50
+    dustbin: false
+    trunk: resnet34
+  loss:
+    mask_mode: auto
+    supervised_weight: 0.0
+    max_depth_m: 100.0
 eval_root: ../shared/data/kitti_odometry_mini
 eval_layout: kitti
 eval_seq: "06"
 eval_pairs: 2
-max_depth_m: 100.0
-device: cpu
-max_steps_per_epoch: 2
-train_frames: "0:31"
 eval_first_frame: 31
-depth_cache: outputs/paper-mini/cache/sgbm

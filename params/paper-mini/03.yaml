@@ -1,19 +1,39 @@
 # paper-mini: params/paper/03.yaml on the real excerpts (sizes, roots, device changed).
 out_dir: outputs/paper-mini/03_train_ddpm
-epochs: 1
-train_root: ../shared/data/kitti_odometry_mini
-train_layout: kitti
-matcher: Sparse Epi Matcher
-matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
-max_pairs: 8
-ckpt_out: outputs/paper-mini/03_train_ddpm/ddpm.pt
+device: cpu
+train:
+  epochs: 1
+  batch_size: 4
+  lr: 0.0005
+  lr_schedule: cosine
+  ckpt_out: outputs/paper-mini/03_train_ddpm/ddpm.pt
+  resume: false
+  max_steps_per_epoch: 2
+task:
+  data: kitti
+  root: ../shared/data/kitti_odometry_mini
+  matcher: Sparse Epi Matcher
+  matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
+  frames: "0:31"
+  max_baseline: 3
+  max_pairs: 8
+  max_corr: 512
+  match_cache: outputs/paper-mini/cache/matches
+  sigma_px: 1.0
+  pos_shift: 5.0
+  model:
+    num_steps: 50
+    ddim_steps: 10
+    d_model: 128
+    n_layers: 4
+    w1: 0.1
+    w2: 1.0
+    w3: 1.0
+    target: half
+    prior: consensus
+    consensus_model: E
 eval_root: ../shared/data/kitti_odometry_mini
 eval_seq: "06"
-match_cache: outputs/paper-mini/cache/matches
-device: cpu
-max_steps_per_epoch: 2
-batch_size: 4
-train_frames: "0:31"
 eval_first_frame: 31
 eval_pairs: 2
 other_matchers: ""  # the refiner on other matchers' matches is our extra, not the paper's: none here

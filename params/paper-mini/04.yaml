@@ -1,25 +1,40 @@
 # paper-mini: params/paper/04.yaml on the real excerpts (sizes, roots, device changed).
 out_dir: outputs/paper-mini/04_train_graph_svd
-epochs: 1
+device: cpu
+train:
+  epochs: 1
+  batch_size: 4
+  lr: 0.001
+  ckpt_out: outputs/paper-mini/04_train_graph_svd/graph.pt
+  resume: false
+  max_steps_per_epoch: 2
+task:
+  data: kitti
+  root: ../shared/data/kitti_odometry_mini
+  matcher: Sparse Epi Matcher
+  matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
+  refiner_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
+  frames: "0:31"
+  max_baseline: 3
+  max_pairs: 8
+  match_cache: outputs/paper-mini/cache/matches
+  max_corr: 256
+  sigma_px: 0.5
+  outlier_ratio: 0.2
+  depth_cache: outputs/paper-mini/cache/sgbm
+  model:
+    n_hyp: 5
+    k_knn: 8
+    d_model: 64
+    n_layers: 2
+    w_align: 1.0
+    w_epi: 1.0
+    w_svd: 1.0
 epochs_baselines: 1
-train_root: ../shared/data/kitti_odometry_mini
-train_layout: kitti
-matcher: Sparse Epi Matcher
-matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
-max_pairs: 8
-n_hyp: 5
-ckpt_out: outputs/paper-mini/04_train_graph_svd/graph.pt
 dsac_ckpt_out: outputs/paper-mini/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper-mini/04_train_graph_svd/dfm.pt
 eval_root: ../shared/data/kitti_odometry_mini
 eval_seq: "06"
-refiner_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
-match_cache: outputs/paper-mini/cache/matches
-device: cpu
-max_steps_per_epoch: 2
-depth_cache: outputs/paper-mini/cache/sgbm
-batch_size: 4
-train_frames: "0:31"
 eval_first_frame: 31
 eval_frames: 3
 finetune_root: ../shared/data/tartanair_mini/P000

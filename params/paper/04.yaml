@@ -1,23 +1,40 @@
 # paper: 100 epochs on KITTI 00-08 (SGBM depth), M = 5 hypotheses, then the TartanAir fine-tune below.
 out_dir: outputs/paper/04_train_graph_svd
-epochs: 100
+device: cuda
+train:
+  epochs: 100
+  batch_size: 8
+  lr: 0.001
+  ckpt_out: outputs/paper/04_train_graph_svd/graph.pt
+  resume: false
+  max_steps_per_epoch: null
+task:
+  data: kitti
+  root: /data/kitti
+  matcher: Sparse Epi Matcher
+  matcher_ckpt: outputs/paper/02_train_matcher/matcher.pt
+  refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
+  frames: null
+  max_baseline: 3
+  max_pairs: 100000
+  match_cache: outputs/paper/cache/matches
+  max_corr: 256
+  sigma_px: 0.5
+  outlier_ratio: 0.2
+  depth_cache: outputs/paper/cache/sgbm
+  model:
+    n_hyp: 5
+    k_knn: 8
+    d_model: 64
+    n_layers: 2
+    w_align: 1.0
+    w_epi: 1.0
+    w_svd: 1.0
 epochs_baselines: 100
-train_root: /data/kitti
-train_layout: kitti
-matcher: Sparse Epi Matcher
-matcher_ckpt: outputs/paper/02_train_matcher/matcher.pt
-max_pairs: 100000
-n_hyp: 5
-ckpt_out: outputs/paper/04_train_graph_svd/graph.pt
 dsac_ckpt_out: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper/04_train_graph_svd/dfm.pt
 eval_root: /data/kitti
 eval_seq: "09"
-refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
-match_cache: outputs/paper/cache/matches
-device: cuda
-max_steps_per_epoch: 0
-depth_cache: outputs/paper/cache/sgbm
 # Stage-3 fine-tune on TartanAir Neighbourhood: about 250 frames after the 100 test frames of
 # Table II (notebook 06 evaluates frames 0-99); the paper gives no epoch count, 20 is ours.
 finetune_root: /data/tartanair/neighborhood/Easy/P000
