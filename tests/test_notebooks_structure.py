@@ -109,3 +109,20 @@ def test_every_code_cell_compiles(nb_path):
         if cell.cell_type == "code":
             src = "\n".join(line for line in cell.source.splitlines() if not line.lstrip().startswith(("%", "!")))
             compile(src, f"{nb_path.name} cell {k}", "exec")
+
+
+@pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_reads_like_the_paper(nb_path):
+    """Lines under 100 characters; every code cell follows a markdown cell with a section heading
+    and a sentence saying what the cell does."""
+    nb = nbformat.read(nb_path, as_version=4)
+    for k, cell in enumerate(nb.cells):
+        for line in cell.source.splitlines():
+            assert len(line) < 100, f"{nb_path.name} cell {k}: line of {len(line)} characters: {line!r}"
+        if cell.cell_type == "code":
+            before = nb.cells[k - 1] if k else None
+            assert before is not None and before.cell_type == "markdown", f"{nb_path.name} cell {k}"
+            text = before.source.splitlines()
+            assert text and text[0].startswith("#"), f"{nb_path.name} cell {k - 1}: no heading"
+            assert any(ln.strip() and not ln.startswith("#") for ln in text), (
+                f"{nb_path.name} cell {k - 1}: a heading without a sentence")
