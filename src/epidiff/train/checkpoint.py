@@ -35,6 +35,8 @@ from epidiff.errors import CheckpointError, ConfigError
 from epidiff.io.atomic import atomic_write
 from epidiff.models.registry import TRAIN_CHECKPOINT_FORMAT
 
+from .task_registry import make_task
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
@@ -234,8 +236,6 @@ def load_model_from_checkpoint(
             known ones), or its weights do not fit the model (the message lists missing /
             unexpected keys or the shape mismatch).
     """
-    from .trainer import make_task  # local import: trainer imports this module
-
     ckpt = load_checkpoint(path, map_location=map_location)
     params = dict(ckpt["task_params"])
     if task_factory is None or isinstance(task_factory, str):
