@@ -7,7 +7,7 @@ seq: "09"
 render_height: 376
 render_width: 1241
 render_frames_eval: 100
-render_frames_train: 60
+render_frames_train: 40
 render_frames_tartanair: 100
 noise_sigma: 2.0
 blur_px: 1.0

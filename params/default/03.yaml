@@ -1,10 +1,10 @@
 # default: the embedded demo on the rendering of notebook 01 and the default Stage-1 checkpoint.
 out_dir: outputs/default/03_train_ddpm
 train:
-  # With the XFeat-trunk Stage 1 a pair holds up to 512 matches (about 50 before): the denoiser
-  # trains on the best 128 by score (task max_corr), for 60 epochs (300 epochs over 512 took
-  # 29 s each on 2 cores).
-  epochs: 60
+  # With the XFeat-trunk Stage 1 a pair holds up to 512 matches: the denoiser trains on the
+  # best 128 by score (task max_corr), for 30 epochs (300 epochs over 512 took 29 s each on
+  # 2 cores).
+  epochs: 30
   batch_size: 8
   lr: 0.0005
   lr_schedule: cosine
@@ -25,7 +25,10 @@ task:
   pos_shift: 5.0
   model:
     num_steps: 50
-    ddim_steps: 10
+    # refinement, run on every pair by notebooks 04-06: 5 DDIM steps, the mean of 2 draws (an
+    # eighth of the cost of 10 steps and 8 draws)
+    ddim_steps: 5
+    refine_samples: 2
     d_model: 128
     n_layers: 4
     w1: 0.1
