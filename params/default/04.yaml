@@ -30,6 +30,9 @@ task:
     w_align: 1.0
     w_epi: 1.0
     w_svd: 1.0
+    # the pose of the selected hypothesis polished by 5 reweighted 8-point solves (Cauchy kernel on
+    # the Sampson distance; the paper's single solve is 0)
+    pose_irls_steps: 5
 epochs_baselines: 3
 dsac_ckpt_out: outputs/default/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt

@@ -37,13 +37,17 @@ class GraphSVDConfig:
     min_active: int = 8  #: fewer active correspondences: flagged failure (8-point minimum)
     min_flow_px: float = 0.3  #: median flow (px) below this: zero motion, flagged failure
     inlier_weight: float = 0.5  #: weight above which a correspondence is an inlier (pose, scale)
+    #: pose only (inference): reweighted 8-point steps polishing the selected hypothesis
+    #: (:func:`epidiff.models.graph_svd.solver.reweighted_essential`); 0, the paper's single solve
+    pose_irls_steps: int = 0
+    pose_irls_sigma_px: float = 1.0  #: width of the Cauchy kernel of those steps (px)
 
     def __post_init__(self) -> None:
         for f in ("d_model", "n_layers", "n_heads", "ffn_mult", "n_hyp", "n_iters", "min_active"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"GraphSVDConfig.{f}: expected an integer >= 1, got {v!r}")
-        for f in ("k_knn", "k_knn_2d"):
+        for f in ("k_knn", "k_knn_2d", "pose_irls_steps"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"GraphSVDConfig.{f}: expected an integer >= 0, got {v!r}")
@@ -51,7 +55,8 @@ class GraphSVDConfig:
             raise ConfigError(f"GraphSVDConfig: n_heads={self.n_heads} must divide d_model={self.d_model}")
         if self.epi_mode not in EPI_MODES:
             raise ConfigError(f"GraphSVDConfig.epi_mode: expected one of {EPI_MODES}, got {self.epi_mode!r}")
-        for f in ("sampson_clamp_px2", "label_threshold_px2", "select_temperature", "weight_floor"):
+        for f in ("sampson_clamp_px2", "label_threshold_px2", "select_temperature", "weight_floor",
+                  "pose_irls_sigma_px"):
             if not float(getattr(self, f)) > 0:
                 raise ConfigError(f"GraphSVDConfig.{f}: expected > 0, got {getattr(self, f)!r}")
         for f in ("w_align", "w_epi", "w_svd", "min_flow_px", "dropout"):

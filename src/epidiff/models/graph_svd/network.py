@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from ...errors import ConfigError
 from ...geometry.epipolar import normalize_with_K
 from .config import GraphSVDConfig
-from .solver import masked_median, selected_pose, weighted_svd_hypotheses
+from .solver import masked_median, reweighted_essential, selected_pose, weighted_svd_hypotheses
 
 __all__ = ["GraphDiffSVD", "N_FEATURES"]
 
@@ -138,7 +138,8 @@ class GraphDiffSVD(nn.Module):
         Returns:
             dict: ``passes`` (list per pass of ``logits (B, M, N)``, ``weights``, and the entries of
             :func:`weighted_svd_hypotheses`), the last pass's ``weights``, ``E_hyp``, ``score``,
-            ``prob``, ``best``, ``E (B, 3, 3)`` of the selected hypothesis and ``w_sel (B, N)`` its
+            ``prob``, ``best``, ``E (B, 3, 3)`` of the selected hypothesis (with pose: polished by
+            ``cfg.pose_irls_steps`` reweighted solves) and ``w_sel (B, N)`` its
             weights; with pose also ``R (B, 3, 3)``, unit ``t (B, 3)``, ``scale (B,)`` metres
             (NaN when undetermined), ``t_metric (B, 3)``, ``n_active``, ``n_front``,
             ``median_flow_px``, ``ok (B,)`` bool and ``fail (B,)`` int code (0 ok, 1 too few
@@ -181,6 +182,8 @@ class GraphDiffSVD(nn.Module):
         if with_pose is None:
             with_pose = not self.training
         if with_pose:
+            out["E"] = reweighted_essential(out["E"], x0, x1, K, out["w_sel"], mask, c.pose_irls_steps,
+                                            c.pose_irls_sigma_px, c.sampson_clamp_px2)
             out.update(selected_pose(c, out, x0, x1, x0n, x1n, P, valid, mask))
         return out
 

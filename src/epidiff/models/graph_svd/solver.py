@@ -26,7 +26,8 @@ from ...geometry.precision import exact_geometry
 from ...geometry.solvers import decompose_essential, triangulate, weighted_eight_point_torch
 from .config import GraphSVDConfig
 
-__all__ = ["weighted_svd_hypotheses", "metric_scale_torch", "masked_median", "selected_pose"]
+__all__ = ["weighted_svd_hypotheses", "reweighted_essential", "metric_scale_torch", "masked_median",
+           "selected_pose"]
 
 
 @exact_geometry()
@@ -72,6 +73,59 @@ def weighted_svd_hypotheses(
     score = (wbar[:, None] * s.clamp(max=clamp_px2)).sum(-1) / wbar.sum(-1).clamp_min(1e-30)[:, None]
     prob = torch.softmax(-torch.log(score + 1e-12) / temperature, dim=1)
     return {"E": E, "sampson": s, "score": score, "prob": prob, "best": score.argmin(1)}
+
+
+@exact_geometry()
+def reweighted_essential(E: Tensor, x0: Tensor, x1: Tensor, K: Tensor, w: Tensor, mask: Tensor, steps: int,
+                         sigma_px: float, clamp_px2: float) -> Tensor:
+    """The selected hypothesis polished by iteratively reweighted 8-point solves (float64).
+
+    Step k solves the weighted 8-point with ``w_i / ((1 + s_i / sigma^2) g_i)`` under the previous
+    iterate: a Cauchy kernel on the Sampson distance ``s_i = r_i^2 / g_i`` (px^2; ``r_i`` the
+    algebraic residual, ``g_i`` its squared gradient), the ``1 / g_i`` turning the algebraic error
+    that the 8-point minimises into the Sampson error (H&Z Sec. 11.4.3); of ``E`` and its ``steps``
+    iterates the one with the lowest score of :func:`weighted_svd_hypotheses` (``w``-weighted mean
+    truncated Sampson) is returned, so the polish never scores worse than the network's solve.
+
+    Args:
+        E: ``(B, 3, 3)`` essential matrices; x0, x1: ``(B, N, 2)`` pixels; K: ``(B, 3, 3)``.
+        w: ``(B, N)`` the selected hypothesis' weights; mask: ``(B, N)`` real correspondences.
+        steps: reweighting steps (0 returns ``E``); sigma_px: kernel width (px).
+        clamp_px2: truncation of the Sampson distances in the score.
+
+    Returns:
+        ``(B, 3, 3)`` essential matrices.
+    """
+    if steps == 0:
+        return E
+    dt = torch.float64
+    x0, x1, K, E = x0.to(dt), x1.to(dt), K.to(dt), E.to(dt)
+    wm = w.to(dt) * mask.to(dt)
+
+    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
+    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
+
+    def sampson(E_: Tensor) -> tuple[Tensor, Tensor]:
+        """Sampson distances (px^2) and the squared gradients of the algebraic residuals."""
+        Fm = fundamental_from_essential(E_, K)
+        Fx0, Ftx1 = h0 @ Fm.transpose(-1, -2), h1 @ Fm
+        g = (Fx0[..., :2] ** 2).sum(-1) + (Ftx1[..., :2] ** 2).sum(-1)
+        return (h1 * Fx0).sum(-1) ** 2 / g.clamp_min(1e-30), g
+
+    def score(s: Tensor) -> Tensor:
+        return (wm * s.clamp(max=clamp_px2)).sum(-1) / wm.sum(-1).clamp_min(1e-30)
+
+    best, (s, g) = E, sampson(E)
+    best_score = score(s)
+    for _ in range(steps):
+        wk = wm / ((1.0 + s / sigma_px**2) * g.clamp_min(1e-30))
+        E = weighted_eight_point_torch(x0, x1, wk / wk.amax(-1, keepdim=True).clamp_min(1e-300), K)
+        s, g = sampson(E)
+        sc = score(s)
+        better = (sc < best_score) & torch.isfinite(E).flatten(1).all(1)
+        best = torch.where(better[:, None, None], E, best)
+        best_score = torch.where(better, sc, best_score)
+    return best
 
 
 @exact_geometry()
