@@ -30,7 +30,7 @@ def test_quick_cpu_run_writes_every_stage_and_row(tmp_path, two_threads):
     assert set(res["stages"]) == set(gpu_check.STAGES) == set(res["projection"])
     for name, s in res["stages"].items():
         assert s["steps"] == gpu_check.QUICK["steps"], name
-        assert s["batch_size"] == int(gpu_check.stage_settings(gpu_check.STAGES[name][0])["batch_size"])
+        assert s["batch_size"] == int(gpu_check.stage_settings(gpu_check.STAGES[name][0])["train"]["batch_size"])
         for k in ("pairs_per_s", "s_per_step", "steady_pairs_per_s", "steady_s_per_step", "peak_rss_mb", "data_s"):
             assert _finite(s[k]) and s[k] > 0 or k == "data_s", (name, k, s[k])
         assert s["peak_gpu_mem_mb"] is None  # CPU run
@@ -56,10 +56,10 @@ def test_paper_epoch_pairs_follow_the_pair_index():
     s02 = gpu_check.stage_settings("02")
     p = gpu_check.paper_epoch_pairs("matcher", s02)
     n = sum(3 * f - 6 for f in gpu_check.KITTI_TRAIN_FRAMES.values())  # max_baseline 3: 3 n - 6 pairs
-    assert int(s02["max_baseline"]) == 3 and p["pairs"] == n
+    assert int(s02["task"]["max_baseline"]) == 3 and p["pairs"] == n
     held = p["val_sequences"]
     assert len(held) == 1 and p["train_pairs"] == n - (3 * gpu_check.KITTI_TRAIN_FRAMES[held[0]] - 6)
-    assert p["val_pairs"] == min(int(s02["max_val_pairs"]), 3 * gpu_check.KITTI_TRAIN_FRAMES[held[0]] - 6)
+    assert p["val_pairs"] == min(int(s02["task"]["max_val_pairs"]), 3 * gpu_check.KITTI_TRAIN_FRAMES[held[0]] - 6)
 
 
 def test_steps_plan_gives_exactly_the_asked_steps():

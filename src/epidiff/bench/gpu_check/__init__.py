@@ -9,11 +9,13 @@
 2. Trains the five stages for ``--steps`` optimisation steps each: Stage 1 ``"matcher"`` with
    the settings of notebook 02 under the paper profile (``params/paper/02.yaml``), Stage 2
    ``"ddpm"`` (03), Stage 3 ``"graph"``, ``"dsac"``, ``"dfm"`` (04). Every setting is read from
-   the paper profile, and what it does not set from the notebook's parameters cell; the check
-   changes only what the rendered data and the step budget need (roots, the number of matched
-   pairs, validation caps, epochs, checkpoint paths, the device; AMP on CUDA). Those changes are
-   listed per stage in ``results.json`` (``overrides``). Steps: ``E`` epochs of ``S`` steps with
-   ``E * S = --steps`` and ``S`` at most the steps of a full pass over the check's data.
+   the paper profile, and what it does not set from the notebook's parameters cell: each task is
+   built from the profile's ``task:`` mapping and its TrainConfig from ``train:``, as the notebook
+   builds them; the check changes only what the rendered data and the step budget need (roots,
+   the number of matched pairs, validation caps, epochs, checkpoint paths, the device; AMP on
+   CUDA). Those changes are listed per stage in ``results.json`` (``overrides``: ``device``, and
+   the changed keys of ``train`` and ``task`` at their place there). Steps: ``E`` epochs of ``S``
+   steps with ``E * S = --steps`` and ``S`` at most the steps of a full pass over the check's data.
    Recorded per stage: training pairs/s (the trainer's ``samples_per_s``, whole epochs), the
    steady pairs/s and seconds per step (wall clock between consecutive steps, first
    ``WARMUP_STEPS`` steps left out; on CUDA the device is synchronised at each step so that the
@@ -28,7 +30,8 @@
    tasks) divided by the steady pairs/s; plus validation: the paper's validation pairs times the
    measured seconds per validation pair (second batch of each validation on), and the measured
    rest of an epoch's end (precise BatchNorm, checkpoints; independent of the validation size);
-   and the hours of the paper's epochs (the profile's ``epochs``).
+   and the hours of the paper's epochs (the profile's ``train.epochs``; DSAC and DFM:
+   ``epochs_baselines``).
 
 Writes ``OUT/results.json`` and ``OUT/REPORT.md``. Nothing is hard-coded about timings: every
 number is measured in the run. ``--quick`` shrinks sizes for a CPU wiring run.
@@ -37,7 +40,7 @@ number is measured in the run. ``--quick`` shrinks sizes for a CPU wiring run.
 from .cli import DEFAULTS, QUICK, UsageError, main
 from .projection import KITTI_TRAIN_FRAMES, paper_epoch_pairs, project
 from .run import run_check
-from .settings import EVAL_SEQ, STAGES, WARMUP_STEPS, notebook_parameters, stage_settings, steps_plan
+from .settings import EVAL_SEQ, STAGES, WARMUP_STEPS, notebook_parameters, setting, stage_settings, steps_plan
 
 __all__ = ["KITTI_TRAIN_FRAMES", "STAGES", "main", "notebook_parameters", "paper_epoch_pairs", "run_check",
-           "stage_settings", "DEFAULTS", "EVAL_SEQ", "QUICK", "UsageError", "WARMUP_STEPS", "project", "steps_plan"]
+           "setting", "stage_settings", "DEFAULTS", "EVAL_SEQ", "QUICK", "UsageError", "WARMUP_STEPS", "project", "steps_plan"]

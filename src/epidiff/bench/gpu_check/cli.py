@@ -41,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help=f"optimisation steps per stage (default {DEFAULTS['steps']})")
     p.add_argument("--frames", type=int, default=None, help=f"frames of the evaluation sequence (default {DEFAULTS['frames']})")
     p.add_argument("--image-hw", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="image and network size (default: the paper profile's image_height image_width, 480 640)")
+                   help="image and network size (default: the paper profile's task image_hw, 480 640)")
     p.add_argument("--train-seqs", type=int, default=None,
                    help=f"rendered training sequences, 00 on (default {DEFAULTS['train_seqs']}; Stage 1 holds out whole sequences)")
     p.add_argument("--train-frames", type=int, default=None,
@@ -82,8 +82,7 @@ def _resolve_args(a: argparse.Namespace) -> dict[str, Any]:
     elif a.quick:
         hw = list(QUICK["image_hw"])
     else:
-        s02 = stage_settings("02")
-        hw = [int(s02["image_height"]), int(s02["image_width"])]
+        hw = [int(v) for v in stage_settings("02")["task"]["image_hw"]]
     from ...config import from_dict
     from ...models.matcher import SparseEpiMatcherConfig
 

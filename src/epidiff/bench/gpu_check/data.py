@@ -59,78 +59,57 @@ def render_data(out: Path, image_hw: Sequence[int], train_seqs: Sequence[str], t
 
 
 def matcher_task(s: dict, data: dict, image_hw: Sequence[int], val_pairs: int, work: Path) -> tuple[Any, dict]:
-    """Stage 1 task params as notebook 02 builds them, and the check's overrides."""
-    from ...train.pair_data import root_spec
+    """Stage 1 task as notebook 02 builds it from the profile's ``task``, and the check's overrides.
+
+    The rendered root replaces the profile's roots, with the settings of its first root (layout,
+    depth, frames); all training pairs (``max_pairs`` None), ``val_pairs`` validation pairs.
+    """
     from ...train.tasks import MatcherTask
 
-    over = {"train_root": data["root"], "train_seqs": ";".join(data["train_seqs"]), "max_pairs": 0,
-            "max_val_pairs": int(val_pairs), "image_height": int(image_hw[0]), "image_width": int(image_hw[1])}
-    s = {**s, **over}
-    roots = [root_spec(s["train_layout"], s["train_root"], s["train_seqs"], s["train_depth"],
-                       str(work / "sgbm"), frames=s["train_frames"])]
-    params = dict(
-        roots=roots, image_hw=[int(s["image_height"]), int(s["image_width"])], max_baseline=int(s["max_baseline"]),
-        val_fraction=float(s["val_fraction"]), split_seed=int(s["seed"]), max_pairs=int(s["max_pairs"]) or None,
-        max_val_pairs=int(s["max_val_pairs"]) or None, resnet_weights=s["resnet_weights"] or None,
-        precise_bn_pairs=int(s["precise_bn_pairs"]),
-        model=dict(tau=float(s["tau"]), top_k=int(s["top_k"]), sinkhorn_iters=int(s["sinkhorn_iters"]),
-                   dustbin=bool(s["dustbin"])),
-        loss=dict(mask_mode=s["mask_mode"], supervised_weight=float(s["supervised_weight"]),
-                  max_depth_m=float(s["max_depth_m"]) or float("inf")))
-    return MatcherTask(params), over
+    task = s["task"]
+    root = {**task["roots"][0], "root": data["root"], "seqs": list(data["train_seqs"])}
+    if root.get("depth") == "sgbm" or "depth_cache" in root:
+        root["depth_cache"] = str(work / "sgbm")
+    over = {"roots": [root], "image_hw": [int(v) for v in image_hw], "max_pairs": None,
+            "max_val_pairs": int(val_pairs)}
+    return MatcherTask({**task, **over, "split_seed": int(s["seed"])}), over
 
 
 def matched_data(s: dict, data_root: str, matcher_ckpt: str, device: str, pairs: int, min_corr: int | None,
                   work: Path) -> tuple[dict, dict]:
-    """Data fields of the matched-pair tasks as notebooks 03 / 04 build them, and the overrides.
+    """Parameters of the matched-pair tasks as notebooks 03 / 04 build them from the profile's
+    ``task`` (``device`` and ``data_seed`` filled in), and the check's overrides of that mapping.
 
-    The matching (and the DDPM refinement of Stage 3's data) runs on ``device``: through the
-    tasks' ``device`` field where :class:`MatchedPairsConfig` has one, else through the
-    matcher's ``matcher_params``.
+    The matching (and the DDPM refinement of Stage 3's data) runs on ``device``.
     """
-    import dataclasses
-
-    from ...train.tasks.matched_pairs import MatchedPairsConfig
-
-    over: dict[str, Any] = {"train_layout": "render", "train_root": data_root, "matcher_ckpt": matcher_ckpt,
+    task = s["task"]
+    over: dict[str, Any] = {"data": "render", "root": data_root,
+                            "matcher_ckpt": matcher_ckpt if task["matcher"] == "Sparse Epi Matcher" else None,
                             "max_pairs": int(pairs), "match_cache": str(work / "matches")}
-    s = {**s, **over}
-    learned = s["matcher"] == "Sparse Epi Matcher"
-    data = dict(data=s["train_layout"], root=s["train_root"], matcher=s["matcher"],
-                matcher_ckpt=s["matcher_ckpt"] if learned else None, frames=s["train_frames"] or None,
-                max_baseline=int(s["max_baseline"]), max_pairs=int(s["max_pairs"]), max_corr=int(s["max_corr"]),
-                match_cache=s["match_cache"], sigma_px=float(s["sigma_px"]), data_seed=int(s["seed"]))
-    extra: dict[str, Any] = {}
-    if "device" in {f.name for f in dataclasses.fields(MatchedPairsConfig)}:
-        extra["device"] = device
-    elif learned:
-        extra["matcher_params"] = {"device": device}
     if min_corr is not None:
-        extra["min_corr"] = int(min_corr)
-    data.update(extra)
-    return data, {**over, **extra}
+        over["min_corr"] = int(min_corr)
+    return {**task, **over, "device": device, "data_seed": int(s["seed"])}, over
 
 
-def ddpm_task(s: dict, data: dict) -> Any:
+def ddpm_task(params: dict) -> Any:
+    """Stage 2 task from the parameters of :func:`matched_data` (notebook 03)."""
     from ...train import make_task
 
-    return make_task("ddpm", dict(
-        data, pos_shift=float(s["pos_shift"]),
-        model=dict(num_steps=int(s["num_steps"]), ddim_steps=int(s["ddim_steps"]), d_model=int(s["d_model"]),
-                   n_layers=int(s["n_layers"]), w1=float(s["w_samp"]), w2=float(s["w_ddpm"]), w3=float(s["w_rec"]),
-                   target=s["target"], prior=s["prior"], consensus_model=s["consensus_model"])))
+    return make_task("ddpm", params)
 
 
-def stage3_task(name: str, s: dict, data: dict, refiner_ckpt: str, work: Path) -> tuple[Any, dict]:
+#: Keys of notebook 04's ``task`` that GraphDiffSVD alone takes; DSAC and DFM train on the
+#: others, with ``outlier_ratio`` as their ``outlier_fraction``.
+GRAPH_ONLY = ("refiner_ckpt", "depth_cache", "outlier_ratio", "model")
+
+
+def stage3_task(name: str, params: dict, refiner_ckpt: str, work: Path) -> tuple[Any, dict]:
+    """Stage 3 task ``name`` (graph, dsac, dfm) from the parameters of :func:`matched_data` as
+    notebook 04 builds it, and the check's further overrides of ``task``."""
     from ...train import make_task
 
     if name == "graph":
         over = {"refiner_ckpt": refiner_ckpt, "depth_cache": str(work / "sgbm")}
-        s = {**s, **over}
-        return make_task("graph", dict(
-            data, refiner_ckpt=s["refiner_ckpt"] or None, depth_cache=s["depth_cache"],
-            outlier_ratio=float(s["outlier_ratio"]),
-            model=dict(n_hyp=int(s["n_hyp"]), k_knn=int(s["k_knn"]), d_model=int(s["d_model"]),
-                       n_layers=int(s["n_layers"]), w_align=float(s["w_align"]), w_epi=float(s["w_epi"]),
-                       w_svd=float(s["w_svd"])))), over
-    return make_task(name, dict(data, outlier_fraction=float(s["outlier_ratio"]))), {}
+        return make_task("graph", {**params, **over}), over
+    base = {k: v for k, v in params.items() if k not in GRAPH_ONLY}
+    return make_task(name, {**base, "outlier_fraction": params["outlier_ratio"]}), {}

@@ -51,36 +51,30 @@ def run_check(out: Path, device: str, steps: int, frames: int, image_hw: Sequenc
     res["data"] = data
     ck = {n: ckdir / f"{n}.pt" for n in STAGES}
 
+    def stage(name: str, task: Any, s: dict, task_over: dict) -> None:
+        rec, train_over = train_stage(name, task, s, device, ck[name], steps, num_workers, plots)
+        res["stages"][name] = rec
+        res["overrides"][name] = {"device": device, "train": train_over, "task": task_over}
+        res["projection"][name] = project(name, rec, s, task.cfg)
+
     s02 = settings["02"]
     task, over = matcher_task(s02, data, image_hw, val_pairs, work)
-    res["overrides"]["matcher"] = over
-    res["stages"]["matcher"] = train_stage("matcher", task, s02, device, ck["matcher"], steps, num_workers, plots)
-    res["projection"]["matcher"] = project("matcher", res["stages"]["matcher"], s02, task.cfg)
+    stage("matcher", task, s02, over)
     del task
 
-    data_root = str(Path(data["root"]).parent)
+    data_root, matcher_ckpt = str(Path(data["root"]).parent), res["stages"]["matcher"]["checkpoint"]
     s03 = settings["03"]
-    md, over = matched_data(s03, data_root, res["stages"]["matcher"]["checkpoint"], device, pairs, min_corr, work)
-    task = ddpm_task(s03, md)
-    res["overrides"]["ddpm"] = over
-    res["stages"]["ddpm"] = train_stage("ddpm", task, s03, device, ck["ddpm"], steps, num_workers, plots)
-    res["projection"]["ddpm"] = project("ddpm", res["stages"]["ddpm"], s03, task.cfg)
+    params, over = matched_data(s03, data_root, matcher_ckpt, device, pairs, min_corr, work)
+    task = ddpm_task(params)
+    stage("ddpm", task, s03, over)
     del task
 
     s04 = settings["04"]
-    md, over = matched_data(s04, data_root, res["stages"]["matcher"]["checkpoint"], device, pairs, min_corr, work)
+    params, over = matched_data(s04, data_root, matcher_ckpt, device, pairs, min_corr, work)
     for name in ("graph", "dsac", "dfm"):
-        task, extra = stage3_task(name, s04, md, res["stages"]["ddpm"]["checkpoint"], work)
-        res["overrides"][name] = {**over, **extra}
-        res["stages"][name] = train_stage(name, task, s04, device, ck[name], steps, num_workers, plots)
-        res["projection"][name] = project(name, res["stages"][name], s04, task.cfg)
+        task, extra = stage3_task(name, params, res["stages"]["ddpm"]["checkpoint"], work)
+        stage(name, task, s04, {**over, **extra})
         del task
-    for name in STAGES:
-        res["overrides"][name].update(epochs=res["stages"][name]["epochs"],
-                                      max_steps_per_epoch=res["stages"][name]["steps_per_epoch"],
-                                      device=device, amp=res["stages"][name]["amp"])
-        if num_workers is not None:
-            res["overrides"][name]["num_workers"] = num_workers
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
 

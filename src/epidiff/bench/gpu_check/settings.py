@@ -1,4 +1,12 @@
-"""The check's stages and constants, the notebooks' parameters under a profile, and the steps plan."""
+"""The check's stages and constants, the notebooks' parameters under a profile, and the steps plan.
+
+The training notebooks 02-04 take two mappings beside their own keys (``out_dir``, ``device``,
+``seed``, ``eval_*``, ...): ``train`` (the :class:`~epidiff.train.TrainConfig` fields) and
+``task`` (the task's parameters, with nested ``model`` / ``loss`` / ``roots`` where the task has
+them), the ``train:`` and ``task:`` of ``python -m epidiff.train <task> --params p.yaml``. A
+profile gives each mapping whole, so :func:`stage_settings` replaces the notebook's mapping by
+the profile's; :func:`setting` reads one value by its dotted path (``"train.epochs"``).
+"""
 
 from __future__ import annotations
 
@@ -7,12 +15,12 @@ import json
 import math
 from typing import Any
 
-__all__ = ["STAGES", "EVAL_SEQ", "WARMUP_STEPS", "notebook_parameters", "stage_settings", "steps_plan"]
+__all__ = ["STAGES", "EVAL_SEQ", "WARMUP_STEPS", "notebook_parameters", "setting", "stage_settings", "steps_plan"]
 
 
-#: stage -> (notebook / profile number, paper-epochs parameter of that profile file).
-STAGES: dict[str, tuple[str, str]] = {"matcher": ("02", "epochs"), "ddpm": ("03", "epochs"),
-                                      "graph": ("04", "epochs"), "dsac": ("04", "epochs_baselines"),
+#: stage -> (notebook / profile number, dotted path of the paper-epochs value in that profile file).
+STAGES: dict[str, tuple[str, str]] = {"matcher": ("02", "train.epochs"), "ddpm": ("03", "train.epochs"),
+                                      "graph": ("04", "train.epochs"), "dsac": ("04", "epochs_baselines"),
                                       "dfm": ("04", "epochs_baselines")}
 EVAL_SEQ = "09"
 #: Training steps of each stage's first epoch left out of the steady rate.
@@ -39,13 +47,25 @@ def notebook_parameters(number: str) -> dict[str, Any]:
 
 
 def stage_settings(number: str, profile: str = "paper") -> dict[str, Any]:
-    """Notebook ``number``'s parameters under ``params/<profile>/<number>.yaml`` (profile wins)."""
+    """Notebook ``number``'s parameters under ``params/<profile>/<number>.yaml`` (profile wins).
+
+    A key the profile gives replaces the notebook's whole, as papermill assigns it: a profile's
+    ``train`` or ``task`` mapping is the stage's whole mapping.
+    """
     import yaml
 
     from ...paths import repo_root
 
     prof = yaml.safe_load((repo_root() / "params" / profile / f"{number}.yaml").read_text()) or {}
     return {**notebook_parameters(number), **prof}
+
+
+def setting(s: dict[str, Any], path: str) -> Any:
+    """The value at dotted ``path`` of settings ``s`` (``"train.epochs"``, ``"epochs_baselines"``)."""
+    node: Any = s
+    for name in path.split("."):
+        node = node[name]
+    return node
 
 
 def steps_plan(steps: int, full_pass: int) -> tuple[int, int]:

@@ -74,26 +74,24 @@ class StepLog:
         return torch.stack(self.losses).cpu().tolist() if self.losses else []
 
 
-def train_cfg(stage: str, s: dict, device: str, ckpt: Path, epochs: int, per_epoch: int, num_workers: int | None):
+def train_cfg(s: dict, device: str, ckpt: Path, epochs: int, per_epoch: int,
+              num_workers: int | None) -> tuple[Any, dict[str, Any]]:
+    """The stage's TrainConfig as its notebook builds it from the profile's ``train`` (``seed``
+    and ``device`` filled in), and the check's overrides of that mapping."""
     from ...config import from_dict
     from ...train import TrainConfig
 
-    d: dict[str, Any] = dict(epochs=int(epochs), batch_size=int(s["batch_size"]), lr=float(s["lr"]), seed=int(s["seed"]),
-                             device=device, ckpt_out=str(ckpt), resume=False, max_steps_per_epoch=int(per_epoch),
-                             amp=device.startswith("cuda"))
-    if stage == "matcher":
-        d.update(weight_decay=float(s["weight_decay"]), grad_clip=float(s["grad_clip"]) or None, log_every=1,
-                 num_workers=int(s["num_workers"]))
-    elif stage == "ddpm":
-        d.update(lr_schedule=s["lr_schedule"])
+    over: dict[str, Any] = {"epochs": int(epochs), "max_steps_per_epoch": int(per_epoch), "ckpt_out": str(ckpt),
+                            "resume": False, "amp": device.startswith("cuda")}
     if num_workers is not None:
-        d["num_workers"] = int(num_workers)
-    return from_dict(TrainConfig, d)
+        over["num_workers"] = int(num_workers)
+    return from_dict(TrainConfig, {**s["train"], "seed": int(s["seed"]), "device": device, **over}), over
 
 
 def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: int, num_workers: int | None,
-                 plots: Path) -> dict[str, Any]:
-    """Build the stage's data, train it for ``steps`` steps, measure it, plot its loss."""
+                plots: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Build the stage's data, train it for ``steps`` steps, measure it, plot its loss; returns the
+    measurements and the check's overrides of the profile's ``train`` (:func:`train_cfg`)."""
     import torch
 
     from ...train import train
@@ -101,9 +99,9 @@ def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: 
     t0 = time.perf_counter()
     n_train, n_val = len(task.train_dataset()), len(task.val_dataset())  # datasets built (and matched) once, here
     data_s = time.perf_counter() - t0
-    batch = int(s["batch_size"])
+    batch = int(s["train"]["batch_size"])
     epochs, per_epoch = steps_plan(steps, math.ceil(n_train / batch))
-    cfg = train_cfg(stage, s, device, ckpt, epochs, per_epoch, num_workers)
+    cfg, over = train_cfg(s, device, ckpt, epochs, per_epoch, num_workers)
     cuda = device.startswith("cuda")
     dev = torch.device(device)
     if cuda:
@@ -130,7 +128,7 @@ def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: 
     steady_s = float(np.mean(steady)) if steady else float("nan")
     losses = log.loss_values()
     plot = plot_loss(stage, losses, hist, per_epoch, plots / f"loss_{stage}")
-    return {
+    rec = {
         "task": stage, "profile": f"params/paper/{STAGES[stage][0]}.yaml", "batch_size": batch,
         "image_hw": list(getattr(getattr(task, "cfg", None), "image_hw", ())) or None,
         "steps": len(log.batches), "epochs": epochs, "steps_per_epoch": per_epoch, "train_pairs": n_train,
@@ -145,6 +143,7 @@ def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: 
         "train_wall_s": wall,
         "loss_per_step": losses, "history": hist, "checkpoint": str(res.best_path), "plot": str(plot),
     }
+    return rec, over
 
 
 def plot_loss(stage: str, losses: list[float], hist: list[dict], per_epoch: int, path: Path) -> Path:
