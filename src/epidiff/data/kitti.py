@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from epidiff.checks import is_int
-from epidiff.data.reading import first_poses, frame_count, numeric_rows, parse_numbers
+from epidiff.data.reading import first_poses, frame_count, numeric_rows, parse_numbers, pose_rows
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
 
@@ -113,14 +113,8 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: pose file not found (expected 12 numbers per line, row-major 3x4 T_w_c)")
-    rows = numeric_rows(path, 12, "12 (row-major 3x4 pose)")
-    if not rows:
-        raise DatasetError(f"{path}: no poses found (expected 12 numbers per line)")
-    M = np.stack(rows)
-    if not np.all(np.isfinite(M)):
-        bad = int(np.flatnonzero(~np.isfinite(M).all(axis=1))[0])
-        raise DatasetError(f"{path}: pose {bad} has non-finite values")
-    T = np.zeros((len(rows), 4, 4))
+    M = pose_rows(path, 12, "12 (row-major 3x4 pose)", "12 numbers per line")
+    T = np.zeros((len(M), 4, 4))
     T[:, :3, :] = M.reshape(-1, 3, 4)
     T[:, 3, 3] = 1.0
     R = T[:, :3, :3]

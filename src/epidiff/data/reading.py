@@ -1,4 +1,4 @@
-"""What the dataset readers share: numeric text rows, the pose count and the ``n_frames`` choice.
+"""What the dataset readers share: numeric text rows, pose rows, the pose count and the ``n_frames`` choice.
 
 Every message names the file (and the line) and what was expected; a malformed file raises
 :class:`epidiff.errors.DatasetError`, a bad ``n_frames`` :class:`epidiff.errors.ConfigError`.
@@ -13,7 +13,7 @@ import numpy as np
 from epidiff.checks import is_int
 from epidiff.errors import ConfigError, DatasetError
 
-__all__ = ["parse_numbers", "numeric_rows", "first_poses", "frame_count"]
+__all__ = ["parse_numbers", "numeric_rows", "pose_rows", "first_poses", "frame_count"]
 
 
 def _is_float(s: str) -> bool:
@@ -61,6 +61,25 @@ def numeric_rows(
             raise DatasetError(f"{path}: line {lineno} has {len(fields)} {noun}, expected {expected}")
         rows.append(parse_numbers(path, lineno, "", fields))
     return rows
+
+
+def pose_rows(path: Path, n_fields: int, expected: str, line_text: str) -> np.ndarray:
+    """The ``(N, n_fields)`` float64 rows of a pose file (one pose per line), all finite.
+
+    Args:
+        expected: what a line holds (see :func:`numeric_rows`).
+        line_text: the layout in the "no poses" message (e.g. ``"12 numbers per line"``).
+
+    Raises:
+        DatasetError: a malformed line, no poses, or a pose with non-finite values.
+    """
+    rows = numeric_rows(path, n_fields, expected)
+    if not rows:
+        raise DatasetError(f"{path}: no poses found (expected {line_text})")
+    M = np.asarray(rows, dtype=np.float64)
+    if not np.all(np.isfinite(M)):
+        raise DatasetError(f"{path}: pose {int(np.flatnonzero(~np.isfinite(M).all(axis=1))[0])} has non-finite values")
+    return M
 
 
 def first_poses(T_w_c: np.ndarray, n: int, pose_path: Path, image_dir: Path) -> np.ndarray:

@@ -36,7 +36,7 @@ import numpy as np
 
 from epidiff.checks import is_int
 from epidiff.data.depth import DepthProvider
-from epidiff.data.reading import first_poses, frame_count, numeric_rows
+from epidiff.data.reading import first_poses, frame_count, pose_rows
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.stereo import SGBMConfig
@@ -79,12 +79,7 @@ def read_tartanair_poses(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: pose file not found (expected 'tx ty tz qx qy qz qw' per line, NED)")
-    rows = numeric_rows(path, 7, "7 (tx ty tz qx qy qz qw)")
-    if not rows:
-        raise DatasetError(f"{path}: no poses found (expected 'tx ty tz qx qy qz qw' per line)")
-    ned = np.asarray(rows, dtype=np.float64)
-    if not np.all(np.isfinite(ned)):
-        raise DatasetError(f"{path}: pose {int(np.flatnonzero(~np.isfinite(ned).all(1))[0])} has non-finite values")
+    ned = pose_rows(path, 7, "7 (tx ty tz qx qy qz qw)", "'tx ty tz qx qy qz qw' per line")
     cam = ned[:, list(NED_TO_CAM_COLUMNS)]
     q = cam[:, 3:]
     norm = np.linalg.norm(q, axis=1)

@@ -13,6 +13,7 @@ Importing this package registers the four classic estimators in :data:`ESTIMATOR
 from .base import (
     ESTIMATORS,
     MIN_POINTS,
+    CheckedEstimator,
     Estimator,
     EstimatorResult,
     check_correspondences,
@@ -44,8 +45,9 @@ __all__ = [
     "check_correspondences",
     "precheck_motion",
     "checked_input",
+    "check_robust_params",
+    "CheckedEstimator",
     "EightPointConfig",
     "EightPointEstimator",
     "MIN_POINTS",
-    "check_robust_params",
 ]

@@ -2,8 +2,8 @@
 
 Every relative-pose estimator of the paper's Sec. III (:mod:`epidiff.estimators.opencv`,
 :mod:`~epidiff.estimators.magsac`, :mod:`~epidiff.estimators.eight_point` and the learned ones in
-:mod:`epidiff.estimators.learned`) checks its input with :func:`checked_input`, runs its own
-essential-matrix estimation and finishes with the SAME pose recovery, :func:`recover_pose_cv2`
+:mod:`epidiff.estimators.learned`) checks its input with :func:`checked_input` (most of them through
+:class:`CheckedEstimator`), runs its own essential-matrix estimation and finishes with the SAME pose recovery, :func:`recover_pose_cv2`
 (``cv2.recoverPose``: four-solution decomposition of E plus chirality on the estimator's
 inliers), so that the table rows differ only by the estimator.
 
@@ -29,19 +29,7 @@ from ..errors import ConfigError
 from ..geometry.epipolar import fundamental_from_essential, sampson_distance
 from ..registry import registrar
 
-__all__ = [
-    "EstimatorResult",
-    "Estimator",
-    "ESTIMATORS",
-    "register_estimator",
-    "make_estimator",
-    "recover_pose_cv2",
-    "check_correspondences",
-    "precheck_motion",
-    "checked_input",
-    "check_robust_params",
-    "MIN_POINTS",
-]
+# the public names are listed (and re-exported) by epidiff.estimators
 
 #: Points of the minimal five-point sample; fewer correspondences cannot define E.
 MIN_POINTS = 5
@@ -226,6 +214,36 @@ def recover_pose_cv2(
             n_in_front=best.n_in_front,
         )  # fmt: skip
     return best
+
+
+class CheckedEstimator:
+    """Base of the estimators whose :meth:`estimate` is :func:`checked_input` then :meth:`solve`.
+
+    Subclasses set ``name``, ``config_cls`` (a configuration with ``min_flow_px``), ``min_points``
+    and implement :meth:`solve`; ``cfg`` is their configuration, ``input_name`` prefixes the
+    messages of malformed input.
+    """
+
+    name = ""
+    min_points = MIN_POINTS
+    input_name = "estimate"
+    cfg: Any
+
+    def estimate(
+        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
+    ) -> EstimatorResult:
+        """See :class:`Estimator`: the checked input goes to :meth:`solve` unless no pose can be estimated."""
+        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px, self.min_points, self.input_name)
+        if failure is not None:
+            return failure
+        return self.solve(a, b, Km, image_size_hw)
+
+    def solve(
+        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None
+    ) -> EstimatorResult:
+        """The estimate from checked input: ``(N, 2)`` float64 pixels (``N >= min_points``, finite,
+        moving) and contiguous float64 ``K (3, 3)``."""
+        raise NotImplementedError
 
 
 def check_robust_params(

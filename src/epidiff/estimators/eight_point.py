@@ -11,7 +11,7 @@ import numpy as np
 
 from ..geometry.epipolar import normalize_with_K
 from ..geometry.solvers import recover_pose, weighted_eight_point
-from .base import EstimatorResult, checked_input, register_estimator
+from .base import CheckedEstimator, EstimatorResult, register_estimator
 
 __all__ = ["EightPointConfig", "EightPointEstimator"]
 
@@ -24,22 +24,21 @@ class EightPointConfig:
 
 
 @register_estimator("8-point")
-class EightPointEstimator:
+class EightPointEstimator(CheckedEstimator):
     """Unweighted Hartley-normalised 8-point on ALL correspondences (H&Z Alg. 11.1), then the
     chirality test: the non-robust reference that learned weighting must beat."""
 
     name = "8-point"
     config_cls: type = EightPointConfig
+    min_points = 8
+    input_name = "8-point"
 
     def __init__(self, cfg: EightPointConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else EightPointConfig()
 
-    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
-                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
-        """See :class:`~epidiff.estimators.base.Estimator`; every correspondence counts as an inlier."""
-        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px, min_points=8, name="8-point")
-        if failure is not None:
-            return failure
+    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
+              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+        """The 8-point on all correspondences, then the chirality test; every one counts as an inlier."""
         E = weighted_eight_point(a, b, None, Km, Km)
         if not np.all(np.isfinite(E)):
             return EstimatorResult.failure(len(a), "8-point: non-finite essential matrix")

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import config_or_default
 from ..errors import ConfigError, EpidiffError
-from .base import EstimatorResult, check_robust_params, checked_input, recover_pose_cv2, register_estimator
+from .base import CheckedEstimator, EstimatorResult, check_robust_params, recover_pose_cv2, register_estimator
 
 __all__ = ["MagsacConfig", "MagsacEstimator"]
 
@@ -58,7 +58,7 @@ class MagsacConfig:
 
 
 @register_estimator("MAGSAC")
-class MagsacEstimator:
+class MagsacEstimator(CheckedEstimator):
     """``pymagsac.findEssentialMatrix(use_magsac_plus_plus=False)`` + ``cv2.recoverPose``.
 
     pymagsac takes ``correspondences (N, 4) = [x0 | x1]`` in pixels of image i then j and
@@ -78,13 +78,10 @@ class MagsacEstimator:
             raise EpidiffError(f"MAGSAC needs the pymagsac package ({exc})") from exc
         self._pymagsac = pymagsac
 
-    def estimate(
-        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
     ) -> EstimatorResult:
-        """See :class:`~epidiff.estimators.base.Estimator`; ``image_size_hw`` defaults to ``(2 cy, 2 cx)``."""
-        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px)
-        if failure is not None:
-            return failure
+        """pymagsac then the shared pose recovery; ``image_size_hw`` defaults to ``(2 cy, 2 cx)``."""
         if image_size_hw is None:
             h, w = 2.0 * Km[1, 2], 2.0 * Km[0, 2]
         else:

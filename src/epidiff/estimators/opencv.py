@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ..config import config_or_default
-from .base import EstimatorResult, check_robust_params, checked_input, recover_pose_cv2, register_estimator
+from .base import CheckedEstimator, EstimatorResult, check_robust_params, recover_pose_cv2, register_estimator
 
 __all__ = ["RansacConfig", "MagsacPPConfig", "RansacEstimator", "MagsacPPEstimator"]
 
@@ -57,7 +57,7 @@ class MagsacPPConfig(_OpenCVEssentialConfig):
     """
 
 
-class _OpenCVEssential:
+class _OpenCVEssential(CheckedEstimator):
     """Shared body of the two ``cv2.findEssentialMat`` estimators."""
 
     name = ""
@@ -67,13 +67,10 @@ class _OpenCVEssential:
     def __init__(self, cfg: Any = None) -> None:
         self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
 
-    def estimate(
-        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
     ) -> EstimatorResult:
-        """See :class:`~epidiff.estimators.base.Estimator`; ``image_size_hw`` is unused by OpenCV."""
-        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px)
-        if failure is not None:
-            return failure
+        """``cv2.findEssentialMat`` then the shared pose recovery; ``image_size_hw`` is unused by OpenCV."""
         try:
             E, mask = cv2.findEssentialMat(
                 a, b, Km, method=self.method, prob=self.cfg.prob,

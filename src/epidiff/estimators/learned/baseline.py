@@ -17,7 +17,7 @@ from ...checks import is_number
 from ...config import config_or_default
 from ...errors import ConfigError
 from ...models.registry import load_model
-from ..base import EstimatorResult, recover_pose_cv2
+from ..base import CheckedEstimator, EstimatorResult, recover_pose_cv2
 
 __all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "load_baseline_model", "to_batch",
            "finish"]
@@ -83,16 +83,18 @@ class BaselineEstimatorConfig:
             raise ConfigError(f"{type(self).__name__}.min_flow_px: expected a number >= 0, got {self.min_flow_px!r}")
 
 
-class BaselineEstimator:
+class BaselineEstimator(CheckedEstimator):
     """Shared construction of a trained-baseline estimator: its configuration, network and device.
 
-    Subclasses set ``name``, ``config_cls``, ``model_name`` (the checkpoint's model) and may
-    return inference-only model overrides from :meth:`model_overrides`.
+    Subclasses set ``name``, ``config_cls``, ``model_name`` (the checkpoint's model), implement
+    :meth:`~epidiff.estimators.base.CheckedEstimator.solve` and may return inference-only model
+    overrides from :meth:`model_overrides`. Input checks use the 8-point minimum.
     """
 
     name = ""
     config_cls: type = BaselineEstimatorConfig
     model_name = ""
+    min_points = MIN_POINTS
 
     def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)

@@ -19,8 +19,8 @@ from epidiff.checks import is_number
 from epidiff.errors import ConfigError
 from epidiff.models.dfm import DeepFundamentalMatrix, weighted_count
 
-from ..base import EstimatorResult, checked_input, register_estimator
-from .baseline import MIN_POINTS, BaselineEstimator, BaselineEstimatorConfig, finish, to_batch
+from ..base import EstimatorResult, register_estimator
+from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish, to_batch
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -57,12 +57,10 @@ class DFMEstimator(BaselineEstimator):
         """The Sampson inlier threshold, when ``cfg.inlier_px`` is set."""
         return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
-    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
-                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
-        """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
-        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px, MIN_POINTS)
-        if failure is not None:
-            return failure
+    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
+              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+        """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
+        ``image_size_hw`` is unused."""
         try:
             with torch.no_grad():
                 out = self.model(*to_batch(a, b, Km, self.device))

@@ -23,8 +23,8 @@ from epidiff.checks import is_int
 from epidiff.errors import ConfigError
 from epidiff.models.dsac import DSAC
 
-from ..base import EstimatorResult, checked_input, register_estimator
-from .baseline import MIN_POINTS, BaselineEstimator, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
+from ..base import EstimatorResult, register_estimator
+from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
 
 __all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
 
@@ -68,12 +68,10 @@ class DSACEstimator(BaselineEstimator):
         """The checkpoint the model came from."""
         return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
 
-    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray,
-                 image_size_hw: tuple[int, int] | None = None) -> EstimatorResult:
-        """See :class:`epidiff.estimators.Estimator`; ``image_size_hw`` is unused."""
-        a, b, Km, failure = checked_input(x0, x1, K, self.cfg.min_flow_px, MIN_POINTS)
-        if failure is not None:
-            return failure
+    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
+              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+        """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
+        ``image_size_hw`` is unused."""
         try:
             with torch.no_grad():
                 g = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
