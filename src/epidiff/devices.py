@@ -1,4 +1,8 @@
-"""The one device switch: every notebook's ``device`` parameter, checked before any work."""
+"""The one device switch: every notebook's ``device`` parameter, checked before any work.
+
+:func:`check_device` also asks whether this machine can run the device; :func:`check_device_name`
+only whether torch reads the name (configurations built on one machine and run on another).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import torch
 
 from .errors import ConfigError
 
-__all__ = ["check_device"]
+__all__ = ["check_device", "check_device_name"]
 
 
 def check_device(device: object, name: str = "device") -> str:
@@ -36,3 +40,17 @@ def check_device(device: object, name: str = "device") -> str:
         raise ConfigError(f"{name}: {device!r} was asked for, but this machine has "
                           f"{torch.cuda.device_count()} CUDA device(s)")
     return str(dev)
+
+
+def check_device_name(device: object, name: str, str_only: bool = True) -> None:
+    """ConfigError naming ``name`` unless ``torch.device(device)`` reads ``device``; no availability check.
+
+    ``str_only``: refuse anything but a string first (else whatever ``torch.device`` takes passes,
+    e.g. a ``torch.device``).
+    """
+    if str_only and not isinstance(device, str):
+        raise ConfigError(f"{name}: expected a torch device string, got {device!r}")
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"{name}: {device!r} is not a torch device ({e})") from None

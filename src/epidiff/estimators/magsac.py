@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import require_at_least
 from ..config import config_or_default
 from ..errors import ConfigError, EpidiffError
 from .base import CheckedEstimator, EstimatorResult, check_robust_params, recover_pose_cv2, register_estimator
@@ -53,8 +54,7 @@ class MagsacConfig:
                 f"MagsacConfig.min_iters: expected in [1, max_iters={self.max_iters}], "
                 f"got {self.min_iters}"
             )
-        if self.partition_num < 1:
-            raise ConfigError(f"MagsacConfig.partition_num: expected >= 1, got {self.partition_num}")
+        require_at_least(self, ("partition_num",), "MagsacConfig.")
 
 
 @register_estimator("MAGSAC")

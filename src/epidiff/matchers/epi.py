@@ -26,6 +26,7 @@ import torch
 
 from ..config import config_or_default, from_dict
 from ..data.resize import keypoints_to_original, resize_image_and_K
+from ..devices import check_device_name
 from ..errors import CheckpointError, ConfigError
 from ..paths import resolve
 from .base import Correspondences, check_image, consecutive_pairs, register_matcher
@@ -68,10 +69,7 @@ class EpiMatcherConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.model, Mapping):
             raise ConfigError(f"EpiMatcherConfig.model: expected a mapping, got {type(self.model).__name__}")
-        try:
-            torch.device(self.device)
-        except (RuntimeError, TypeError) as exc:
-            raise ConfigError(f"EpiMatcherConfig.device: {self.device!r} is not a torch device ({exc})") from None
+        check_device_name(self.device, "EpiMatcherConfig.device", str_only=False)
 
 
 def _plain_config(cfg_dict: Any, path: Path) -> "SparseEpiMatcherConfig":

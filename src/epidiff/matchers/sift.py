@@ -17,6 +17,7 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
+from ..checks import require_at_least
 from ..errors import ConfigError
 from .base import Correspondences, check_image, consecutive_pairs, register_matcher
 from ..config import config_or_default
@@ -54,16 +55,10 @@ class SiftConfig:
     block_rows: int = 2048
 
     def __post_init__(self) -> None:
-        if self.n_features < 1:
-            raise ConfigError(f"SiftConfig.n_features: expected >= 1, got {self.n_features}")
+        require_at_least(self, ("n_features",), "SiftConfig.")
         if not 0.0 < self.ratio <= 1.0:
             raise ConfigError(f"SiftConfig.ratio: expected in (0, 1], got {self.ratio}")
-        if self.block_rows < 1:
-            raise ConfigError(f"SiftConfig.block_rows: expected >= 1, got {self.block_rows}")
-        if self.n_octave_layers < 1:
-            raise ConfigError(
-                f"SiftConfig.n_octave_layers: expected >= 1, got {self.n_octave_layers}"
-            )
+        require_at_least(self, ("block_rows", "n_octave_layers"), "SiftConfig.")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..checks import require_at_least
+from ..devices import check_device_name
 from ..errors import CheckpointError, ConfigError
 from ..models.xfeat_trunk import xfeat_weights_file
 from .base import Correspondences, check_image, consecutive_pairs, register_matcher
@@ -51,16 +53,12 @@ class XFeatConfig:
     return_descriptors: bool = False
 
     def __post_init__(self) -> None:
-        if self.top_k < 1:
-            raise ConfigError(f"XFeatConfig.top_k: expected >= 1, got {self.top_k}")
+        require_at_least(self, ("top_k",), "XFeatConfig.")
         if not 0.0 <= self.detection_threshold < 1.0:
             raise ConfigError(f"XFeatConfig.detection_threshold: expected in [0, 1), got {self.detection_threshold}")
         if not -1.0 <= self.min_cossim < 1.0:
             raise ConfigError(f"XFeatConfig.min_cossim: expected in [-1, 1), got {self.min_cossim}")
-        try:
-            torch.device(self.device)
-        except (RuntimeError, TypeError) as exc:
-            raise ConfigError(f"XFeatConfig.device: {self.device!r} is not a torch device ({exc})") from None
+        check_device_name(self.device, "XFeatConfig.device", str_only=False)
 
 
 @dataclass(frozen=True)

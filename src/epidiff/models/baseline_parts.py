@@ -10,12 +10,13 @@ are the residual and the pose error both use. Geometry is float64 with autocast 
 
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
+from epidiff.checks import check_int as check_pos_int
+from epidiff.checks import check_pos_num
 from epidiff.config import config_or_default
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
@@ -23,19 +24,6 @@ from epidiff.geometry.precision import exact_geometry
 
 __all__ = ["check_pos_int", "check_pos_num", "masked_context_norm", "WeightNet", "check_batch", "point_features",
            "pixel_sampson", "essential_distance", "PointSetModel"]
-
-
-def check_pos_int(name: str, v: Any) -> None:
-    """ConfigError naming ``name`` unless ``v`` is an integer >= 1 (not a bool)."""
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ConfigError(f"{name}: expected an integer >= 1, got {v!r}")
-
-
-def check_pos_num(name: str, v: Any, zero_ok: bool = False) -> None:
-    """ConfigError naming ``name`` unless ``v`` is a finite number > 0 (>= 0 with ``zero_ok``; not a bool)."""
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if zero_ok else v > 0)
-    if not ok:
-        raise ConfigError(f"{name}: expected a number {'>=' if zero_ok else '>'} 0, got {v!r}")
 
 
 def masked_context_norm(h: torch.Tensor, mask: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:

@@ -37,13 +37,14 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from epidiff.checks import require_ints, require_pos_nums
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from_essential
 from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
-from .baseline_parts import (PointSetModel, WeightNet, check_batch, check_pos_int, check_pos_num, essential_distance,
-                             masked_context_norm, pixel_sampson, point_features)
+from .baseline_parts import (PointSetModel, WeightNet, check_batch, essential_distance, masked_context_norm,
+                             pixel_sampson, point_features)
 
 __all__ = ["DFMConfig", "DeepFundamentalMatrix", "WeightNet", "masked_context_norm", "essential_distance",
            "pixel_sampson", "virtual_loss", "check_batch", "weighted_count"]
@@ -82,12 +83,9 @@ class DFMConfig:
     weight_floor: float = 1e-3
 
     def __post_init__(self) -> None:
-        for f in ("iterations", "hidden", "blocks"):
-            check_pos_int(f"DFMConfig.{f}", getattr(self, f))
-        for f in ("residual_scale_px2", "virt_clip_px", "inlier_px", "weight_floor"):
-            check_pos_num(f"DFMConfig.{f}", getattr(self, f))
-        for f in ("e_weight", "virt_weight"):
-            check_pos_num(f"DFMConfig.{f}", getattr(self, f), zero_ok=True)
+        require_ints(self, ("iterations", "hidden", "blocks"), "DFMConfig.")
+        require_pos_nums(self, ("residual_scale_px2", "virt_clip_px", "inlier_px", "weight_floor"), "DFMConfig.")
+        require_pos_nums(self, ("e_weight", "virt_weight"), "DFMConfig.", zero_ok=True)
         if not isinstance(self.detach_residuals, bool):
             raise ConfigError(f"DFMConfig.detach_residuals: expected true or false, got {self.detach_residuals!r}")
 

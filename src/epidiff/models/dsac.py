@@ -42,12 +42,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from epidiff.checks import check_int, require_ints, require_pos_nums
 from epidiff.errors import ConfigError
 from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
-from .baseline_parts import (PointSetModel, WeightNet, check_pos_int, check_pos_num, essential_distance, pixel_sampson,
-                             point_features)
+from .baseline_parts import PointSetModel, WeightNet, essential_distance, pixel_sampson, point_features
 
 __all__ = ["DSACConfig", "DSAC", "sample_minimal_sets"]
 
@@ -91,20 +91,15 @@ class DSACConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for f in ("hypotheses", "hypotheses_eval", "hidden", "blocks"):
-            check_pos_int(f"DSACConfig.{f}", getattr(self, f))
-        if not isinstance(self.refine_steps, int) or isinstance(self.refine_steps, bool) or self.refine_steps < 0:
-            raise ConfigError(f"DSACConfig.refine_steps: expected an integer >= 0, got {self.refine_steps!r}")
-        for f in ("inlier_px", "softness", "alpha_init", "min_soft_inliers"):
-            check_pos_num(f"DSACConfig.{f}", getattr(self, f))
-        for f in ("refine_weight", "sampling_grad_weight"):
-            check_pos_num(f"DSACConfig.{f}", getattr(self, f), zero_ok=True)
+        require_ints(self, ("hypotheses", "hypotheses_eval", "hidden", "blocks"), "DSACConfig.")
+        check_int("DSACConfig.refine_steps", self.refine_steps, minimum=0)
+        require_pos_nums(self, ("inlier_px", "softness", "alpha_init", "min_soft_inliers"), "DSACConfig.")
+        require_pos_nums(self, ("refine_weight", "sampling_grad_weight"), "DSACConfig.", zero_ok=True)
         if not isinstance(self.uniform_mix, (int, float)) or not 0 <= self.uniform_mix <= 1:
             raise ConfigError(f"DSACConfig.uniform_mix: expected a number in [0, 1], got {self.uniform_mix!r}")
         if not isinstance(self.learn_alpha, bool):
             raise ConfigError(f"DSACConfig.learn_alpha: expected true or false, got {self.learn_alpha!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ConfigError(f"DSACConfig.seed: expected an integer >= 0, got {self.seed!r}")
+        check_int("DSACConfig.seed", self.seed, minimum=0)
 
 
 def sample_minimal_sets(q: torch.Tensor, H: int, k: int = 8,

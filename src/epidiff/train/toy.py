@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, TensorDataset
 
+from epidiff.checks import require_ints
 from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 
@@ -55,10 +56,7 @@ class ToyConfig:
     data_seed: int = 0
 
     def __post_init__(self) -> None:
-        for f in ("n_train", "n_val", "dim_in", "dim_out", "hidden"):
-            v = getattr(self, f)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"ToyConfig.{f}: expected an integer >= 1, got {v!r}")
+        require_ints(self, ("n_train", "n_val", "dim_in", "dim_out", "hidden"), "ToyConfig.")
         if not isinstance(self.noise, (int, float)) or self.noise < 0:
             raise ConfigError(f"ToyConfig.noise: expected a number >= 0, got {self.noise!r}")
         if not isinstance(self.dropout, (int, float)) or not 0 <= self.dropout < 1:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from epidiff.checks import require_floats, require_ints
 from epidiff.errors import ConfigError
 
 __all__ = ["DDPMConfig", "TARGETS", "SCHEDULES", "PRIORS", "CONSENSUS_MODELS"]
@@ -97,24 +98,21 @@ class DDPMConfig:
     prior: str = "consensus"
 
     def __post_init__(self) -> None:
-        for f in ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"):
-            v = getattr(self, f)
-            _req(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f, "an integer >= 1", v)
+        require_ints(self, ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"),
+                     "DDPMConfig.")
         _req(self.schedule in SCHEDULES, "schedule", f"one of {SCHEDULES}", self.schedule)
         _req(0 < self.beta_start < self.beta_end < 1, "beta_start/beta_end", "0 < beta_start < beta_end < 1",
              (self.beta_start, self.beta_end))
         _req(self.d_model % self.n_heads == 0, "d_model", f"a multiple of n_heads={self.n_heads}", self.d_model)
         _req(0 <= self.dropout < 1, "dropout", "a number in [0, 1)", self.dropout)
-        for f in ("patch_size", "geo_threshold_px", "clip_sample"):
-            _req(float(getattr(self, f)) > 0, f, "a number > 0", getattr(self, f))
+        require_floats(self, ("patch_size", "geo_threshold_px", "clip_sample"), "DDPMConfig.")
         _req(self.descriptor in ("patch", "none"), "descriptor", "'patch' or 'none'", self.descriptor)
         _req(self.desc_patch % 2 == 1, "desc_patch", "an odd integer", self.desc_patch)
         _req(isinstance(self.geo_features, bool), "geo_features", "true or false", self.geo_features)
         _req(self.target in TARGETS, "target", f"one of {TARGETS}", self.target)
         _req(self.consensus_model in CONSENSUS_MODELS, "consensus_model", f"one of {CONSENSUS_MODELS}",
              self.consensus_model)
-        for f in ("w1", "w2", "w3"):
-            _req(float(getattr(self, f)) >= 0, f, "a weight >= 0", getattr(self, f))
+        require_floats(self, ("w1", "w2", "w3"), "DDPMConfig.", strict=False, expected="a weight >= 0")
         _req(self.samp_robust in ("log1p", "none"), "samp_robust", "'log1p' or 'none'", self.samp_robust)
         _req(0 <= float(self.ddim_eta) <= 1, "ddim_eta", "a number in [0, 1]", self.ddim_eta)
         _req(self.prior in PRIORS, "prior", f"one of {PRIORS}", self.prior)

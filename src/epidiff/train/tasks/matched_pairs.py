@@ -26,9 +26,10 @@ from pathlib import Path
 from typing import Any, Callable, ClassVar, Sequence, TypeVar
 
 import numpy as np
-import torch
 
+from epidiff.checks import require_ints
 from epidiff.data.ranges import apply_frame_range, parse_frame_range
+from epidiff.devices import check_device_name
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
 from epidiff.geometry.se3 import point_transform
@@ -122,19 +123,11 @@ class MatchedPairsConfig:
             raise ConfigError(f"{lab} refiner_ckpt: expected None or a checkpoint path, got {self.refiner_ckpt!r}")
         if self.match_cache is not None and (not isinstance(self.match_cache, str) or not self.match_cache):
             raise ConfigError(f"{lab} match_cache: expected None or a folder path, got {self.match_cache!r}")
-        if not isinstance(self.device, str):
-            raise ConfigError(f"{lab} device: expected a torch device string, got {self.device!r}")
-        try:
-            torch.device(self.device)
-        except (RuntimeError, TypeError) as e:
-            raise ConfigError(f"{lab} device: {self.device!r} is not a torch device ({e})") from None
+        check_device_name(self.device, f"{lab} device")
         r = parse_frame_range(self.frames, f"{lab} frames")
         object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
-        for f in ("max_baseline", "stride", "max_corr", "min_corr", "match_batch", "synthetic_pairs",
-                  "synthetic_points"):
-            v = getattr(self, f)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{lab} {f}: expected an integer >= 1, got {v!r}")
+        require_ints(self, ("max_baseline", "stride", "max_corr", "min_corr", "match_batch", "synthetic_pairs",
+                            "synthetic_points"), f"{lab} ")
         if self.min_corr < self.min_corr_floor:
             raise ConfigError(f"{lab} min_corr: expected >= {self.min_corr_floor}, got {self.min_corr}")
         if not 0 < self.val_fraction < 1:
