@@ -22,6 +22,7 @@ reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (P
 test: $(VENV)/.installed  ## the linters and the test suite (what CI runs)
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check src tests scripts
+	$(VENV)/bin/ruff format --check src tests scripts
 	$(PY) -m pytest -q
 
 lab: $(VENV)/.installed  ## JupyterLab on the project's environment

@@ -94,8 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="parallel processes")
     ap.add_argument("--profile", default="default", help="params/<profile>/05.yaml as the base")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "kitti_sequences")
-    ap.add_argument("-p", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
-                    help="parameter override (value parsed as YAML), like papermill's -p")
+    ap.add_argument(
+        "-p",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("NAME", "VALUE"),
+        help="parameter override (value parsed as YAML), like papermill's -p",
+    )
     args = ap.parse_args(argv)
     if args.workers < 1:
         raise ConfigError(f"--workers: expected an integer >= 1, got {args.workers}")
@@ -116,8 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| seq | method | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
     for s, rows in summary.items():
         for r in rows:
-            lines.append(f"| {s} | {r['method']} | " + " | ".join(
-                "-" if r[k] is None else (f"{r[k]:.4f}" if isinstance(r[k], float) else str(r[k])) for k in keys) + " |")
+            lines.append(
+                f"| {s} | {r['method']} | "
+                + " | ".join(
+                    "-" if r[k] is None else (f"{r[k]:.4f}" if isinstance(r[k], float) else str(r[k])) for k in keys
+                )
+                + " |"
+            )
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'summary.md'}")
     return 1 if failures else 0

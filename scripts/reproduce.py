@@ -66,16 +66,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[skip] {nb.name}: unchanged since its last run ({stamp})")
             continue
         upstream_changed = True  # later steps consume this one's outputs
-        for later in all_notebooks[all_notebooks.index(nb):]:  # a killed run must not leave stamps behind
+        for later in all_notebooks[all_notebooks.index(nb) :]:  # a killed run must not leave stamps behind
             (out / f"{later.stem}.done").unlink(missing_ok=True)
         t0 = time.perf_counter()
         print(f"[run ] {nb.name} with params/{args.profile}/{nb.name[:2]}.yaml", flush=True)
         try:
-            pm.execute_notebook(str(nb), str(out / nb.name), parameters=params, cwd=str(ROOT),
-                                progress_bar=False, log_output=False)
+            pm.execute_notebook(
+                str(nb), str(out / nb.name), parameters=params, cwd=str(ROOT), progress_bar=False, log_output=False
+            )
         except pm.PapermillExecutionError as exc:
-            print(f"[FAIL] {nb.name}, cell {exc.exec_count} (executed copy: {out / nb.name}):\n"
-                  f"       {exc.ename}: {exc.evalue}", file=sys.stderr)
+            print(
+                f"[FAIL] {nb.name}, cell {exc.exec_count} (executed copy: {out / nb.name}):\n"
+                f"       {exc.ename}: {exc.evalue}",
+                file=sys.stderr,
+            )
             return 1
         with atomic_write(stamp) as fh:
             fh.write(digest)

@@ -33,8 +33,9 @@ H, W = 480, 640
 
 
 # ----------------------------------------------------------------------------- synthetic data
-def _write_trajectory(dst: Path, Z: float = 3.7, n: int = 2, right: bool = True,
-                      depth_left: np.ndarray | None = None, seed: int = 0) -> Path:
+def _write_trajectory(
+    dst: Path, Z: float = 3.7, n: int = 2, right: bool = True, depth_left: np.ndarray | None = None, seed: int = 0
+) -> Path:
     """A TartanAir-layout trajectory of a textured fronto-parallel plane at depth ``Z`` m."""
     rng = np.random.default_rng(seed)
     d = TARTANAIR_K[0, 0] * TARTANAIR_BASELINE_M / Z
@@ -73,7 +74,7 @@ def _count_sgbm(monkeypatch) -> list[int]:
 
 # ----------------------------------------------------------------------------- depth cache
 CORRUPTIONS = {
-    "truncated": lambda p: p.write_bytes(p.read_bytes()[: 200]),
+    "truncated": lambda p: p.write_bytes(p.read_bytes()[:200]),
     "empty": lambda p: p.write_bytes(b""),
     "not npy": lambda p: p.write_text("not a numpy file"),
     "wrong shape": lambda p: np.save(p, np.zeros((4, 4), np.float32)),
@@ -270,7 +271,10 @@ def test_every_profile_passes_unchanged(nb, table):
     """The notebook defaults with each params/<profile>/NN.yaml pass, every value as it was."""
     import papermill as pm
 
-    defaults = {k: ast.literal_eval(v["default"]) for k, v in pm.inspect_notebook(str(ROOT / "notebooks" / f"{nb}.ipynb")).items()}
+    defaults = {
+        k: ast.literal_eval(v["default"])
+        for k, v in pm.inspect_notebook(str(ROOT / "notebooks" / f"{nb}.ipynb")).items()
+    }
     for pfile in sorted((ROOT / "params").glob(f"*/{nb[:2]}.yaml")):
         params = dict(defaults, **(yaml.safe_load(pfile.read_text()) or {}))
         out = check_eval_params(params, table=table, frames=1000)
@@ -309,15 +313,26 @@ def test_mistyped_row_lists_the_known_names(row, what):
         check_eval_params(table="II", methods=f"SIFT + RANSAC; {row}")
     msg = str(info.value)
     assert msg.startswith("methods: ") and repr(row) in msg and what in msg
-    for known in ("'SIFT'", "'Sparse Epi Matcher'", "'DDPM'", "'Consensus'", "'MAGSAC++'", "'GraphDiffSVD'",
-                  "'Sparse Epi Matcher + DDPM + GraphDiffSVD'", "'SIFT + MAGSAC++'"):
+    for known in (
+        "'SIFT'",
+        "'Sparse Epi Matcher'",
+        "'DDPM'",
+        "'Consensus'",
+        "'MAGSAC++'",
+        "'GraphDiffSVD'",
+        "'Sparse Epi Matcher + DDPM + GraphDiffSVD'",
+        "'SIFT + MAGSAC++'",
+    ):
         assert known in msg, known
 
 
 def test_known_rows_pass():
     rows = "Sparse Epi Matcher + DDPM + MAGSAC++; Deep Fundamental Matrix;XFeat + Consensus + RANSAC"
-    assert check_methods(rows, "I") == ["Sparse Epi Matcher + DDPM + MAGSAC++", "Deep Fundamental Matrix",
-                                        "XFeat + Consensus + RANSAC"]
+    assert check_methods(rows, "I") == [
+        "Sparse Epi Matcher + DDPM + MAGSAC++",
+        "Deep Fundamental Matrix",
+        "XFeat + Consensus + RANSAC",
+    ]
     assert check_methods(" ALL ", "II") == "all"
 
 
@@ -342,8 +357,10 @@ def test_opencv_essential_ignores_the_global_seed():
 
 # ----------------------------------------------------------------------------- checkpoints
 TINY = {
-    "sparse_epi_matcher": ("matcher", dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6,
-                                           sinkhorn_iters=20)),
+    "sparse_epi_matcher": (
+        "matcher",
+        dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20),
+    ),
     "ddpm": ("ddpm", dict(d_model=32, n_layers=1, n_heads=4, num_steps=20, ddim_steps=5, descriptor="none")),
     "graph_diff_svd": ("graph_svd", dict(d_model=32, n_layers=1, n_heads=4)),
     "dsac": ("dsac", dict(hypotheses=16, hidden=16, blocks=1)),
@@ -459,12 +476,23 @@ def test_eval_script_bad_input_is_one_line(capsys, tmp_path, argv, needles):
     assert not (tmp_path / "out").exists()  # nothing started
 
 
-@pytest.mark.parametrize("cmd, prog, needle", [
-    ([sys.executable, "-m", "epidiff.train", "toy", "--set", "lr=[1,"], "python -m epidiff.train", "not valid YAML"),
-    ([sys.executable, str(ROOT / "scripts" / "eval_kitti_sequences.py"), "--seqs", "09", "-p", "stride", "0"],
-     "scripts/eval_kitti_sequences.py", "stride: "),
-    ([sys.executable, "-m", "epidiff.bench", "--pairs", "x"], "python -m epidiff.bench", "--pairs"),
-], ids=["train", "eval_kitti_sequences", "bench"])
+@pytest.mark.parametrize(
+    "cmd, prog, needle",
+    [
+        (
+            [sys.executable, "-m", "epidiff.train", "toy", "--set", "lr=[1,"],
+            "python -m epidiff.train",
+            "not valid YAML",
+        ),
+        (
+            [sys.executable, str(ROOT / "scripts" / "eval_kitti_sequences.py"), "--seqs", "09", "-p", "stride", "0"],
+            "scripts/eval_kitti_sequences.py",
+            "stride: ",
+        ),
+        ([sys.executable, "-m", "epidiff.bench", "--pairs", "x"], "python -m epidiff.bench", "--pairs"),
+    ],
+    ids=["train", "eval_kitti_sequences", "bench"],
+)
 def test_commands_print_one_line_and_exit_2(tmp_path, cmd, prog, needle):
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     _one_line_error(proc.returncode, proc.stderr, prog, needle)

@@ -70,8 +70,13 @@ def test_steps_plan_gives_exactly_the_asked_steps():
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_cuda_without_cuda_is_one_line_exit_2(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "epidiff.bench.gpu_check", "--device", "cuda", "--out", str(tmp_path)],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "epidiff.bench.gpu_check", "--device", "cuda", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--device" in lines[0] and "Traceback" not in r.stderr, r.stderr

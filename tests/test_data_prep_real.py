@@ -17,9 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _run01(tmp_path: Path, **params) -> dict:
     out = tmp_path / "01"
-    pm.execute_notebook(str(ROOT / "notebooks" / "01_data_prep.ipynb"), str(tmp_path / "01.ipynb"), cwd=str(ROOT),
-                        parameters=dict(out_dir=str(out), depth_cache=str(tmp_path / "cache"), **params),
-                        progress_bar=False, kernel_name="python3")
+    pm.execute_notebook(
+        str(ROOT / "notebooks" / "01_data_prep.ipynb"),
+        str(tmp_path / "01.ipynb"),
+        cwd=str(ROOT),
+        parameters=dict(out_dir=str(out), depth_cache=str(tmp_path / "cache"), **params),
+        progress_bar=False,
+        kernel_name="python3",
+    )
     return json.loads((out / "metrics.json").read_text())
 
 

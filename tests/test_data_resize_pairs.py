@@ -94,11 +94,18 @@ class TestResize:
 
 
 def _brute_force(lengths, B, stride):
-    return [(s, i, j) for s, n in enumerate(lengths) for i in range(0, n, stride) for j in range(i + 1, min(i + B, n - 1) + 1)]
+    return [
+        (s, i, j)
+        for s, n in enumerate(lengths)
+        for i in range(0, n, stride)
+        for j in range(i + 1, min(i + B, n - 1) + 1)
+    ]
 
 
 class TestPairs:
-    @pytest.mark.parametrize(("lengths", "B", "stride"), [([5, 0, 3], 2, 1), ([10, 7], 3, 2), ([1, 4], 5, 1), ([20], 1, 3)])
+    @pytest.mark.parametrize(
+        ("lengths", "B", "stride"), [([5, 0, 3], 2, 1), ([10, 7], 3, 2), ([1, 4], 5, 1), ([20], 1, 3)]
+    )
     def test_matches_brute_force(self, lengths, B, stride) -> None:
         idx = build_pair_index(lengths, B, stride)
         assert idx.dtype == np.int64 and idx.shape[1] == 3

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 from epidiff.data.depth import depth_cache_dir
-from epidiff.data.tartanair import (TARTANAIR_BASELINE_M, TARTANAIR_K, load_tartanair_trajectory, read_tartanair_poses,
-                                    tartanair_depth)
+from epidiff.data.tartanair import (
+    TARTANAIR_BASELINE_M,
+    TARTANAIR_K,
+    load_tartanair_trajectory,
+    read_tartanair_poses,
+    tartanair_depth,
+)
 from epidiff.data.types import StereoSequence
 from epidiff.errors import ConfigError, DatasetError
 
@@ -158,7 +163,9 @@ class TestLayout:
             load_tartanair_trajectory(traj)
         (traj / "image_right").mkdir()
         for k in range(3):  # use the left images as stand-in right images
-            (traj / "image_right" / f"{k:06d}_right.png").symlink_to(tartanair_root / "image_left" / f"{k:06d}_left.png")
+            (traj / "image_right" / f"{k:06d}_right.png").symlink_to(
+                tartanair_root / "image_left" / f"{k:06d}_left.png"
+            )
         seq = load_tartanair_trajectory(traj)
         assert seq.depth_paths is None and seq.load_right(2, color=True).shape == (480, 640, 3)
         (traj / "image_right" / "000001_right.png").unlink()
@@ -223,9 +230,9 @@ class TestBadInputs:
             load_tartanair_trajectory(tartanair_root, n_frames=11)
 
 
-
-def stereo_trajectory(dst: Path, Z: float, n: int = 2, depth_left: np.ndarray | None = None,
-                      right: bool = True, seed: int = 0) -> Path:
+def stereo_trajectory(
+    dst: Path, Z: float, n: int = 2, depth_left: np.ndarray | None = None, right: bool = True, seed: int = 0
+) -> Path:
     """A TartanAir-layout trajectory of a textured fronto-parallel plane at depth ``Z`` (metres).
 
     The rig is TartanAir's (fx = 320 px, b = 0.25 m, rectified): a plane point at left column
@@ -245,10 +252,14 @@ def stereo_trajectory(dst: Path, Z: float, n: int = 2, depth_left: np.ndarray | 
     for f in folders:
         (dst / f).mkdir(parents=True)
     for k in range(n):
-        cv2.imwrite(str(dst / "image_left" / f"{k:06d}_left.png"), np.repeat(left[..., None], 3, 2).round().astype(np.uint8))
+        cv2.imwrite(
+            str(dst / "image_left" / f"{k:06d}_left.png"), np.repeat(left[..., None], 3, 2).round().astype(np.uint8)
+        )
         if right:
-            cv2.imwrite(str(dst / "image_right" / f"{k:06d}_right.png"),
-                        np.repeat(right_img[..., None], 3, 2).round().astype(np.uint8))
+            cv2.imwrite(
+                str(dst / "image_right" / f"{k:06d}_right.png"),
+                np.repeat(right_img[..., None], 3, 2).round().astype(np.uint8),
+            )
         if depth_left is not None:
             np.save(dst / "depth_left" / f"{k:06d}_left_depth.npy", depth_left.astype(np.float32))
     (dst / "pose_left.txt").write_text("".join(f"{0.1 * k} 0 0 0 0 0 1\n" for k in range(n)))  # NED: forward
@@ -290,9 +301,19 @@ class TestStereoDepth:
         with pytest.raises(DatasetError, match=str(traj) + r": neither image_right/ nor depth_left/"):
             load_tartanair_trajectory(traj)
         # a sequence object without either source (built by hand): the provider names both folders
-        bare = StereoSequence(name="tartanair/P000", root=traj, left_paths=sorted((traj / "image_left").iterdir()),
-                              right_paths=None, depth_paths=None, K=TARTANAIR_K, baseline_m=0.25, T_w_c=None,
-                              times=np.arange(2) / 10.0, image_size=(480, 640), layout="tartanair")
+        bare = StereoSequence(
+            name="tartanair/P000",
+            root=traj,
+            left_paths=sorted((traj / "image_left").iterdir()),
+            right_paths=None,
+            depth_paths=None,
+            K=TARTANAIR_K,
+            baseline_m=0.25,
+            T_w_c=None,
+            times=np.arange(2) / 10.0,
+            image_size=(480, 640),
+            layout="tartanair",
+        )
         with pytest.raises(DatasetError, match=str(traj) + r": no depth .*depth_left/.*image_right/"):
             tartanair_depth(bare)
         seq = load_tartanair_trajectory(stereo_trajectory(tmp_path / "P001", 3.7))

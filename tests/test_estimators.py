@@ -109,9 +109,7 @@ def test_estimators_differ_on_noisy_data():
         for b in NAMES:
             if a < b:
                 assert np.abs(Es[a] - Es[b]).max() > 1e-6, (a, b)
-                assert (results[a].inliers != results[b].inliers).any() or angle_deg(
-                    results[a].R, results[b].R
-                ) > 1e-6
+                assert (results[a].inliers != results[b].inliers).any() or angle_deg(results[a].R, results[b].R) > 1e-6
     assert all(angle_deg(r.R, R) < 1.0 for r in results.values())
 
 

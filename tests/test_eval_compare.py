@@ -18,8 +18,7 @@ def _rot(axis, deg):
 
 def _gt(n=9, seed=0):
     rng = np.random.default_rng(seed)
-    rel = [make_T(_rot(rng.normal(size=3), rng.uniform(0.5, 3)), rng.normal(size=3) + [0, 0, 1])
-           for _ in range(n - 1)]
+    rel = [make_T(_rot(rng.normal(size=3), rng.uniform(0.5, 3)), rng.normal(size=3) + [0, 0, 1]) for _ in range(n - 1)]
     return accumulate_trajectory(np.stack(rel)) @ make_T(_rot([1, 2, 3], 20), [5, -1, 2])  # any origin
 
 
@@ -35,8 +34,19 @@ def _row(name, T_gt, ok, seed):
             continue
         T_est = T_true @ make_T(_rot(rng.normal(size=3), rng.uniform(0.1, 2)), 0.2 * rng.normal(size=3))
         P_est, P_true = invert_T(T_est), invert_T(T_true)
-        pairs.append(PairRecord(k, k + 1, True, "ok", 30, 25, rre_deg=float(rre_deg(P_est[:3, :3], P_true[:3, :3])),
-                                rte_m=float(rte_m(P_est[:3, 3], P_true[:3, 3])), T_i_j=T_est))
+        pairs.append(
+            PairRecord(
+                k,
+                k + 1,
+                True,
+                "ok",
+                30,
+                25,
+                rre_deg=float(rre_deg(P_est[:3, :3], P_true[:3, :3])),
+                rte_m=float(rte_m(P_est[:3, 3], P_true[:3, 3])),
+                T_i_j=T_est,
+            )
+        )
     r = RowResult(parse_method(name), pairs)
     r.T_w_c = accumulate_trajectory(_relative_poses(pairs))
     r.row = {"ATE_m": 1.0 + seed}
@@ -83,7 +93,9 @@ def test_refiner_effect_on_own_common_and_all_pairs():
         assert rec[f"{key}_{unit}"] == pytest.approx([vb[np.array(ok_b)].mean(), vr[np.array(ok_r)].mean()])
         assert rec[f"{key}_common_{unit}"] == pytest.approx([vb[both].mean(), vr[both].mean()])
     gt0 = invert_T(T_gt[0]) @ T_gt
-    assert rec["RRE_all_deg"] == pytest.approx([trajectory_relative_errors(gt0, r.T_w_c)[0].mean() for r in (base, ref)])
+    assert rec["RRE_all_deg"] == pytest.approx(
+        [trajectory_relative_errors(gt0, r.T_w_c)[0].mean() for r in (base, ref)]
+    )
     assert rec["ATE_m"] == [2.0, 3.0]
     md = refiner_effect_markdown([rec])
     assert "| RANSAC | 4 -> 2 |" in md and "3 / 8" in md
@@ -151,9 +163,19 @@ def test_pipeline_redraws_only_the_estimators_that_cannot_be_seeded():
 
     T_gt = _gt(n=5, seed=2)
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    seq = type("Seq", (), {"T_w_c": T_gt, "K": K, "name": "fake", "root": "fake", "__len__": lambda s: 5,
-                           "load_left": lambda s, k: np.zeros((8, 8), np.uint8),
-                           "T_i_j": lambda s, i, j: invert_T(T_gt[i]) @ T_gt[j]})()
+    seq = type(
+        "Seq",
+        (),
+        {
+            "T_w_c": T_gt,
+            "K": K,
+            "name": "fake",
+            "root": "fake",
+            "__len__": lambda s: 5,
+            "load_left": lambda s, k: np.zeros((8, 8), np.uint8),
+            "T_i_j": lambda s, i, j: invert_T(T_gt[i]) @ T_gt[j],
+        },
+    )()
     rng = np.random.default_rng(0)
     x = rng.uniform(50, 400, (20, 2))
 
@@ -168,13 +190,26 @@ def test_pipeline_redraws_only_the_estimators_that_cannot_be_seeded():
         def estimate(self, x0, x1, K):
             self.calls += 1
             self.seen.append(x0.copy())
-            return EstimatorResult(E=np.eye(3), R=_rot([0, 1, 0], self.calls), t=np.array([0, 0, 1.0]),
-                                   inliers=np.ones(len(x0), bool), ok=True, status="ok")
+            return EstimatorResult(
+                E=np.eye(3),
+                R=_rot([0, 1, 0], self.calls),
+                t=np.array([0, 0, 1.0]),
+                inliers=np.ones(len(x0), bool),
+                ok=True,
+                status="ok",
+            )
 
     ests = {"MAGSAC": Est(False), "RANSAC": Est(True)}
     rows = ["SIFT + MAGSAC", "SIFT + RANSAC"]
-    res = evaluate_sequence(seq, rows, lambda n: Matcher(), lambda n: None, ests.__getitem__, None,
-                            EvalConfig(scale="oracle", repeats=3, progress=False))
+    res = evaluate_sequence(
+        seq,
+        rows,
+        lambda n: Matcher(),
+        lambda n: None,
+        ests.__getitem__,
+        None,
+        EvalConfig(scale="oracle", repeats=3, progress=False),
+    )
     assert ests["MAGSAC"].calls == 3 * 4 and ests["RANSAC"].calls == 4
     assert all(np.array_equal(s, x) for s in ests["MAGSAC"].seen)
     assert len(res[0].reruns) == 2 and all(len(r) == 4 for r in res[0].reruns) and res[1].reruns == []

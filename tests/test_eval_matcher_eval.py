@@ -43,9 +43,12 @@ class _DepthMatcher:
 def test_exact_matches_score_zero_and_far_fraction_counts_sky(seq):
     pairs = consecutive_pairs(seq, 1, 1)
     assert pairs == [(0, 1)]
-    res = evaluate_matchers([(seq, pairs, seq.load_depth)],
-                            {"all": _DepthMatcher(seq, "all"), "sky": _DepthMatcher(seq, "sky_only")},
-                            progress=False, warmup=False)
+    res = evaluate_matchers(
+        [(seq, pairs, seq.load_depth)],
+        {"all": _DepthMatcher(seq, "all"), "sky": _DepthMatcher(seq, "sky_only")},
+        progress=False,
+        warmup=False,
+    )
     for name in ("all", "sky"):
         r = res[name]
         assert r["pairs"] == 1 and r["matches_per_pair"] > 10
@@ -69,10 +72,16 @@ def test_bad_inputs_are_named(seq):
 def test_refinement_summary_closed_form():
     from epidiff.eval.refine_eval import summarise_refinement
 
-    rows = [{"initial_sampson_px2": 4.0, "refined_sampson_px2": 2.0, "initial_median_px2": 1.0, "refined_median_px2": 0.5},
-            {"initial_sampson_px2": 2.0, "refined_sampson_px2": 3.0, "initial_median_px2": 1.0, "refined_median_px2": 1.5},
-            {"initial_sampson_px2": float("nan"), "refined_sampson_px2": 1.0, "initial_median_px2": 9.0,
-             "refined_median_px2": 9.0}]
+    rows = [
+        {"initial_sampson_px2": 4.0, "refined_sampson_px2": 2.0, "initial_median_px2": 1.0, "refined_median_px2": 0.5},
+        {"initial_sampson_px2": 2.0, "refined_sampson_px2": 3.0, "initial_median_px2": 1.0, "refined_median_px2": 1.5},
+        {
+            "initial_sampson_px2": float("nan"),
+            "refined_sampson_px2": 1.0,
+            "initial_median_px2": 9.0,
+            "refined_median_px2": 9.0,
+        },
+    ]
     s = summarise_refinement(rows)
     assert s["pairs"] == 2 and s["pairs_improved"] == 1
     assert s["mean_initial_sampson_px2"] == 3.0 and s["mean_refined_sampson_px2"] == 2.5

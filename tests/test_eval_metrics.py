@@ -180,9 +180,7 @@ class TestSampson:
         F = fundamental_from_Rt(R, 0.8 * t_unit, K)
         assert sampson_mean(x_i, x_j, F) < 1e-12
         noisy = x_j + np.random.default_rng(0).normal(0, 1.0, x_j.shape)
-        ref = kornia_epi.sampson_epipolar_distance(
-            *(torch.from_numpy(a)[None] for a in (x_i, noisy, F)), squared=True
-        )
+        ref = kornia_epi.sampson_epipolar_distance(*(torch.from_numpy(a)[None] for a in (x_i, noisy, F)), squared=True)
         got = sampson_mean(x_i, noisy, F)
         assert abs(got - float(ref.mean())) < 1e-9 * max(1.0, got)
         assert 0.3 < got < 3.0  # ~ sigma^2 of the noise component across the lines

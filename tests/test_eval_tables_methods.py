@@ -37,8 +37,18 @@ def test_parse_method_parts():
 
 def test_write_table_has_ours_paper_and_difference(tmp_path):
     paper = read_paper_table(PAPER_TABLES_CSV, "I")
-    row = {"method": "Sparse Epi Matcher + RANSAC", "RRE_deg": 1.0, "RTE_m": 0.1, "Sampson_px2": 2.0,
-           "Sampson_gt_px2": 3.0, "ATE_m": 4.0, "APE_m": 5.0, "APE_R_deg": 6.0, "pairs": 9, "failures": 0}
+    row = {
+        "method": "Sparse Epi Matcher + RANSAC",
+        "RRE_deg": 1.0,
+        "RTE_m": 0.1,
+        "Sampson_px2": 2.0,
+        "Sampson_gt_px2": 3.0,
+        "ATE_m": 4.0,
+        "APE_m": 5.0,
+        "APE_R_deg": 6.0,
+        "pairs": 9,
+        "failures": 0,
+    }
     ref = dict(row, method="SIFT + RANSAC")
     paths = write_table([row, ref], paper, tmp_path / "t", "caption")
     recs = list(csv.DictReader(paths[".csv"].open()))
@@ -54,11 +64,23 @@ def test_eval_kitti_on_real_excerpt_meets_spec_reference(kitti_root, tmp_path):
     """SPEC 4: SIFT + MAGSAC++ on KITTI 06 frames 0-50, GT scale: RRE <= 0.06 deg, ATE <= 0.03 m."""
     out = tmp_path / "05"
     pm.execute_notebook(
-        str(ROOT / "notebooks" / "05_eval_kitti.ipynb"), str(tmp_path / "05.ipynb"), cwd=str(ROOT),
-        parameters=dict(out_dir=str(out), kitti_root=str(kitti_root), seq=6, n_frames=51, scale="oracle",
-                        methods="SIFT + RANSAC;SIFT + MAGSAC;SIFT + MAGSAC++", table_out=str(out / "table1"),
-                        depth_cache=str(tmp_path / "cache"), repeats=2),
-        progress_bar=False, kernel_name="python3")
+        str(ROOT / "notebooks" / "05_eval_kitti.ipynb"),
+        str(tmp_path / "05.ipynb"),
+        cwd=str(ROOT),
+        parameters=dict(
+            out_dir=str(out),
+            kitti_root=str(kitti_root),
+            seq=6,
+            n_frames=51,
+            scale="oracle",
+            methods="SIFT + RANSAC;SIFT + MAGSAC;SIFT + MAGSAC++",
+            table_out=str(out / "table1"),
+            depth_cache=str(tmp_path / "cache"),
+            repeats=2,
+        ),
+        progress_bar=False,
+        kernel_name="python3",
+    )
     m = json.loads((out / "metrics.json").read_text())
     rows = {r["method"]: r for r in m["table"]}
     ref = rows["SIFT + MAGSAC++"]

@@ -174,8 +174,9 @@ class TestLineProjection:
         out0, out1 = epipolar_line_projection(t0, t1, torch.tensor(F))
         np.testing.assert_allclose(out0.detach().numpy(), ref0, rtol=1e-12)
         np.testing.assert_allclose(out1.detach().numpy(), ref1, rtol=1e-12)
-        assert torch.autograd.gradcheck(lambda a, b: epipolar_line_projection(a, b, torch.tensor(F)),
-                                        (t0 / 50, t1 / 50))
+        assert torch.autograd.gradcheck(
+            lambda a, b: epipolar_line_projection(a, b, torch.tensor(F)), (t0 / 50, t1 / 50)
+        )
 
 
 class TestKittiReal:

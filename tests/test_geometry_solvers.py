@@ -106,8 +106,11 @@ class TestEightPoint:
         tor = weighted_eight_point_torch(torch.tensor(x0), torch.tensor(x1), torch.tensor(w), torch.tensor(K_SYN))
         np.testing.assert_allclose(tor.numpy(), batched, atol=1e-10)
         F_np = weighted_eight_point(x0, x1, w)
-        F_t = weighted_eight_point_torch(torch.tensor(x0, dtype=torch.float32), torch.tensor(x1, dtype=torch.float32),
-                                         torch.tensor(w, dtype=torch.float32))
+        F_t = weighted_eight_point_torch(
+            torch.tensor(x0, dtype=torch.float32),
+            torch.tensor(x1, dtype=torch.float32),
+            torch.tensor(w, dtype=torch.float32),
+        )
         assert F_t.dtype == torch.float32  # solved in float64, cast back
         np.testing.assert_allclose(F_t.numpy(), F_np, atol=1e-5)
 
@@ -138,16 +141,16 @@ class TestDifferentiable:
         A = torch.randn(4, 5, 5, generator=g, dtype=torch.float64, requires_grad=True)
         G = torch.randn(4, 5, 5, generator=g, dtype=torch.float64)
         U, S, V = safe_svd(A)
-        ours, = torch.autograd.grad(((U * S.sqrt()[..., None, :]) @ V.mT * G).sum() + S.sum(), A)
+        (ours,) = torch.autograd.grad(((U * S.sqrt()[..., None, :]) @ V.mT * G).sum() + S.sum(), A)
         U2, S2, Vh2 = torch.linalg.svd(A)
-        ref, = torch.autograd.grad(((U2 * S2.sqrt()[..., None, :]) @ Vh2 * G).sum() + S2.sum(), A)
+        (ref,) = torch.autograd.grad(((U2 * S2.sqrt()[..., None, :]) @ Vh2 * G).sum() + S2.sum(), A)
         torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-10)
 
     def test_safe_svd_finite_for_repeated_singular_values(self):
         Q = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2)))[0]
         A = (Q @ torch.diag(torch.tensor([2.0, 2.0, 1.0], dtype=torch.float64))).requires_grad_()
         U, S, V = safe_svd(A)
-        grad, = torch.autograd.grad((U[:, 0] * V[:, 1]).sum(), A)
+        (grad,) = torch.autograd.grad((U[:, 0] * V[:, 1]).sum(), A)
         assert torch.isfinite(grad).all()
 
     def test_projection_gradient_exact_at_an_essential_matrix(self):
@@ -155,8 +158,9 @@ class TestDifferentiable:
         R, t, _, _ = two_view_scene(8, seed=5)
         E = torch.tensor(3.0 * essential_from_Rt(R, t), requires_grad=True)
         assert torch.autograd.gradcheck(project_to_essential_torch, (E,), eps=1e-6, atol=1e-6)
-        np.testing.assert_allclose(project_to_essential(E.detach().numpy()),
-                                   project_to_essential_torch(E).detach().numpy(), atol=1e-12)
+        np.testing.assert_allclose(
+            project_to_essential(E.detach().numpy()), project_to_essential_torch(E).detach().numpy(), atol=1e-12
+        )
 
 
 class TestPoseAndTriangulation:

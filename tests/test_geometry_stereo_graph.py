@@ -81,9 +81,14 @@ class TestStereoKitti:
 
 class TestStereoClosedForms:
     def test_fill_holes_takes_background_neighbour(self):
-        d = np.array([[np.nan, 5.0, np.nan, np.nan, 9.0, np.nan],
-                      [np.nan, np.nan, np.nan, np.nan, np.nan, np.nan],
-                      [3.0, np.nan, 2.0, np.nan, np.nan, 4.0]], dtype=np.float32)
+        d = np.array(
+            [
+                [np.nan, 5.0, np.nan, np.nan, 9.0, np.nan],
+                [np.nan, np.nan, np.nan, np.nan, np.nan, np.nan],
+                [3.0, np.nan, 2.0, np.nan, np.nan, 4.0],
+            ],
+            dtype=np.float32,
+        )
         f = fill_disparity_holes(d)
         np.testing.assert_array_equal(f[0], [5, 5, 5, 5, 9, 9])
         assert np.isnan(f[1]).all()
@@ -152,8 +157,9 @@ class TestGraph:
         assert len(mst) == len(P) - 1
         A = coo_matrix((np.ones(len(mst)), (mst[:, 0], mst[:, 1])), shape=(len(P), len(P)))
         assert connected_components(A, directed=False)[0] == 1
-        np.testing.assert_allclose(np.linalg.norm(P[mst[:, 0]] - P[mst[:, 1]], axis=1).sum(), _prim_weight(P),
-                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            np.linalg.norm(P[mst[:, 0]] - P[mst[:, 1]], axis=1).sum(), _prim_weight(P), rtol=1e-12, atol=1e-12
+        )
         deg = np.bincount(edges.ravel(), minlength=len(P))
         assert (deg >= 3).all()
 

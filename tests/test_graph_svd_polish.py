@@ -43,8 +43,9 @@ def _rot_err(E: np.ndarray, R_gt: np.ndarray) -> float:
 
 def _polish(E, x0, x1, K, w, steps):
     t = lambda a: torch.as_tensor(a, dtype=torch.float64)[None]  # noqa: E731
-    out = reweighted_essential(t(E), t(x0), t(x1), t(K), t(w), torch.ones(1, len(x0), dtype=torch.bool),
-                               steps, 1.0, 25.0)
+    out = reweighted_essential(
+        t(E), t(x0), t(x1), t(K), t(w), torch.ones(1, len(x0), dtype=torch.bool), steps, 1.0, 25.0
+    )
     return out[0].numpy()
 
 
@@ -56,8 +57,11 @@ def test_polish_approaches_the_robust_reference(seed):
     # independent reference: OpenCV's USAC MAGSAC++ on the same correspondences
     E_cv, _ = cv2.findEssentialMat(x0, x1, v.K, cv2.USAC_MAGSAC, 0.999, 1.0)
     e0, e5, ecv = _rot_err(E0, v.R), _rot_err(E5, v.R), _rot_err(E_cv[:3], v.R)
-    score = lambda E: float((w * np.minimum(sampson_distance(x0, x1, fundamental_from_essential(E, v.K, v.K)),  # noqa: E731
-                                            25.0)).sum() / w.sum())
+
+    def score(E: np.ndarray) -> float:
+        s = sampson_distance(x0, x1, fundamental_from_essential(E, v.K, v.K))
+        return float((w * np.minimum(s, 25.0)).sum() / w.sum())
+
     assert score(E5) <= score(E0)
     # from 1 deg to within a few tenths of OpenCV's (~0.06 deg here): the linear solve projected onto
     # the essential manifold is not the constrained optimum that MAGSAC++'s final polish reaches

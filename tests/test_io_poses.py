@@ -13,7 +13,14 @@ from scipy.spatial.transform import Rotation
 
 from epidiff.data.kitti import read_kitti_poses
 from epidiff.errors import ConfigError, DatasetError
-from epidiff.io import atomic_save_json, atomic_save_npy, atomic_write, read_tum_poses, write_kitti_poses, write_tum_poses
+from epidiff.io import (
+    atomic_save_json,
+    atomic_save_npy,
+    atomic_write,
+    read_tum_poses,
+    write_kitti_poses,
+    write_tum_poses,
+)
 
 file_interface = pytest.importorskip("evo.tools.file_interface")
 
@@ -73,7 +80,14 @@ class TestAtomicWrite:
         atomic_save_npy(tmp_path / "a.npy", arr)
         loaded = np.load(tmp_path / "a.npy")
         assert loaded.dtype == np.float32 and np.array_equal(loaded, arr)
-        obj = {"n": np.int64(3), "x": np.float32(0.5), "ok": np.bool_(True), "v": np.arange(3), "p": tmp_path, "nan": float("nan")}
+        obj = {
+            "n": np.int64(3),
+            "x": np.float32(0.5),
+            "ok": np.bool_(True),
+            "v": np.arange(3),
+            "p": tmp_path,
+            "nan": float("nan"),
+        }
         atomic_save_json(tmp_path / "m.json", obj)
         back = json.loads((tmp_path / "m.json").read_text())
         assert back["n"] == 3 and back["x"] == 0.5 and back["ok"] is True and back["v"] == [0, 1, 2]

@@ -9,17 +9,47 @@ from epidiff.errors import ConfigError
 from epidiff.eval.collapse import stage1_collapse, uniform_assignment_sampson_px2
 
 # Held-out rows of notebook 02 on 19 real KITTI 06 pairs (240x320 network input, 50 matches kept).
-SIFT = {"pairs": 19, "matches_per_pair": 1105.0, "inlier_ratio": 0.949, "median_gt_sampson_px2": 0.0226,
-        "estimator_failures": 0, "median_flow_px": 15.65}
-PURE_SAMPSON = {"pairs": 19, "matches_per_pair": 50.0, "inlier_ratio": 0.553, "median_gt_sampson_px2": 2.86,
-                "estimator_failures": 3, "median_flow_px": 4.99}
-SUPERVISED_SHORT = {"pairs": 19, "matches_per_pair": 50.0, "inlier_ratio": 0.510, "median_gt_sampson_px2": 3.27,
-                    "estimator_failures": 2, "median_flow_px": 6.38}  # depth-supervised, a short training
-UNTRAINED = {"pairs": 19, "matches_per_pair": 35.4, "inlier_ratio": 0.333, "median_gt_sampson_px2": 1372.0,
-             "estimator_failures": 3, "median_flow_px": 73.8}
+SIFT = {
+    "pairs": 19,
+    "matches_per_pair": 1105.0,
+    "inlier_ratio": 0.949,
+    "median_gt_sampson_px2": 0.0226,
+    "estimator_failures": 0,
+    "median_flow_px": 15.65,
+}
+PURE_SAMPSON = {
+    "pairs": 19,
+    "matches_per_pair": 50.0,
+    "inlier_ratio": 0.553,
+    "median_gt_sampson_px2": 2.86,
+    "estimator_failures": 3,
+    "median_flow_px": 4.99,
+}
+SUPERVISED_SHORT = {
+    "pairs": 19,
+    "matches_per_pair": 50.0,
+    "inlier_ratio": 0.510,
+    "median_gt_sampson_px2": 3.27,
+    "estimator_failures": 2,
+    "median_flow_px": 6.38,
+}  # depth-supervised, a short training
+UNTRAINED = {
+    "pairs": 19,
+    "matches_per_pair": 35.4,
+    "inlier_ratio": 0.333,
+    "median_gt_sampson_px2": 1372.0,
+    "estimator_failures": 3,
+    "median_flow_px": 73.8,
+}
 UNIFORM_PX2 = 276.0
-HEALTHY = {"pairs": 19, "matches_per_pair": 50.0, "inlier_ratio": 0.80, "median_gt_sampson_px2": 0.5,
-           "estimator_failures": 0, "median_flow_px": 14.0}
+HEALTHY = {
+    "pairs": 19,
+    "matches_per_pair": 50.0,
+    "inlier_ratio": 0.80,
+    "median_gt_sampson_px2": 0.5,
+    "estimator_failures": 0,
+    "median_flow_px": 14.0,
+}
 
 
 def test_pure_sampson_collapse_is_flagged_with_the_remedy():
@@ -90,8 +120,13 @@ def test_slow_but_accurate_matches_are_not_a_collapse():
     """Rendered data give the true match: matches within a few pixels of it are right, whatever their flow."""
     from epidiff.eval.collapse import stage1_collapse
 
-    row = {"matches_per_pair": 512.0, "median_flow_px": 4.18, "median_gt_sampson_px2": 0.13, "pairs": 10,
-           "median_true_error_px": 1.15}
+    row = {
+        "matches_per_pair": 512.0,
+        "median_flow_px": 4.18,
+        "median_gt_sampson_px2": 0.13,
+        "pairs": 10,
+        "median_true_error_px": 1.15,
+    }
     sift = {"median_flow_px": 11.4}
     assert stage1_collapse(row, sift, supervised_weight=1.0) is None
     wrong = dict(row, median_true_error_px=28.8)  # the same flow, far from the truth: the collapse

@@ -32,6 +32,7 @@ def kitti_pair(kitti_root):
 @pytest.fixture(scope="module")
 def offline_matcher():
     """Built with every socket connection refused: the weights must come from the package."""
+
     def refuse(*_a, **_k):
         raise OSError("network access attempted by XFeat")
 

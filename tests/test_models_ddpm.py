@@ -87,7 +87,7 @@ def test_offset_targets_closed_forms():
     assert np.all(d[:, :2] == 0)
     assert sampson_distance(x0 + d[:, :2], x1 + d[:, 2:], r.F).max() < 1e-12 * max(1.0, d_init.max())
     s = offset_targets(x0, x1, r.F, "sampson")  # H&Z: the first-order correction has |delta|^2 = d_S
-    np.testing.assert_allclose((s ** 2).sum(1), d_init, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose((s**2).sum(1), d_init, rtol=1e-6, atol=1e-12)
     for target in ("half", "sampson"):  # consistent to first order: residual drops by orders of magnitude
         dd = offset_targets(x0, x1, r.F, target)
         assert sampson_distance(x0 + dd[:, :2], x1 + dd[:, 2:], r.F).mean() < 1e-3 * d_init.mean()
@@ -102,9 +102,15 @@ def test_training_lowers_gt_sampson_on_synthetic_scene(consensus_model):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small tensors: one thread is fastest on a shared machine
     seed_everything(0)
-    task = DDPMTask({"data": "synthetic", "synthetic_pairs": 40, "synthetic_points": 48, "sigma_px": 1.5,
-                     "model": {**SMALL, "d_model": 64, "num_steps": 50, "ddim_steps": 10,
-                               "consensus_model": consensus_model}})
+    task = DDPMTask(
+        {
+            "data": "synthetic",
+            "synthetic_pairs": 40,
+            "synthetic_points": 48,
+            "sigma_px": 1.5,
+            "model": {**SMALL, "d_model": 64, "num_steps": 50, "ddim_steps": 10, "consensus_model": consensus_model},
+        }
+    )
     m = task.build_model()
     tr, va = task.train_dataset(), task.val_dataset()
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
@@ -120,8 +126,10 @@ def test_training_lowers_gt_sampson_on_synthetic_scene(consensus_model):
     before = np.mean([r["initial_sampson_px2"] for r in rows])
     after = np.mean([r["refined_sampson_px2"] for r in rows])
     after1 = np.mean([r["refined_sampson_px2"] for r in single])
-    print(f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % "
-          f"lower); one draw {after1:.3f}")
+    print(
+        f"synthetic held-out GT-F Sampson: {before:.3f} -> {after:.3f} px^2 ({100 * (1 - after / before):.1f} % "
+        f"lower); one draw {after1:.3f}"
+    )
     assert after < (0.3 if consensus_model == "E" else 0.85) * before
     if consensus_model == "F":
         assert after < after1  # the posterior mean has less error than one draw
@@ -147,8 +155,13 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     from epidiff.matchers.base import Correspondences
 
     assert "ddpm" in registered_tasks()
-    params = {"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 32, "sigma_px": 1.0,
-              "model": {**SMALL, "descriptor": "patch", "desc_patch": 3}}
+    params = {
+        "data": "synthetic",
+        "synthetic_pairs": 6,
+        "synthetic_points": 32,
+        "sigma_px": 1.0,
+        "model": {**SMALL, "descriptor": "patch", "desc_patch": 3},
+    }
     task = make_task("ddpm", params)
     res = train(task, TrainConfig(epochs=1, batch_size=2, lr=1e-3, ckpt_out=str(tmp_path / "ddpm.pt")), progress=False)
     refiner = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu")
@@ -169,17 +182,25 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     ck = load_checkpoint(res.best_path)
     assert ck["task_params"]["model"]["prior"] == "consensus" and ck["task_params"]["model"]["num_steps"] == 20
     # (a checkpoint that old also predates the stored model name and configuration)
-    old = {k: v for k, v in ck.items() if k not in ("format", "format_version", "epidiff_version", "torch_version",
-                                                    "model_name", "model_config")}
-    old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"}}
+    old = {
+        k: v
+        for k, v in ck.items()
+        if k not in ("format", "format_version", "epidiff_version", "torch_version", "model_name", "model_config")
+    }
+    old["task_params"] = {
+        **ck["task_params"],
+        "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"},
+    }
     save_checkpoint(tmp_path / "old.pt", old)
     old_model = REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg
     assert old_model.prior == "zero"
     assert refiner.model.cfg.prior == "consensus"
     # one without "consensus_model" predates the calibrated consensus: read with "F"
     assert ck["task_params"]["model"]["consensus_model"] == "E"
-    old["task_params"] = {**ck["task_params"], "model": {k: v for k, v in ck["task_params"]["model"].items()
-                                                         if k != "consensus_model"}}
+    old["task_params"] = {
+        **ck["task_params"],
+        "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "consensus_model"},
+    }
     save_checkpoint(tmp_path / "old2.pt", old)
     assert REFINERS["DDPM"](checkpoint=str(tmp_path / "old2.pt")).model.cfg.consensus_model == "F"
 
@@ -196,8 +217,7 @@ def test_consensus_features_are_zero_for_a_degenerate_match_set():
 
 
 def test_validation_loss_uses_the_same_draws_every_epoch():
-    task = DDPMTask({"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 24, "val_draws": 3,
-                     "model": SMALL})
+    task = DDPMTask({"data": "synthetic", "synthetic_pairs": 6, "synthetic_points": 24, "val_draws": 3, "model": SMALL})
     m = task.build_model()
     batch = collate_pairs([task.val_dataset()[i] for i in range(len(task.val_dataset()))])
     m.eval()
@@ -232,7 +252,13 @@ def test_consensus_prior_shifts_the_chain_end_by_the_clamped_consensus_offsets()
     # consensus prior on k0 equal those of the zero prior on k0 - mu
     k0 = 0.3 * torch.randn(2, 9, 4, generator=torch.Generator().manual_seed(6))
     x = torch.rand(2, 9, 2, dtype=torch.float64) * 400
-    batch = {"cond": cond, "mask": mask, "x0": x, "x1": x + 3, "F": torch.eye(3, dtype=torch.float64)[None].repeat(2, 1, 1)}
+    batch = {
+        "cond": cond,
+        "mask": mask,
+        "x0": x,
+        "x1": x + 3,
+        "F": torch.eye(3, dtype=torch.float64)[None].repeat(2, 1, 1),
+    }
     la = cons.loss({**batch, "k0": k0}, generator=torch.Generator().manual_seed(8))
     lb = zero.loss({**batch, "k0": k0 - mu}, generator=torch.Generator().manual_seed(8))
     torch.testing.assert_close(la["ddpm"], lb["ddpm"])
@@ -257,8 +283,9 @@ def test_consensus_refiner_against_opencv_and_the_ground_truth(model):
     r = synthetic_records(1, 200, seed=3, desc_dim=0)[0]
     np.testing.assert_array_equal(r.K0, r.K1)
     rng = np.random.default_rng(1)
-    corr = Correspondences(x0=r.x0 + rng.normal(0, 1, r.x0.shape), x1=r.x1 + rng.normal(0, 1, r.x1.shape),
-                           scores=np.ones(200))
+    corr = Correspondences(
+        x0=r.x0 + rng.normal(0, 1, r.x0.shape), x1=r.x1 + rng.normal(0, 1, r.x1.shape), scores=np.ones(200)
+    )
     ref = REFINERS["Consensus"](clip_px=50.0, model=model).refine(None, None, corr, r.K0)
     if model == "F":
         F_cv, _ = cv2.findFundamentalMat(corr.x0, corr.x1, cv2.USAC_MAGSAC, 2.0, 0.999, 1000)

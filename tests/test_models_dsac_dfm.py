@@ -24,8 +24,15 @@ from epidiff.models.dsac import DSAC, DSACConfig, sample_minimal_sets
 from epidiff.train import TrainConfig, train
 from epidiff.train.tasks.baselines_task import DFMTask, DSACTask, synthetic_pairs
 
-DATA = dict(data="synthetic", synthetic_pairs=64, synthetic_points=128, max_corr=128, sigma_px=0.5,
-            outlier_fraction=0.35, val_fraction=0.25)
+DATA = dict(
+    data="synthetic",
+    synthetic_pairs=64,
+    synthetic_points=128,
+    max_corr=128,
+    sigma_px=0.5,
+    outlier_fraction=0.35,
+    val_fraction=0.25,
+)
 
 
 def _batch(B: int = 2, N: int = 40, seed: int = 0) -> tuple[torch.Tensor, ...]:
@@ -46,8 +53,11 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = {}
     for name, cls, model, epochs in (("dsac", DSACTask, {"hypotheses": 32}, 3), ("dfm", DFMTask, {}, 8)):
         task = cls({**DATA, "model": model})
-        res = train(task, TrainConfig(epochs=epochs, batch_size=8, lr=1e-3, seed=0, ckpt_out=str(d / f"{name}.pt")),
-                    progress=False)
+        res = train(
+            task,
+            TrainConfig(epochs=epochs, batch_size=8, lr=1e-3, seed=0, ckpt_out=str(d / f"{name}.pt")),
+            progress=False,
+        )
         out[name] = (task, res)
     return out
 
@@ -116,8 +126,11 @@ def _rre_table(task, est) -> dict[str, float]:
         m = it["mask"].numpy()
         x0, x1, K, Rg = it["x0"].numpy()[m], it["x1"].numpy()[m], it["K"].numpy(), it["R_gt"].numpy()
         E8 = weighted_eight_point(x0, x1, None, K0=K)
-        for key, o in (("model", est.estimate(x0, x1, K)), ("RANSAC", ran.estimate(x0, x1, K)),
-                       ("8pt", recover_pose_cv2(E8, x0, x1, K, np.ones(len(x0), bool), 2.0))):
+        for key, o in (
+            ("model", est.estimate(x0, x1, K)),
+            ("RANSAC", ran.estimate(x0, x1, K)),
+            ("8pt", recover_pose_cv2(E8, x0, x1, K, np.ones(len(x0), bool), 2.0)),
+        ):
             r[key].append(float(rre_deg(o.R, Rg)) if o.ok else 180.0)
     return {k: float(np.mean(v)) for k, v in r.items()}
 
@@ -143,8 +156,9 @@ def test_checkpoint_round_trip(trained: dict, name: str) -> None:
     it = task.val_dataset()[0]
     m = it["mask"].numpy()
     a = est.estimate(it["x0"].numpy()[m], it["x1"].numpy()[m], it["K"].numpy())
-    b = make_estimator(name, checkpoint=str(res.best_path)).estimate(it["x0"].numpy()[m], it["x1"].numpy()[m],
-                                                                     it["K"].numpy())
+    b = make_estimator(name, checkpoint=str(res.best_path)).estimate(
+        it["x0"].numpy()[m], it["x1"].numpy()[m], it["K"].numpy()
+    )
     assert a.ok and b.ok and np.array_equal(a.E, b.E) and np.array_equal(a.R, b.R)
     other = trained["dfm" if name == "DSAC" else "dsac"][1].best_path
     with pytest.raises(CheckpointError, match="expected"):
@@ -167,7 +181,7 @@ def test_degenerate_inputs_flagged(trained: dict, name: str) -> None:
         assert not r.ok and r.status != "ok" and r.E is None and r.inliers.shape == (len(a),), label
     # all learned weights ~0: flagged, no NaN, no exception
     with torch.no_grad():
-        for net in ([est.model.net] if name == "DSAC" else est.model.nets):
+        for net in [est.model.net] if name == "DSAC" else est.model.nets:
             net.out.bias.fill_(-1e4)
     r = est.estimate(p.x0, p.x1, p.K)
     assert not r.ok and "degenerate" in r.status and r.E is None, r.status
@@ -178,8 +192,16 @@ def test_task_on_real_kitti_excerpt(kitti_root) -> None:
     consistent with it (GT Sampson median well below a pixel^2), padded and masked to max_corr."""
     from epidiff.geometry.epipolar import fundamental_from_essential, sampson_distance
 
-    task = DFMTask({"data": "kitti", "root": str(kitti_root), "max_pairs": 3, "max_baseline": 1, "max_corr": 256,
-                    "val_fraction": 0.3})
+    task = DFMTask(
+        {
+            "data": "kitti",
+            "root": str(kitti_root),
+            "max_pairs": 3,
+            "max_baseline": 1,
+            "max_corr": 256,
+            "val_fraction": 0.3,
+        }
+    )
     tr, va = task.split()
     assert len(tr) == 2 and len(va) == 1
     it = task.train_dataset()[0]

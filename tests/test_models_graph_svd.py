@@ -19,8 +19,13 @@ from epidiff.geometry.graph import edges_to_mask, knn_graph, steiner_graph
 from epidiff.geometry.se3 import point_transform
 from epidiff.geometry.solvers import recover_pose, weighted_eight_point
 from epidiff.models.graph_batch import batch_graph_masks, knn_mask_torch, sample_graph_masks
-from epidiff.models.graph_svd import (GraphDiffSVD, GraphSVDConfig, graph_svd_losses, metric_scale_torch,
-                                      weighted_svd_hypotheses)
+from epidiff.models.graph_svd import (
+    GraphDiffSVD,
+    GraphSVDConfig,
+    graph_svd_losses,
+    metric_scale_torch,
+    weighted_svd_hypotheses,
+)
 from epidiff.train import TrainConfig, load_checkpoint, train
 from epidiff.train.tasks.graph_task import GraphTask, collate_graph, corrupt, make_record, synthetic_pair
 
@@ -29,12 +34,27 @@ import epidiff.estimators_learned  # noqa: F401  (registers "GraphDiffSVD")
 SMALL = {"d_model": 32, "n_layers": 2, "n_heads": 4}
 
 
-
-
 def _batch(recs):
-    return collate_graph([{k: torch.as_tensor(v) for k, v in dict(
-        x0=r.x0, x1=r.x1, P=r.P, valid=r.valid, scores=r.scores, K=r.K, F=r.F, E=r.E,
-        mask3d=r.mask3d, mask2d=r.mask2d).items()} for r in recs])
+    return collate_graph(
+        [
+            {
+                k: torch.as_tensor(v)
+                for k, v in dict(
+                    x0=r.x0,
+                    x1=r.x1,
+                    P=r.P,
+                    valid=r.valid,
+                    scores=r.scores,
+                    K=r.K,
+                    F=r.F,
+                    E=r.E,
+                    mask3d=r.mask3d,
+                    mask2d=r.mask2d,
+                ).items()
+            }
+            for r in recs
+        ]
+    )
 
 
 def _record(rng, n=40, sigma=0.0, outliers=0.0, invalid=0.0):
@@ -84,8 +104,10 @@ def test_gradcheck_weighted_svd_with_selection():
 
     def f(lg):
         h = weighted_svd_hypotheses(x0, x1, K, torch.sigmoid(lg), mask, 25.0, 0.5)
-        d = torch.minimum((h["E"] - Eg[:, None]).flatten(2).norm(dim=2) / 2 ** 0.5,
-                          (h["E"] + Eg[:, None]).flatten(2).norm(dim=2) / 2 ** 0.5)
+        d = torch.minimum(
+            (h["E"] - Eg[:, None]).flatten(2).norm(dim=2) / 2**0.5,
+            (h["E"] + Eg[:, None]).flatten(2).norm(dim=2) / 2**0.5,
+        )
         return h["E"], h["prob"], (h["prob"] * d).sum(1)
 
     assert torch.autograd.gradcheck(f, (logits,), eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -106,8 +128,9 @@ def test_metric_scale_matches_stereo_scale():
     assert got.item() == pytest.approx(np.linalg.norm(p["t"]), rel=1e-6)
     assert got.item() == pytest.approx(ref, rel=1e-6)
     Pg = T(p["P"]).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda P: metric_scale_torch(P, T(x1n), T(p["R"]), T(t_unit),
-                                                                 torch.ones(1, 50, dtype=torch.float64)), (Pg,))
+    assert torch.autograd.gradcheck(
+        lambda P: metric_scale_torch(P, T(x1n), T(p["R"]), T(t_unit), torch.ones(1, 50, dtype=torch.float64)), (Pg,)
+    )
 
 
 def test_degenerate_inputs_are_flagged_without_nan():
@@ -136,11 +159,19 @@ def trained(tmp_path_factory):
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        params = dict(data="synthetic", model=SMALL, synthetic_pairs=160, synthetic_points=96,
-                      sigma_px=1.0, outlier_ratio=0.3, val_fraction=0.1)
+        params = dict(
+            data="synthetic",
+            model=SMALL,
+            synthetic_pairs=160,
+            synthetic_points=96,
+            sigma_px=1.0,
+            outlier_ratio=0.3,
+            val_fraction=0.1,
+        )
         ckpt = tmp_path_factory.mktemp("graph") / "graph.pt"
-        res = train(GraphTask(params), TrainConfig(epochs=10, batch_size=8, lr=2e-3, ckpt_out=str(ckpt)),
-                    progress=False)
+        res = train(
+            GraphTask(params), TrainConfig(epochs=10, batch_size=8, lr=2e-3, ckpt_out=str(ckpt)), progress=False
+        )
     finally:
         torch.set_num_threads(n)
     return res
@@ -167,8 +198,14 @@ def test_training_beats_8point_and_matches_ransac(trained, one_thread):
         rr = ransac.estimate(x0, x1, p["K"])
         err["ransac"].append(rre_deg(rr.R, p["R"]) if rr.ok else np.nan)
     m = {k: float(np.nanmean(v)) for k, v in err.items()}
-    print("mean RRE deg on 30 held-out pairs (sigma 1 px, 30% outliers):", m,
-          "median:", {k: float(np.nanmedian(v)) for k, v in err.items()}, "precision:", np.mean(precision))
+    print(
+        "mean RRE deg on 30 held-out pairs (sigma 1 px, 30% outliers):",
+        m,
+        "median:",
+        {k: float(np.nanmedian(v)) for k, v in err.items()},
+        "precision:",
+        np.mean(precision),
+    )
     assert m["graph"] < 0.1 * m["8pt"]
     assert m["graph"] < 1.25 * m["ransac"]  # the aim is to match RANSAC; printed above
     assert np.mean(precision) > 0.95  # weights concentrate on the true inliers
@@ -200,8 +237,19 @@ def test_checkpoint_round_trip_through_registry(trained, one_thread):
 
 
 def test_task_on_real_tartanair_excerpt(tartanair_root, one_thread):
-    task = GraphTask(dict(data="tartanair", root=str(tartanair_root), env=None, difficulty=None, traj=None,
-                          max_baseline=1, max_pairs=3, val_fraction=0.34, model=SMALL))
+    task = GraphTask(
+        dict(
+            data="tartanair",
+            root=str(tartanair_root),
+            env=None,
+            difficulty=None,
+            traj=None,
+            max_baseline=1,
+            max_pairs=3,
+            val_fraction=0.34,
+            model=SMALL,
+        )
+    )
     recs = task.split()[0] + task.split()[1]
     assert len(recs) == 3
     seq = load_tartanair_trajectory(tartanair_root)

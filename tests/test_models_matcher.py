@@ -48,10 +48,16 @@ class TestConfig:
     def test_lists_become_tuples(self):
         assert SparseEpiMatcherConfig(image_hw=[96, 128]).image_hw == (96, 128)
 
-    @pytest.mark.parametrize("kw,name", [
-        (dict(image_hw=(100, 128)), "image_hw"), (dict(fine_stride=2), "fine_stride"),
-        (dict(tau=1.5), "tau"), (dict(temperature=0.0), "temperature"), (dict(token_cell_hw=(20, 32)), "token_cell_hw"),
-    ])
+    @pytest.mark.parametrize(
+        "kw,name",
+        [
+            (dict(image_hw=(100, 128)), "image_hw"),
+            (dict(fine_stride=2), "fine_stride"),
+            (dict(tau=1.5), "tau"),
+            (dict(temperature=0.0), "temperature"),
+            (dict(token_cell_hw=(20, 32)), "token_cell_hw"),
+        ],
+    )
     def test_bad_values(self, kw, name):
         with pytest.raises(ConfigError, match=name):
             SparseEpiMatcherConfig(**kw)
@@ -94,8 +100,11 @@ class TestPositionalEncoding:
         pe = sinusoidal_pe_2d((3, 5), 16, torch.zeros((), dtype=torch.float64))
         r, c, k = 2, 4, 1  # token (2, 4), frequency k
         w = 10000.0 ** (-4 * k / 16)
-        np.testing.assert_allclose(pe[r * 5 + c, 4 * k: 4 * k + 4].numpy(),
-                                   [np.sin(w * c), np.cos(w * c), np.sin(w * r), np.cos(w * r)], atol=1e-12)
+        np.testing.assert_allclose(
+            pe[r * 5 + c, 4 * k : 4 * k + 4].numpy(),
+            [np.sin(w * c), np.cos(w * c), np.sin(w * r), np.cos(w * r)],
+            atol=1e-12,
+        )
 
     def test_dot_product_depends_on_displacement_only(self):
         pe = sinusoidal_pe_2d((6, 6), 32, torch.zeros((), dtype=torch.float64))
@@ -136,8 +145,12 @@ class TestMutualMatches:
         P = torch.softmax(torch.randn(3, 12, 12, generator=g) * 4, dim=2)
         m0, m1, s0 = mutual_matches(P, tau=0.3)
         for b in range(3):
-            ref = {(i, j) for i in range(12) for j in range(12)
-                   if P[b, i].argmax() == j and P[b, :, j].argmax() == i and P[b, i, j] > 0.3}
+            ref = {
+                (i, j)
+                for i in range(12)
+                for j in range(12)
+                if P[b, i].argmax() == j and P[b, :, j].argmax() == i and P[b, i, j] > 0.3
+            }
             got = {(i, int(m0[b, i])) for i in range(12) if m0[b, i] >= 0}
             assert got == ref
             assert {(int(m1[b, j]), j) for j in range(12) if m1[b, j] >= 0} == ref
@@ -202,8 +215,12 @@ def _scene(B: int = 1, H: int = 96, W: int = 128):
     T = torch.eye(4, dtype=torch.float64)  # T_0_1: camera 1 in camera 0
     T[:3, :3] = torch.tensor([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     T[:3, 3] = torch.tensor([0.4, -0.1, 0.8])
-    return {"K0": K.expand(B, 3, 3), "K1": K.expand(B, 3, 3), "T_0_1": T.expand(B, 4, 4),
-            "depth0": torch.full((B, H, W), 6.0, dtype=torch.float64)}
+    return {
+        "K0": K.expand(B, 3, 3),
+        "K1": K.expand(B, 3, 3),
+        "T_0_1": T.expand(B, 4, 4),
+        "depth0": torch.full((B, H, W), 6.0, dtype=torch.float64),
+    }
 
 
 def test_gt_geometry_and_projection_against_opencv():
@@ -235,10 +252,15 @@ def _hand_output(batch, shift_px: float = 0.0):
     x1, ok = project_with_depth(x0, batch["depth0"], batch["K0"], batch["K1"], R, t, (96, 128))
     x1 = torch.where(ok[..., None], x1, x0) + shift_px
     M = 16
-    return {"coarse_keypoints0": x0, "soft_keypoints1": x1.clone(), "fine_keypoints1": x1.clone(),
-            "soft_mass0": torch.ones(1, M, dtype=torch.float64), "partner_prob0": torch.ones(1, M, dtype=torch.float64),
-            "partner0": torch.zeros(1, M, dtype=torch.long),
-            "log_assignment": torch.full((1, M, M), np.log(1 / M), dtype=torch.float64)}, ok
+    return {
+        "coarse_keypoints0": x0,
+        "soft_keypoints1": x1.clone(),
+        "fine_keypoints1": x1.clone(),
+        "soft_mass0": torch.ones(1, M, dtype=torch.float64),
+        "partner_prob0": torch.ones(1, M, dtype=torch.float64),
+        "partner0": torch.zeros(1, M, dtype=torch.long),
+        "log_assignment": torch.full((1, M, M), np.log(1 / M), dtype=torch.float64),
+    }, ok
 
 
 def test_loss_zero_on_true_matches_and_closed_form_nll():
@@ -350,10 +372,24 @@ def test_wrapper_loads_training_checkpoint(tmp_path):
     from epidiff.train import save_checkpoint
 
     m = _model(seed=3)
-    state = dict(task="test-sparse-epi-matcher", task_params={"model": to_dict(m.cfg)}, train_config={},
-                 model=m.state_dict(), optimizer={}, epoch=1, global_step=1, rng={}, history=[],
-                 best_val=0.0, best_epoch=1, git_commit="unknown", data={}, world_size=1,
-                 model_name="sparse_epi_matcher", model_config=to_dict(m.cfg))
+    state = dict(
+        task="test-sparse-epi-matcher",
+        task_params={"model": to_dict(m.cfg)},
+        train_config={},
+        model=m.state_dict(),
+        optimizer={},
+        epoch=1,
+        global_step=1,
+        rng={},
+        history=[],
+        best_val=0.0,
+        best_epoch=1,
+        git_commit="unknown",
+        data={},
+        world_size=1,
+        model_name="sparse_epi_matcher",
+        model_config=to_dict(m.cfg),
+    )
     path = save_checkpoint(tmp_path / "ckpt.pt", state)
     loaded = load_sparse_epi_matcher(path, {"tau": 0.3})
     assert loaded.cfg.tau == 0.3 and loaded.cfg.fine_dim == SMALL["fine_dim"]
@@ -369,7 +405,7 @@ def test_far_depth_is_unknown_for_mask_and_supervision():
     far[:, :48] = 1000.0  # the top half of the image is "sky"
     batch_far = {**batch, "depth0": far}
     x0 = out["coarse_keypoints0"]
-    top = (x0[0, :, 1] < 47.5)
+    top = x0[0, :, 1] < 47.5
     cfg = {"supervised_weight": 1.0, "max_depth_m": 100.0}
     L = SparseEpiMatcherLoss(cfg, SparseEpiMatcherConfig(**SMALL))(out, batch_far)
     expect = (ok[0] & ~top).double().mean().item()

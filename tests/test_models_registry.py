@@ -32,7 +32,10 @@ TINY = {
 }
 # task name -> (model name, tiny task parameters)
 TASKS = {
-    "matcher": ("sparse_epi_matcher", {"image_hw": [96, 128], "model": {k: v for k, v in MATCHER.items() if k != "image_hw"}}),
+    "matcher": (
+        "sparse_epi_matcher",
+        {"image_hw": [96, 128], "model": {k: v for k, v in MATCHER.items() if k != "image_hw"}},
+    ),
     "ddpm": ("ddpm", {"data": "synthetic", "model": DDPM}),
     "graph": ("graph_diff_svd", {"data": "synthetic", "model": GRAPH}),
     "dsac": ("dsac", {"data": "synthetic", "model": DSAC_}),
@@ -42,9 +45,23 @@ TASKS = {
 
 def _state(model: torch.nn.Module, task: str, task_params: dict, **extra) -> dict:
     """A complete training-checkpoint state as ``save_checkpoint`` wants it."""
-    return dict(task=task, task_params=task_params, train_config={}, model=model.state_dict(), optimizer={},
-                epoch=1, global_step=1, rng={}, history=[], best_val=0.0, best_epoch=1, git_commit="unknown",
-                data={}, world_size=1, **extra)
+    return dict(
+        task=task,
+        task_params=task_params,
+        train_config={},
+        model=model.state_dict(),
+        optimizer={},
+        epoch=1,
+        global_step=1,
+        rng={},
+        history=[],
+        best_val=0.0,
+        best_epoch=1,
+        git_commit="unknown",
+        data={},
+        world_size=1,
+        **extra,
+    )
 
 
 def _tiny(name: str, seed: int = 0) -> torch.nn.Module:
@@ -57,8 +74,9 @@ def _save_new(tmp_path, name: str, seed: int = 0) -> tuple:
     model = _tiny(name, seed)
     model_name, cfg = describe_model(model)
     assert model_name == name
-    path = save_checkpoint(tmp_path / f"{name}.pt", _state(model, "some-task", {}, model_name=model_name,
-                                                           model_config=cfg))
+    path = save_checkpoint(
+        tmp_path / f"{name}.pt", _state(model, "some-task", {}, model_name=model_name, model_config=cfg)
+    )
     return model, path
 
 
@@ -89,9 +107,12 @@ def evil(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(code_dir))
     monkeypatch.delitem(sys.modules, "evilmod", raising=False)
     model = _tiny("dsac")
-    paths = [save_checkpoint(tmp_path / "old.pt", _state(model, EVIL, {"model": DSAC_})),
-             save_checkpoint(tmp_path / "new.pt", _state(model, EVIL, {"model": DSAC_}, model_name=EVIL,
-                                                         model_config=DSAC_))]
+    paths = [
+        save_checkpoint(tmp_path / "old.pt", _state(model, EVIL, {"model": DSAC_})),
+        save_checkpoint(
+            tmp_path / "new.pt", _state(model, EVIL, {"model": DSAC_}, model_name=EVIL, model_config=DSAC_)
+        ),
+    ]
     yield paths, marker
     assert "evilmod" not in sys.modules
 
@@ -148,8 +169,7 @@ def test_trainer_checkpoint_round_trip(tmp_path):
     torch.set_num_threads(1)
     params = {"data": "synthetic", "synthetic_pairs": 8, "synthetic_points": 32, "max_corr": 32, "model": DFM}
     task = make_task("dfm", params)
-    res = train(task, TrainConfig(epochs=1, batch_size=4, lr=1e-3, ckpt_out=str(tmp_path / "dfm.pt")),
-                progress=False)
+    res = train(task, TrainConfig(epochs=1, batch_size=4, lr=1e-3, ckpt_out=str(tmp_path / "dfm.pt")), progress=False)
     ck = load_checkpoint(res.best_path)
     assert ck["model_name"] == "dfm" and ck["model_config"] == to_dict(DFMConfig(**DFM))
     saved = task.build_model()
@@ -230,9 +250,11 @@ def test_wrong_kind_names_the_path_and_what_it_holds(tmp_path):
     model = _tiny("ddpm")
     old = save_checkpoint(tmp_path / "old.pt", _state(model, "ddpm", {"data": "synthetic", "model": DDPM}))
     for path, holds in ((new, "'ddpm' model"), (old, "task 'ddpm'")):
-        for load in (lambda p: load_sparse_epi_matcher(p),
-                     lambda p: make_matcher("Sparse Epi Matcher", checkpoint=str(p)),
-                     lambda p: load_model(p, expect="sparse_epi_matcher")):
+        for load in (
+            lambda p: load_sparse_epi_matcher(p),
+            lambda p: make_matcher("Sparse Epi Matcher", checkpoint=str(p)),
+            lambda p: load_model(p, expect="sparse_epi_matcher"),
+        ):
             with pytest.raises(CheckpointError) as info:
                 load(path)
             msg = str(info.value)
@@ -245,8 +267,9 @@ def test_wrong_kind_names_the_path_and_what_it_holds(tmp_path):
 
 def test_weights_that_do_not_fit_name_the_path(tmp_path):
     model = _tiny("dsac")
-    path = save_checkpoint(tmp_path / "x.pt", _state(model, "dsac", {}, model_name="dsac",
-                                                     model_config={**DSAC_, "hidden": 8}))
+    path = save_checkpoint(
+        tmp_path / "x.pt", _state(model, "dsac", {}, model_name="dsac", model_config={**DSAC_, "hidden": 8})
+    )
     with pytest.raises(CheckpointError, match="do not fit") as info:
         load_model(path)
     assert str(path) in str(info.value)
@@ -271,7 +294,9 @@ def test_load_model_places_parameters_on_the_device(tmp_path):
 def test_inference_code_imports_nothing_of_the_trainer():
     import subprocess
 
-    code = ("import sys, epidiff.estimators_learned, epidiff.refiners, epidiff.matchers.epi, epidiff.models; "
-            "print(sorted(m for m in sys.modules if m.startswith('epidiff.train')))")
+    code = (
+        "import sys, epidiff.estimators_learned, epidiff.refiners, epidiff.matchers.epi, epidiff.models; "
+        "print(sorted(m for m in sys.modules if m.startswith('epidiff.train')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout

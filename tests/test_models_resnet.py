@@ -78,7 +78,10 @@ class TestForward:
         torch.manual_seed(0)
         out = ResNet34().eval()(torch.rand(1, 3, 64, 96))
         assert {s: tuple(f.shape) for s, f in out.items()} == {
-            4: (1, 64, 16, 24), 8: (1, 128, 8, 12), 16: (1, 256, 4, 6), 32: (1, 512, 2, 3)
+            4: (1, 64, 16, 24),
+            8: (1, 128, 8, 12),
+            16: (1, 256, 4, 6),
+            32: (1, 512, 2, 3),
         }
 
     def test_kaiming_fan_out_init(self):

@@ -23,21 +23,65 @@ COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m"
 
 #: Keys that may differ between params/paper and params/paper-mini: sizes of the run...
 #: (a key of a `train:` / `task:` mapping is named by its dotted path, a list item by its index)
-SIZE_KEYS = {"epochs_baselines", "eval_pairs", "eval_frames", "n_frames", "check_pairs", "repeats",
-             "eval_first_frame", "first_frame", "finetune_frames", "finetune_test_frames",
-             "finetune_epochs",
-             "train.epochs", "train.max_steps_per_epoch", "train.batch_size", "task.max_pairs",
-             "task.max_val_pairs", "task.precise_bn_pairs", "task.image_hw", "task.frames",
-             "task.roots.0.frames",
-             # top_k counts matches: it scales with the token grid of the image size (K / tokens is kept)
-             "task.model.top_k"}
+SIZE_KEYS = {
+    "epochs_baselines",
+    "eval_pairs",
+    "eval_frames",
+    "n_frames",
+    "check_pairs",
+    "repeats",
+    "eval_first_frame",
+    "first_frame",
+    "finetune_frames",
+    "finetune_test_frames",
+    "finetune_epochs",
+    "train.epochs",
+    "train.max_steps_per_epoch",
+    "train.batch_size",
+    "task.max_pairs",
+    "task.max_val_pairs",
+    "task.precise_bn_pairs",
+    "task.image_hw",
+    "task.frames",
+    "task.roots.0.frames",
+    # top_k counts matches: it scales with the token grid of the image size (K / tokens is kept)
+    "task.model.top_k",
+}
 #: ... where the data and the outputs are (roots, sequences, files) ...
-ROOT_KEYS = {"out_dir", "root", "eval_root", "kitti_root", "tartanair_root", "finetune_root", "seq",
-             "eval_seq", "env", "difficulty", "traj", "dsac_ckpt_out", "dfm_ckpt_out",
-             "finetune_ckpt_out", "matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "dfm_ckpt",
-             "depth_cache", "table_out", "outputs_root", "figures_dir", "profile",
-             "train.ckpt_out", "task.root", "task.roots.0.root", "task.roots.0.seqs", "task.matcher_ckpt",
-             "task.refiner_ckpt", "task.match_cache", "task.depth_cache"}
+ROOT_KEYS = {
+    "out_dir",
+    "root",
+    "eval_root",
+    "kitti_root",
+    "tartanair_root",
+    "finetune_root",
+    "seq",
+    "eval_seq",
+    "env",
+    "difficulty",
+    "traj",
+    "dsac_ckpt_out",
+    "dfm_ckpt_out",
+    "finetune_ckpt_out",
+    "matcher_ckpt",
+    "ddpm_ckpt",
+    "graph_ckpt",
+    "dsac_ckpt",
+    "dfm_ckpt",
+    "depth_cache",
+    "table_out",
+    "outputs_root",
+    "figures_dir",
+    "profile",
+    "train.ckpt_out",
+    "task.root",
+    "task.roots.0.root",
+    "task.roots.0.seqs",
+    "task.matcher_ckpt",
+    "task.refiner_ckpt",
+    "task.match_cache",
+    "task.depth_cache",
+}
 #: ... and the device (CI has no GPU); nothing of the method.
 DEVICE_KEYS = {"device"}
 
@@ -91,8 +135,13 @@ def test_tartanair_finetune_frames_exclude_the_table_ii_frames(profile):
 def mini_run():
     if not (PROFILE_DATA / "kitti_odometry_mini").is_dir() or not (PROFILE_DATA / "tartanair_mini").is_dir():
         pytest.skip(f"real dataset excerpts not found at {PROFILE_DATA} (the roots of params/paper-mini)")
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "paper-mini", "--force"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "paper-mini", "--force"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     return proc.stdout
 

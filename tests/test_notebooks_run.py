@@ -22,8 +22,13 @@ COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m"
 
 @pytest.fixture(scope="module")
 def ci_run():
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "ci", "--force"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "ci", "--force"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1500,
+    )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     return proc.stdout
 
@@ -95,8 +100,11 @@ def test_ate_equals_evo_on_written_trajectories(ci_run, nb):
 
 
 def test_training_notebooks_wrote_checkpoints_and_curves(ci_run):
-    for nb, ckpts in (("02_train_matcher", ["matcher.pt"]), ("03_train_ddpm", ["ddpm.pt"]),
-                      ("04_train_graph_svd", ["graph.pt", "dsac.pt", "dfm.pt"])):
+    for nb, ckpts in (
+        ("02_train_matcher", ["matcher.pt"]),
+        ("03_train_ddpm", ["ddpm.pt"]),
+        ("04_train_graph_svd", ["graph.pt", "dsac.pt", "dfm.pt"]),
+    ):
         for c in ckpts:
             assert (OUT / nb / c).is_file() and (OUT / nb / c.replace(".pt", ".last.pt")).is_file()
         assert list((OUT / nb).glob("loss_curves*.png")), nb
@@ -107,8 +115,15 @@ def test_training_notebooks_wrote_checkpoints_and_curves(ci_run):
 
 def test_figures_and_report(ci_run):
     figs = OUT / "figures"
-    for stem in ("fig_sampson_per_frame", "fig_matches_sparse", "fig_matches_realigned",
-                 "fig_trajectories_tartanair", "fig_trajectories_kitti", "fig_block_diagram", "fig_noise"):
+    for stem in (
+        "fig_sampson_per_frame",
+        "fig_matches_sparse",
+        "fig_matches_realigned",
+        "fig_trajectories_tartanair",
+        "fig_trajectories_kitti",
+        "fig_block_diagram",
+        "fig_noise",
+    ):
         assert (figs / f"{stem}.png").stat().st_size > 5_000 and (figs / f"{stem}.pdf").is_file(), stem
     report = (figs / "REPORT.md").read_text()
     assert str(ROOT) not in report  # repository-relative paths only: no machine paths in a generated file
@@ -120,9 +135,31 @@ def test_figures_and_report(ci_run):
 
 def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):
     """scripts/eval_kitti_sequences.py: notebook 05 once per sequence, two worker processes."""
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "eval_kitti_sequences.py"), "--seqs", "9", "10",
-                           "--workers", "2", "--profile", "ci", "--out", str(tmp_path), "-p", "n_frames", "4",
-                           "-p", "methods", "SIFT + MAGSAC++"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "eval_kitti_sequences.py"),
+            "--seqs",
+            "9",
+            "10",
+            "--workers",
+            "2",
+            "--profile",
+            "ci",
+            "--out",
+            str(tmp_path),
+            "-p",
+            "n_frames",
+            "4",
+            "-p",
+            "methods",
+            "SIFT + MAGSAC++",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert set(summary["tables"]) == {"09", "10"} and not summary["failures"]

@@ -24,7 +24,8 @@ def parameters_of(nb_path: Path) -> dict[str, object]:
     names = {}
     for node in ast.parse(cells[0].source).body:
         assert isinstance(node, ast.Assign) and len(node.targets) == 1, (
-            f"{nb_path.name}: the parameters cell must hold only `name = value` lines")
+            f"{nb_path.name}: the parameters cell must hold only `name = value` lines"
+        )
         names[node.targets[0].id] = ast.literal_eval(node.value)
     return names
 
@@ -62,8 +63,9 @@ def test_parameters_cell_and_common_contract(nb_path):
     nb = nbformat.read(nb_path, as_version=4)
     src = next(c.source for c in nb.cells if "parameters" in c.metadata.get("tags", []))
     lines = src.splitlines()
-    commented = {tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(src).readline)
-                 if tok.type == tokenize.COMMENT}
+    commented = {
+        tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(src).readline) if tok.type == tokenize.COMMENT
+    }
     items = []
     for node in ast.parse(src).body:
         items.append((node.targets[0].id, node.lineno))
@@ -125,4 +127,5 @@ def test_notebook_reads_like_the_paper(nb_path):
             text = before.source.splitlines()
             assert text and text[0].startswith("#"), f"{nb_path.name} cell {k - 1}: no heading"
             assert any(ln.strip() and not ln.startswith("#") for ln in text), (
-                f"{nb_path.name} cell {k - 1}: a heading without a sentence")
+                f"{nb_path.name} cell {k - 1}: a heading without a sentence"
+            )

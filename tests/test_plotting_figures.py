@@ -19,8 +19,11 @@ def test_every_row_has_its_own_colour():
     assert [ln.get_label() for ln in lines] == ["ground truth", *rows]
     colours = {tuple(np.round(plt.matplotlib.colors.to_rgba(ln.get_color()), 6)) for ln in lines}
     assert len(colours) == len(rows) + 1
-    per_pair = [{"method": r, "i": i, "ok": i != 2, "RRE_deg": 0.1, "RTE_m": 0.2, "Sampson_gt_px2": None if i == 2 else 0.5}
-                for r in rows for i in range(3)]
+    per_pair = [
+        {"method": r, "i": i, "ok": i != 2, "RRE_deg": 0.1, "RTE_m": 0.2, "Sampson_gt_px2": None if i == 2 else 0.5}
+        for r in rows
+        for i in range(3)
+    ]
     fig2 = plot_per_pair_errors(per_pair)
     curves = [ln for ln in fig2.axes[0].get_lines() if ln.get_linestyle() == "-"]
     assert len({tuple(np.round(plt.matplotlib.colors.to_rgba(ln.get_color()), 6)) for ln in curves}) == len(rows)

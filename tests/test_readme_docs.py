@@ -14,8 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 #: what a development diary looks like: sessions, issues, work rounds, dates of runs, machine
 #: loads, and paths of the machine that wrote it or outside the repository
-HISTORY = re.compile(r"[Ss]ession \d|\b[Ii]ssue #?\d|\b[Rr]ound \d|\b20\d\d-\d\d-\d\d\b|load average|/work/|/root/|"
-                     r"/home/|\.\./shared|SPEC\.md")
+HISTORY = re.compile(
+    r"[Ss]ession \d|\b[Ii]ssue #?\d|\b[Rr]ound \d|\b20\d\d-\d\d-\d\d\b|load average|/work/|/root/|"
+    r"/home/|\.\./shared|SPEC\.md"
+)
 
 
 def test_readme_is_short():

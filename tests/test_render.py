@@ -57,8 +57,10 @@ def _sift_pairs(img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndar
     k0, d0 = sift.detectAndCompute(img0, None)
     k1, d1 = sift.detectAndCompute(img1, None)
     good = [m for m, n in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2) if m.distance < 0.8 * n.distance]
-    return (np.array([k0[m.queryIdx].pt for m in good], np.float64),
-            np.array([k1[m.trainIdx].pt for m in good], np.float64))
+    return (
+        np.array([k0[m.queryIdx].pt for m in good], np.float64),
+        np.array([k1[m.trainIdx].pt for m in good], np.float64),
+    )
 
 
 def _gt_F(T_i_j: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -209,8 +211,14 @@ class TestReaders:
 
 
 def _photometric_error(ref, img, x, y, valid, shift=0.0):
-    sampled = cv2.remap(img.astype(np.float32), (x + shift).astype(np.float32), y.astype(np.float32),
-                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    sampled = cv2.remap(
+        img.astype(np.float32),
+        (x + shift).astype(np.float32),
+        y.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=-1.0,
+    )
     ok = valid & (sampled >= 0)
     return float(np.mean(np.abs(sampled[ok] - ref.astype(np.float32)[ok]))), int(ok.sum())
 

@@ -86,8 +86,12 @@ for k in range(cfg.get("runs", 1)):
 
 def _start(out: Path, tag: str, n: int, **kw) -> subprocess.Popen:
     cfg = dict(out=str(out), tag=tag, n=n, **kw)
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(IO_DIR), json.dumps(cfg)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(IO_DIR), json.dumps(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _run(out: Path, tag: str, n: int, **kw) -> None:
@@ -128,12 +132,19 @@ def _leftovers(out: Path) -> list[str]:
 
 
 # killed before the swap: the previous run stays; killed after it: the new one is there
-@pytest.mark.parametrize("pause,fallback,expect", [
-    ("started", False, "A"), ("row0", False, "A"), ("row1", False, "A"), ("manifest", False, "A"),
-    ("swapped", False, "B"),  # exchanged, the old folder not yet deleted
-    ("manifest", True, "A"), ("rename2", True, "B"),
-    ("rename1", True, "B"),  # out_dir renamed aside, the new one not yet in: the next start finishes it
-])
+@pytest.mark.parametrize(
+    "pause,fallback,expect",
+    [
+        ("started", False, "A"),
+        ("row0", False, "A"),
+        ("row1", False, "A"),
+        ("manifest", False, "A"),
+        ("swapped", False, "B"),  # exchanged, the old folder not yet deleted
+        ("manifest", True, "A"),
+        ("rename2", True, "B"),
+        ("rename1", True, "B"),  # out_dir renamed aside, the new one not yet in: the next start finishes it
+    ],
+)
 def test_killed_run_leaves_previous_or_new_run_whole(tmp_path, pause, fallback, expect):
     out = tmp_path / "05_eval"
     _run(out, "A", 4)
@@ -193,7 +204,8 @@ def test_dead_processes_atomic_temporaries_are_removed_live_ones_kept(tmp_path):
         recover_run_folders(out)
         assert sorted(p.name for p in out.iterdir()) == [f".model.pt.{live.pid}.0123abcd.tmp"]
         assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-            ["o", f"o.tmp-{live.pid}-0123abcd", f"other.tmp-{dead.pid}-0123abcd"])
+            ["o", f"o.tmp-{live.pid}-0123abcd", f"other.tmp-{dead.pid}-0123abcd"]
+        )
     finally:
         live.kill()
         live.wait()
@@ -235,8 +247,10 @@ def _kitti_source() -> tuple[Path, str, dict]:
     real = shared / "kitti_odometry_mini"
     if (real / "sequences").is_dir():
         return real, "06", {}
-    pytest.skip("no KITTI-layout data: run `scripts/reproduce.py --profile ci` (outputs/ci/data/kitti) "
-                "or set EPIDIFF_SHARED_DATA to the folder holding kitti_odometry_mini/")
+    pytest.skip(
+        "no KITTI-layout data: run `scripts/reproduce.py --profile ci` (outputs/ci/data/kitti) "
+        "or set EPIDIFF_SHARED_DATA to the folder holding kitti_odometry_mini/"
+    )
 
 
 def test_rerun_with_fewer_rows_leaves_no_old_trajectory_files(tmp_path):
@@ -253,9 +267,20 @@ def test_rerun_with_fewer_rows_leaves_no_old_trajectory_files(tmp_path):
 
     def evaluate(methods: str) -> dict:
         run = run_folder(out)
-        res = run_evaluation(sequence, "I", methods, PartsConfig(), EvalConfig(scale="oracle", repeats=1),
-                             DepthProvider(sequence, "auto"), run.path, PAPER_TABLES_CSV, run.path / "table1_kitti",
-                             caption="t", dataset_info={}, final_dir=run.final)
+        res = run_evaluation(
+            sequence,
+            "I",
+            methods,
+            PartsConfig(),
+            EvalConfig(scale="oracle", repeats=1),
+            DepthProvider(sequence, "auto"),
+            run.path,
+            PAPER_TABLES_CSV,
+            run.path / "table1_kitti",
+            caption="t",
+            dataset_info={},
+            final_dir=run.final,
+        )
         run.commit()
         return res
 
@@ -282,8 +307,11 @@ def test_notebook_07_copies_the_tables_into_figures_dir(tmp_path):
         files[s] = str(src / f"t{s}")
     figs = tmp_path / "figures"
     got = copy_tables({"05": {"files": files}, "06": None}, figs)
-    assert got["06"] == [] and sorted(p.name for p in got["05"]) == ["table1_kitti.csv", "table1_kitti.md",
-                                                                      "table1_kitti.tex"]
+    assert got["06"] == [] and sorted(p.name for p in got["05"]) == [
+        "table1_kitti.csv",
+        "table1_kitti.md",
+        "table1_kitti.tex",
+    ]
     assert (figs / "table1_kitti.md").read_text() == ".md"
 
 
@@ -308,15 +336,51 @@ def test_real_notebook_05_killed_midway_keeps_previous_run(tmp_path):
     for name in ("gt.kitti.txt", "old_row.kitti.txt"):
         (out / "trajectories" / name).write_text("previous\n")
     (out / "table1_kitti.md").write_text("previous\n")
-    (out / "metrics.json").write_text(json.dumps({"table": [{"method": "old row"}],
-                                                  "files": {".md": str(out / "table1_kitti.md")}}))
+    (out / "metrics.json").write_text(
+        json.dumps({"table": [{"method": "old row"}], "files": {".md": str(out / "table1_kitti.md")}})
+    )
     before = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    params = ["-p", "out_dir", str(out), "-p", "kitti_root", str(root), "-p", "seq", seq,
-              "-p", "methods", "SIFT + MAGSAC++", "-p", "n_frames", "4", "-p", "scale", "oracle",
-              "-p", "repeats", "1", "-p", "depth_cache", str(tmp_path / "cache")]
-    proc = subprocess.Popen([sys.executable, "-m", "papermill", str(ROOT / "notebooks" / "05_eval_kitti.ipynb"),
-                             str(tmp_path / "05.ipynb"), "--cwd", str(ROOT), *params],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    params = [
+        "-p",
+        "out_dir",
+        str(out),
+        "-p",
+        "kitti_root",
+        str(root),
+        "-p",
+        "seq",
+        seq,
+        "-p",
+        "methods",
+        "SIFT + MAGSAC++",
+        "-p",
+        "n_frames",
+        "4",
+        "-p",
+        "scale",
+        "oracle",
+        "-p",
+        "repeats",
+        "1",
+        "-p",
+        "depth_cache",
+        str(tmp_path / "cache"),
+    ]
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "papermill",
+            str(ROOT / "notebooks" / "05_eval_kitti.ipynb"),
+            str(tmp_path / "05.ipynb"),
+            "--cwd",
+            str(ROOT),
+            *params,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     kernel = None
     try:
         deadline = time.monotonic() + 150
@@ -368,8 +432,11 @@ def test_killed_reproduce_step_is_rerun_with_every_later_step(tmp_path, monkeypa
             raise KeyboardInterrupt  # what a kill leaves: the step never finishes
 
     monkeypatch.setattr(mod, "ROOT", tmp_path)
-    monkeypatch.setattr(mod, "pm", SimpleNamespace(execute_notebook=execute_notebook,
-                                                   PapermillExecutionError=mod.pm.PapermillExecutionError))
+    monkeypatch.setattr(
+        mod,
+        "pm",
+        SimpleNamespace(execute_notebook=execute_notebook, PapermillExecutionError=mod.pm.PapermillExecutionError),
+    )
     assert mod.main(["--profile", "p"]) == 0 and calls == ["01", "02", "03"]
     calls.clear()
     assert mod.main(["--profile", "p"]) == 0 and calls == []  # unchanged: skipped

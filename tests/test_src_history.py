@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "epidiff"
-HISTORY = re.compile(r"[Ss]ession \d|\b[Ii]ssue #?\d|\(issue|\bSPEC\b|/work/|/root/|/home/|\.\./shared|\b20\d\d-\d\d-\d\d\b")
+HISTORY = re.compile(
+    r"[Ss]ession \d|\b[Ii]ssue #?\d|\(issue|\bSPEC\b|/work/|/root/|/home/|\.\./shared|\b20\d\d-\d\d-\d\d\b"
+)
 
 
 @pytest.mark.parametrize("path", sorted(SRC.rglob("*.py")), ids=lambda p: str(p.relative_to(SRC)))

@@ -23,8 +23,13 @@ from torch.utils.data import default_collate
 
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout
-from epidiff.geometry.epipolar import (epipolar_line_projection, essential_from_Rt, fundamental_from_essential,
-                                       normalize_with_K, sampson_distance)
+from epidiff.geometry.epipolar import (
+    epipolar_line_projection,
+    essential_from_Rt,
+    fundamental_from_essential,
+    normalize_with_K,
+    sampson_distance,
+)
 from epidiff.geometry.precision import exact_float, exact_geometry
 from epidiff.geometry.se3 import so3_exp
 from epidiff.geometry.solvers import project_to_essential, weighted_eight_point
@@ -168,7 +173,11 @@ class TestGeometryUnderAutocast:
         mask = torch.ones(B, N, dtype=torch.bool)
         ref = (pixel_sampson(x0, x1, E, Kb), essential_distance(E, E_gt), virtual_loss(x0, x1, mask, E, E_gt, Kb, 10.0))
         with autocast():
-            got = (pixel_sampson(x0, x1, E, Kb), essential_distance(E, E_gt), virtual_loss(x0, x1, mask, E, E_gt, Kb, 10.0))
+            got = (
+                pixel_sampson(x0, x1, E, Kb),
+                essential_distance(E, E_gt),
+                virtual_loss(x0, x1, mask, E, E_gt, Kb, 10.0),
+            )
         for a, b in zip(got, ref):
             assert a.dtype == torch.float64 and _rel(a, b) < EXACT_RTOL
 
@@ -179,8 +188,13 @@ class TestGeometryUnderAutocast:
         T = torch.eye(4).repeat(B, 1, 1)
         T[:, :3, :3], T[:, :3, 3] = R.T, -(R.T @ t)  # T_0_1 = inv([R | t])
         g = torch.Generator().manual_seed(3)
-        out = {"coarse_keypoints0": x0, "soft_keypoints1": x1, "fine_keypoints1": x1 + 0.3,
-               "soft_mass0": torch.rand(B, M, generator=g), "partner_prob0": torch.rand(B, M, generator=g)}
+        out = {
+            "coarse_keypoints0": x0,
+            "soft_keypoints1": x1,
+            "fine_keypoints1": x1 + 0.3,
+            "soft_mass0": torch.rand(B, M, generator=g),
+            "partner_prob0": torch.rand(B, M, generator=g),
+        }
         batch = {"K0": K.expand(B, 3, 3), "K1": K.expand(B, 3, 3), "T_0_1": T}
         loss = SparseEpiMatcherLoss({"mask_mode": "none"})
         ref = loss(out, batch)
@@ -217,8 +231,10 @@ def _assert_close_loss(ref: dict, got: dict, keys=("total",)) -> None:
 @pytest.fixture(scope="module")
 def tiny_render(tmp_path_factory):
     root = tmp_path_factory.mktemp("amp_render") / "kitti"
-    cfg = from_dict(RenderConfig, dict(height=96, width=128, n_frames=2, texture_size=128, noise_sigma=0.0,
-                                       blur_px=0.0, exposure_jitter=0.0))
+    cfg = from_dict(
+        RenderConfig,
+        dict(height=96, width=128, n_frames=2, texture_size=128, noise_sigma=0.0, blur_px=0.0, exposure_jitter=0.0),
+    )
     render_kitti_layout(root, ["00"], cfg, progress=False)
     return root
 
@@ -227,13 +243,28 @@ def tiny_render(tmp_path_factory):
 # proportion to 1 / temperature, so a float32 / bfloat16 difference left in the Stage-1 loss is the
 # geometry's (measured: < 1 % with exact geometry; sampson_coarse 20-28 % off, its median up to
 # 40 %, with the Sampson terms computed in bfloat16)
-MATCHER_MODEL = dict(feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=10, top_k=16, tau=0.0,
-                     temperature=10.0, fine_temperature=10.0)
+MATCHER_MODEL = dict(
+    feature_dim=32,
+    fine_dim=16,
+    patch_size=6,
+    sinkhorn_iters=10,
+    top_k=16,
+    tau=0.0,
+    temperature=10.0,
+    fine_temperature=10.0,
+)
 
 
 def _matcher_task_and_batch(root, **model):
-    task = MatcherTask(dict(roots=[root_spec("render", str(root), "00")], image_hw=[96, 128], max_baseline=1,
-                            model=dict(MATCHER_MODEL, **model), precise_bn_pairs=0))
+    task = MatcherTask(
+        dict(
+            roots=[root_spec("render", str(root), "00")],
+            image_hw=[96, 128],
+            max_baseline=1,
+            model=dict(MATCHER_MODEL, **model),
+            precise_bn_pairs=0,
+        )
+    )
     seqs, depth = load_root_sequences(root_spec("render", str(root), "00"))
     ds = PairDataset(seqs, np.array([[0, 0, 1], [0, 1, 0]]), (96, 128), depth)
     return task, default_collate([ds[0], ds[1]])
@@ -271,8 +302,14 @@ class TestOneStepPerStage:
         assert _rel(out["soft_keypoints1"], soft) < EXACT_RTOL
 
     def test_ddpm_stage2(self):
-        task = make_ddpm_task(dict(data="synthetic", synthetic_pairs=4, synthetic_points=48,
-                                   model=dict(d_model=16, n_layers=1, num_steps=10, ddim_steps=2)))
+        task = make_ddpm_task(
+            dict(
+                data="synthetic",
+                synthetic_pairs=4,
+                synthetic_points=48,
+                model=dict(d_model=16, n_layers=1, num_steps=10, ddim_steps=2),
+            )
+        )
         batch = task.collate([task.train_dataset()[i] for i in range(2)])
         torch.manual_seed(0)
         model = task.build_model()
@@ -288,8 +325,9 @@ class TestOneStepPerStage:
         _assert_close_loss(ref, got, ("total", "ddpm", "rec", "samp"))
 
     def test_graph_stage3(self):
-        task = make_graph_task(dict(data="synthetic", synthetic_pairs=4, synthetic_points=48,
-                                    model=dict(d_model=16, n_layers=1)))
+        task = make_graph_task(
+            dict(data="synthetic", synthetic_pairs=4, synthetic_points=48, model=dict(d_model=16, n_layers=1))
+        )
         batch = task.collate([task.train_dataset()[i] for i in range(2)])
         torch.manual_seed(0)
         model = task.build_model()

@@ -15,17 +15,29 @@ import yaml
 
 from epidiff.config import from_dict
 from epidiff.errors import CheckpointError, ConfigError
-from epidiff.train import (TrainConfig, history_without_timing, load_checkpoint, load_model_from_checkpoint,
-                           make_task, resolve_device, train)
+from epidiff.train import (
+    TrainConfig,
+    history_without_timing,
+    load_checkpoint,
+    load_model_from_checkpoint,
+    make_task,
+    resolve_device,
+    train,
+)
 from epidiff.train import checkpoint as ck
 
 # dropout > 0 makes the result depend on the restored torch RNG state, 40 / 8 = 5 steps per epoch
 TASK = {"n_train": 40, "n_val": 12, "hidden": 8, "dropout": 0.2, "data_seed": 1}
 # the cosine schedule: resuming must continue it (the lr is a function of the epoch)
-TRAIN = {"epochs": 3, "batch_size": 8, "lr": 0.01, "lr_schedule": "cosine", "weight_decay": 0.01, "grad_clip": 1.0,
-         "seed": 7}
-
-
+TRAIN = {
+    "epochs": 3,
+    "batch_size": 8,
+    "lr": 0.01,
+    "lr_schedule": "cosine",
+    "weight_decay": 0.01,
+    "grad_clip": 1.0,
+    "seed": 7,
+}
 
 
 def _env() -> dict[str, str]:
@@ -58,9 +70,26 @@ def test_sigkill_then_resume_equals_uninterrupted(trained, tmp_path, one_thread)
     params.write_text(yaml.safe_dump({"train": TRAIN, "task": TASK}))
     out = tmp_path / "run" / "toy.pt"
     proc = subprocess.run(
-        [sys.executable, "-m", "epidiff.train", "toy_crash", "--import", "toy_crash", "--params", str(params),
-         "--no-progress", "--set", f"train.ckpt_out={out}", "--set", "task.die_after_epoch=1"],
-        env=_env(), capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "epidiff.train",
+            "toy_crash",
+            "--import",
+            "toy_crash",
+            "--params",
+            str(params),
+            "--no-progress",
+            "--set",
+            f"train.ckpt_out={out}",
+            "--set",
+            "task.die_after_epoch=1",
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     killed = load_checkpoint(out.with_name("toy.last.pt"))
     assert killed["epoch"] == 1 and len(killed["history"]) == 1
@@ -176,8 +205,11 @@ def test_failed_write_leaves_previous_file_and_no_temporary(trained, tmp_path, m
     before = target.read_bytes()
     stale = tmp_path / ".toy.pt.123.deadbeef.tmp"  # what a writer killed mid-write leaves
     stale.write_bytes(b"half")
-    state = {k: v for k, v in load_checkpoint(trained.best_path).items()
-             if k not in ("format", "format_version", "epidiff_version", "torch_version")}
+    state = {
+        k: v
+        for k, v in load_checkpoint(trained.best_path).items()
+        if k not in ("format", "format_version", "epidiff_version", "torch_version")
+    }
 
     def broken_save(obj, fh, *a, **k):
         fh.write(b"partial bytes")

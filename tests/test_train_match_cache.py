@@ -16,8 +16,9 @@ from epidiff.train.tasks.matched_pairs import MatchedPairsConfig, build_matched_
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     r = tmp_path_factory.mktemp("mc")  # a notebook-01 root: kitti/ inside
-    render_kitti_layout(r / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5),
-                        progress=False)
+    render_kitti_layout(
+        r / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5), progress=False
+    )
     return r
 
 
@@ -34,8 +35,19 @@ def _count_matcher_builds(monkeypatch) -> list[str]:
 
 
 def _cfg(root, cache, **kw) -> MatchedPairsConfig:
-    return from_dict(MatchedPairsConfig, dict(data="render", root=str(root), matcher="SIFT", max_baseline=2,
-                                              max_pairs=None, min_corr=8, match_cache=str(cache), **kw))
+    return from_dict(
+        MatchedPairsConfig,
+        dict(
+            data="render",
+            root=str(root),
+            matcher="SIFT",
+            max_baseline=2,
+            max_pairs=None,
+            min_corr=8,
+            match_cache=str(cache),
+            **kw,
+        ),
+    )
 
 
 def test_second_build_reads_the_cache_and_gives_identical_records(root, tmp_path, monkeypatch):
@@ -67,8 +79,12 @@ def test_key_changes_with_matcher_parameters_and_sequence_content(root, tmp_path
     assert calls == ["SIFT", "SIFT"] and len(list(cache.glob("*.npz"))) == 2
     # a re-rendered sequence (other seed: other poses) at the same path is a new entry
     other = tmp_path / "other"
-    render_kitti_layout(other / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5, seed=9),
-                        progress=False)
+    render_kitti_layout(
+        other / "kitti",
+        seqs=("00",),
+        cfg=from_dict(RenderConfig, height=120, width=320, n_frames=5, seed=9),
+        progress=False,
+    )
     seqs = depth_sequences(_cfg(other, cache))
     build_matched_pairs(_cfg(other, cache), need_depth=False, sequences=seqs)
     assert len(list(cache.glob("*.npz"))) == 3

@@ -34,8 +34,9 @@ TINY = dict(image_hw=[96, 128], feature_dim=32, fine_dim=16, patch_size=6, sinkh
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     r = tmp_path_factory.mktemp("mcd")
-    render_kitti_layout(r / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=96, width=256, n_frames=6),
-                        progress=False)
+    render_kitti_layout(
+        r / "kitti", seqs=("00",), cfg=from_dict(RenderConfig, height=96, width=256, n_frames=6), progress=False
+    )
     return r
 
 
@@ -58,9 +59,14 @@ def test_device_field_is_validated_and_not_in_the_cache_keys(root):
         _cfg(root, match_batch=0)
     seqs = mp.depth_sequences(_cfg(root))
     index = build_pair_index([len(s) for s, _ in seqs], 2)
-    keys = {mp.match_cache_key(c, seqs, index) for c in (
-        _epi_cfg(root), _epi_cfg(root, device="cuda", match_batch=3),
-        _cfg(root, matcher="Sparse Epi Matcher", matcher_params={"model": TINY, "seed": 1, "device": "cuda:1"}))}
+    keys = {
+        mp.match_cache_key(c, seqs, index)
+        for c in (
+            _epi_cfg(root),
+            _epi_cfg(root, device="cuda", match_batch=3),
+            _cfg(root, matcher="Sparse Epi Matcher", matcher_params={"model": TINY, "seed": 1, "device": "cuda:1"}),
+        )
+    }
     assert len(keys) == 1
     assert mp.match_cache_key(_epi_cfg(root, matcher_params={"model": TINY, "seed": 2}), seqs, index) not in keys
 
@@ -76,8 +82,11 @@ def test_matcher_gets_the_device_when_its_config_has_one(root, monkeypatch):
         raise Stop
 
     monkeypatch.setattr(matchers_mod, "make_matcher", capture)
-    for cfg in (_epi_cfg(root, device="cuda:1"), _cfg(root, device="cuda:1"),
-                _cfg(root, matcher="Sparse Epi Matcher", matcher_params={"device": "cpu"}, device="cuda")):
+    for cfg in (
+        _epi_cfg(root, device="cuda:1"),
+        _cfg(root, device="cuda:1"),
+        _cfg(root, matcher="Sparse Epi Matcher", matcher_params={"device": "cpu"}, device="cuda"),
+    ):
         with pytest.raises(Stop):
             pm.build_matcher(cfg)
     assert seen[0][1]["device"] == "cuda:1"
@@ -204,9 +213,19 @@ def test_batched_matching_on_real_kitti_matches_the_per_pair_path(kitti_root, mo
     """Default convolutions: the batched features differ from the per-image ones by float
     rounding only; where that does not flip a discrete choice of the untrained matcher (a
     near-tied mutual match), the matches agree to 1e-4 network pixels."""
-    cfg = from_dict(mp.MatchedPairsConfig, dict(
-        data="kitti", root=str(kitti_root), matcher="Sparse Epi Matcher", matcher_params={"model": TINY, "seed": 1},
-        max_baseline=2, max_pairs=None, min_corr=8, match_batch=4))
+    cfg = from_dict(
+        mp.MatchedPairsConfig,
+        dict(
+            data="kitti",
+            root=str(kitti_root),
+            matcher="Sparse Epi Matcher",
+            matcher_params={"model": TINY, "seed": 1},
+            max_baseline=2,
+            max_pairs=None,
+            min_corr=8,
+            match_batch=4,
+        ),
+    )
     seqs = [(load_kitti_sequence(kitti_root, "06", n_frames=8), None)]
     index = build_pair_index([8], 2)
     batched = pm.match_pairs(cfg, seqs, index, "batched")
@@ -243,7 +262,7 @@ def _reference_item(ds: ddpm_task.DDPMPairDataset, idx: int) -> dict[str, np.nda
     x1 = r.x1 + ds.sigma * rng.standard_normal(r.x1.shape)
     cond = pair_condition(x0, x1, r.K0, r.K1, c)
     if c.desc_dim:
-        cond[:, -c.desc_dim:] = r.desc
+        cond[:, -c.desc_dim :] = r.desc
     if ds.pos_shift > 0:
         cond[:, POSITIONS] += np.tile(rng.uniform(-ds.pos_shift, ds.pos_shift, 2), 2).astype(np.float32)
     k0 = np.clip(offset_targets(x0, x1, r.F, c.target) / c.patch_size, -c.clip_sample, c.clip_sample)
@@ -291,8 +310,9 @@ def test_ddpm_task_on_real_kitti_never_computes_depth(kitti_root, monkeypatch):
         raise AssertionError("SGBM depth computed for a task that needs no depth")
 
     monkeypatch.setattr(depth_mod, "sgbm_disparity", no_sgbm)
-    params = dict(data="kitti", root=str(kitti_root), frames="0:4", max_baseline=1, max_pairs=None,
-                  min_corr=8, max_corr=64)
+    params = dict(
+        data="kitti", root=str(kitti_root), frames="0:4", max_baseline=1, max_pairs=None, min_corr=8, max_corr=64
+    )
     tr, va = ddpm_task.DDPMTask({**params, "model": {"d_model": 32, "n_layers": 1}}).split()
     assert len(tr) + len(va) == 3
     tr, va = DSACTask(params).split()
@@ -311,8 +331,17 @@ def test_graph_task_caches_sgbm_depth_of_real_kitti(kitti_root, tmp_path, monkey
         return real(*a, **k)
 
     monkeypatch.setattr(depth_mod, "sgbm_disparity", counting)
-    params = dict(data="kitti", root=str(kitti_root), frames="0:3", max_baseline=2, max_pairs=None, min_corr=8,
-                  max_corr=64, depth_cache=str(tmp_path / "depth"), model={"d_model": 32, "n_layers": 1})
+    params = dict(
+        data="kitti",
+        root=str(kitti_root),
+        frames="0:3",
+        max_baseline=2,
+        max_pairs=None,
+        min_corr=8,
+        max_corr=64,
+        depth_cache=str(tmp_path / "depth"),
+        model={"d_model": 32, "n_layers": 1},
+    )
     first = GraphTask(params).split()
     assert calls["n"] == 2  # anchors 0 (pairs 0-1, 0-2) and 1: each frame's depth once
     assert len(list((tmp_path / "depth").rglob("*.npy"))) == 2

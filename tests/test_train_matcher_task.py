@@ -33,8 +33,18 @@ pytestmark = pytest.mark.usefixtures("two_threads")
 def tiny_root(tmp_path_factory):
     """Three rendered KITTI-layout sequences of 4 frames with exact depth."""
     root = tmp_path_factory.mktemp("rendered") / "kitti"
-    cfg = from_dict(RenderConfig, dict(height=RENDER_HW[0], width=RENDER_HW[1], n_frames=4, texture_size=128,
-                                       noise_sigma=0.0, blur_px=0.0, exposure_jitter=0.0))
+    cfg = from_dict(
+        RenderConfig,
+        dict(
+            height=RENDER_HW[0],
+            width=RENDER_HW[1],
+            n_frames=4,
+            texture_size=128,
+            noise_sigma=0.0,
+            blur_px=0.0,
+            exposure_jitter=0.0,
+        ),
+    )
     render_kitti_layout(root, ["00", "01", "02"], cfg, progress=False)
     return root
 
@@ -81,8 +91,11 @@ class TestPairData:
         assert depth[0] is not None
         item = PairDataset(seqs, np.array([[0, 0, 1]]), (240, 320), depth)[0]
         x0, x1 = _depth_projection(seqs[0], 0, 1)
-        d = sampson_distance(keypoints_to_network(x0, item["scale_xy"].numpy()),
-                             keypoints_to_network(x1, item["scale_xy"].numpy()), item["F_gt"].numpy())
+        d = sampson_distance(
+            keypoints_to_network(x0, item["scale_xy"].numpy()),
+            keypoints_to_network(x1, item["scale_xy"].numpy()),
+            item["F_gt"].numpy(),
+        )
         assert np.median(d) < 1e-6 and bool(item["has_depth"])
 
     def test_real_kitti_has_no_depth(self, kitti_root):
@@ -115,8 +128,15 @@ class TestPairData:
 
 class TestMatcherTask:
     def _params(self, root, **kw):
-        p = dict(roots=[root_spec("render", str(root))], image_hw=list(NET_HW), max_baseline=2,
-                 val_fraction=0.34, model=TINY_MODEL, loss=dict(supervised_weight=0.5), precise_bn_pairs=4)
+        p = dict(
+            roots=[root_spec("render", str(root))],
+            image_hw=list(NET_HW),
+            max_baseline=2,
+            val_fraction=0.34,
+            model=TINY_MODEL,
+            loss=dict(supervised_weight=0.5),
+            precise_bn_pairs=4,
+        )
         p.update(kw)
         return p
 
@@ -147,8 +167,9 @@ class TestMatcherTask:
     def test_train_checkpoint_wrapper(self, tiny_root, tmp_path):
         task = MatcherTask(self._params(tiny_root, max_val_pairs=2))
         assert len(task.train_dataset()) == 10 and len(task.val_dataset()) == 2  # 2 x 5 pairs; 2 of the held-out 5
-        cfg = from_dict(TrainConfig, dict(epochs=1, batch_size=2, lr=1e-3, ckpt_out=str(tmp_path / "m.pt"),
-                                          max_steps_per_epoch=2))
+        cfg = from_dict(
+            TrainConfig, dict(epochs=1, batch_size=2, lr=1e-3, ckpt_out=str(tmp_path / "m.pt"), max_steps_per_epoch=2)
+        )
         result = train(task, cfg, progress=False)
         row = result.history[0]
         assert np.isfinite(row["train_total"]) and np.isfinite(row["val_total"]) and row["val_supervised_nll"] > 0
@@ -171,8 +192,12 @@ class TestMatcherTask:
         r0, _, s = resize_image_and_K(img0, seq.K, NET_HW)
         r1, _, _ = resize_image_and_K(img1, seq.K, NET_HW)
         with torch.no_grad():
-            out = model({"image0": torch.from_numpy(r0)[None, None].float() / 255,
-                         "image1": torch.from_numpy(r1)[None, None].float() / 255})
+            out = model(
+                {
+                    "image0": torch.from_numpy(r0)[None, None].float() / 255,
+                    "image1": torch.from_numpy(r1)[None, None].float() / 255,
+                }
+            )
         keep = out["match_mask"][0]
         k1 = out["keypoints1"][0][keep].double().numpy()
         np.testing.assert_allclose(corr.x1, (k1 + 0.5) / s - 0.5, atol=1e-3)
@@ -199,5 +224,6 @@ class TestMatcherTask:
         assert model.backbone.bn1.momentum == 0.1
         picked = [int(round(k * (len(ds) - 1) / 3)) for k in range(4)]
         first = default_collate([ds[i] for i in picked[:2]])["image0"]
-        torch.testing.assert_close(grabbed[0][:2], model.backbone.conv1(
-            (first.expand(-1, 3, -1, -1) - model._mean) / model._std))
+        torch.testing.assert_close(
+            grabbed[0][:2], model.backbone.conv1((first.expand(-1, 3, -1, -1) - model._mean) / model._std)
+        )

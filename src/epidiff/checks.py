@@ -17,8 +17,18 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["is_int", "is_number", "check_int", "check_pos_num", "require_ints", "require_pos_nums", "require_floats",
-           "require_at_least", "check_pixel_pairs", "check_intrinsics"]
+__all__ = [
+    "is_int",
+    "is_number",
+    "check_int",
+    "check_pos_num",
+    "require_ints",
+    "require_pos_nums",
+    "require_floats",
+    "require_at_least",
+    "check_pixel_pairs",
+    "check_intrinsics",
+]
 
 
 def is_int(v: Any) -> bool:
@@ -59,8 +69,9 @@ def require_pos_nums(obj: Any, names: Iterable[str], prefix: str, zero_ok: bool 
         check_pos_num(f"{prefix}{f}", getattr(obj, f), zero_ok)
 
 
-def require_floats(obj: Any, names: Iterable[str], prefix: str, low: float = 0, strict: bool = True,
-                   expected: str | None = None) -> None:
+def require_floats(
+    obj: Any, names: Iterable[str], prefix: str, low: float = 0, strict: bool = True, expected: str | None = None
+) -> None:
     """ConfigError unless ``float(v) > low`` (``>= low`` when not ``strict``) for each field ``names`` of ``obj``.
 
     The value goes through ``float()`` (so NaN fails, and a value ``float()`` cannot read raises

@@ -26,9 +26,7 @@ def from_dict(cls: type[C], values: Mapping[str, Any] | None = None, **overrides
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(merged) - names)
     if unknown:
-        raise ConfigError(
-            f"{cls.__name__}: unknown parameter(s) {unknown}; expected a subset of {sorted(names)}"
-        )
+        raise ConfigError(f"{cls.__name__}: unknown parameter(s) {unknown}; expected a subset of {sorted(names)}")
     return cls(**merged)
 
 

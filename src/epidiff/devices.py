@@ -33,12 +33,15 @@ def check_device(device: object, name: str = "device") -> str:
     if dev.type != "cuda":
         raise ConfigError(f"{name}: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     if not torch.cuda.is_available():
-        raise ConfigError(f"{name}: {device!r} was asked for, but torch finds no CUDA device on this machine "
-                          f"(torch {torch.__version__}, CUDA build: {torch.version.cuda or 'no'}); "
-                          "run with device 'cpu' or on a machine with a GPU")
+        raise ConfigError(
+            f"{name}: {device!r} was asked for, but torch finds no CUDA device on this machine "
+            f"(torch {torch.__version__}, CUDA build: {torch.version.cuda or 'no'}); "
+            "run with device 'cpu' or on a machine with a GPU"
+        )
     if dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ConfigError(f"{name}: {device!r} was asked for, but this machine has "
-                          f"{torch.cuda.device_count()} CUDA device(s)")
+        raise ConfigError(
+            f"{name}: {device!r} was asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)"
+        )
     return str(dev)
 
 

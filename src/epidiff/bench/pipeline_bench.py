@@ -32,8 +32,11 @@ def _fit_line(x: np.ndarray, y: np.ndarray) -> dict:
     coef, *_ = np.linalg.lstsq(A, y, rcond=None)
     pred = A @ coef
     ss = np.sum((y - y.mean()) ** 2)
-    return {"intercept_s": float(coef[0]), "slope_s": float(coef[1]),
-            "r2": float(1 - np.sum((y - pred) ** 2) / ss) if ss > 0 else 1.0}
+    return {
+        "intercept_s": float(coef[0]),
+        "slope_s": float(coef[1]),
+        "r2": float(1 - np.sum((y - pred) ** 2) / ss) if ss > 0 else 1.0,
+    }
 
 
 def _loglog_slope(x: np.ndarray, y: np.ndarray) -> float:
@@ -56,18 +59,36 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
     n_frames = max(pairs, max(lengths)) + 1
-    root = render_tartanair_layout(out / "_bench_data", from_dict(RenderConfig, height=480, width=640, n_frames=n_frames,
-                                                                   noise_sigma=2.0, blur_px=1.0), progress=False)
+    root = render_tartanair_layout(
+        out / "_bench_data",
+        from_dict(RenderConfig, height=480, width=640, n_frames=n_frames, noise_sigma=2.0, blur_px=1.0),
+        progress=False,
+    )
     seq = load_tartanair_trajectory(root)
     depth = DepthProvider(seq, "dataset")
-    ck = {name: str(outputs / sub) for name, sub in (
-        ("matcher_ckpt", "02_train_matcher/matcher.pt"), ("ddpm_ckpt", "03_train_ddpm/ddpm.pt"),
-        ("graph_ckpt", "04_train_graph_svd/graph.pt"), ("dsac_ckpt", "04_train_graph_svd/dsac.pt"),
-        ("dfm_ckpt", "04_train_graph_svd/dfm.pt"))}
+    ck = {
+        name: str(outputs / sub)
+        for name, sub in (
+            ("matcher_ckpt", "02_train_matcher/matcher.pt"),
+            ("ddpm_ckpt", "03_train_ddpm/ddpm.pt"),
+            ("graph_ckpt", "04_train_graph_svd/graph.pt"),
+            ("dsac_ckpt", "04_train_graph_svd/dsac.pt"),
+            ("dfm_ckpt", "04_train_graph_svd/dfm.pt"),
+        )
+    }
     parts = Parts(PartsConfig(device=device, **ck))
-    res: dict = {"machine": {"processor": platform.processor() or platform.machine(), "threads": threads,
-                             "torch": torch.__version__, "device": device},
-                 "image_hw": [480, 640], "pairs": pairs, "stages": {}, "missing": {}}
+    res: dict = {
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "threads": threads,
+            "torch": torch.__version__,
+            "device": device,
+        },
+        "image_hw": [480, 640],
+        "pairs": pairs,
+        "stages": {},
+        "missing": {},
+    }
 
     def build(kind: str, name: str):
         try:
@@ -92,15 +113,21 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             cs = [m.match(imgs[i], imgs[i + 1]) for i in range(pairs)]
         dt = time.perf_counter() - t0
         corr_of[name] = cs
-        res["stages"][f"matcher: {name}"] = {"pairs_per_s": pairs / dt, "mean_corr": float(np.mean([len(c) for c in cs])),
-                                             "peak_rss_mb": _peak_rss_mb()}
+        res["stages"][f"matcher: {name}"] = {
+            "pairs_per_s": pairs / dt,
+            "mean_corr": float(np.mean([len(c) for c in cs])),
+            "peak_rss_mb": _peak_rss_mb(),
+        }
     ddpm = build("refiner", "DDPM")
     base_corr = corr_of.get("Sparse Epi Matcher") or corr_of["SIFT"]
     if ddpm is not None:
         t0 = time.perf_counter()
         for i in range(pairs):
             ddpm.refine(imgs[i], imgs[i + 1], base_corr[i], K)
-        res["stages"]["refiner: DDPM"] = {"pairs_per_s": pairs / (time.perf_counter() - t0), "peak_rss_mb": _peak_rss_mb()}
+        res["stages"]["refiner: DDPM"] = {
+            "pairs_per_s": pairs / (time.perf_counter() - t0),
+            "peak_rss_mb": _peak_rss_mb(),
+        }
     if ddpm is not None:  # DDIM with few steps against full ancestral DDPM sampling
         from ..eval.datacheck import gt_fundamental
         from ..geometry.epipolar import sampson_distance
@@ -108,11 +135,17 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
 
         def mean_gt_sampson(cs: list[Correspondences]) -> float:
             """Mean over the pairs with matches of each pair's mean ground-truth-F Sampson distance."""
-            per = [np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(cs) if len(c)]
+            per = [
+                np.mean(sampson_distance(c.x0, c.x1, gt_fundamental(seq, i, i + 1))) for i, c in enumerate(cs) if len(c)
+            ]
             return float(np.mean(per)) if per else float("nan")
 
-        cmp = {"input": {"mean_gt_sampson_px2": mean_gt_sampson(base_corr),
-                         "pairs_with_matches": sum(1 for c in base_corr if len(c))}}
+        cmp = {
+            "input": {
+                "mean_gt_sampson_px2": mean_gt_sampson(base_corr),
+                "pairs_with_matches": sum(1 for c in base_corr if len(c)),
+            }
+        }
         variants = []
         for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
             variants += [(f"{label}, mean of {ddpm.n_samples} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
@@ -145,9 +178,13 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         back = {m.queryIdx: m.trainIdx for m in bf.match(sf[i + 1].desc, sf[i].desc)}
         n_bf.append(sum(1 for a, b in knn if a.distance < 0.8 * b.distance and back.get(a.trainIdx) == a.queryIdx))
     t_bf = time.perf_counter() - t0
-    res["sift_nn"] = {"numpy_pairs_per_s": pairs / t_np, "cv2_bfmatcher_pairs_per_s": pairs / t_bf,
-                      "numpy_matches": float(np.mean(n_np)), "cv2_bfmatcher_matches": float(np.mean(n_bf)),
-                      "keypoints_per_frame": float(np.mean([len(f) for f in sf]))}
+    res["sift_nn"] = {
+        "numpy_pairs_per_s": pairs / t_np,
+        "cv2_bfmatcher_pairs_per_s": pairs / t_bf,
+        "numpy_matches": float(np.mean(n_np)),
+        "cv2_bfmatcher_matches": float(np.mean(n_bf)),
+        "keypoints_per_frame": float(np.mean([len(f) for f in sf])),
+    }
     for name in ("8-point", "RANSAC", "MAGSAC", "MAGSAC++", "DSAC", "DFM", "GraphDiffSVD"):
         est = build("estimator", name)
         if est is None:
@@ -156,16 +193,19 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         for i in range(pairs):
             c = corr_of["SIFT"][i]
             est.estimate(c.x0, c.x1, K)
-        res["stages"][f"estimator: {name}"] = {"pairs_per_s": pairs / (time.perf_counter() - t0),
-                                               "peak_rss_mb": _peak_rss_mb()}
+        res["stages"][f"estimator: {name}"] = {
+            "pairs_per_s": pairs / (time.perf_counter() - t0),
+            "peak_rss_mb": _peak_rss_mb(),
+        }
 
     sub = seq.subset(0, pairs + 1)
     e2e = {}
     for row in (BASELINE, FULL):
         try:
             t0 = time.perf_counter()
-            evaluate_sequence(sub, [row], parts.matcher, parts.refiner, parts.estimator, depth,
-                              EvalConfig(progress=False))
+            evaluate_sequence(
+                sub, [row], parts.matcher, parts.refiner, parts.estimator, depth, EvalConfig(progress=False)
+            )
             e2e[row] = pairs / (time.perf_counter() - t0)
         except ConfigError as exc:
             res["missing"][row] = str(exc)
@@ -193,16 +233,24 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             ddpm.refine(imgs[0], imgs[1], ck_, K)
             scaling.setdefault("DDPM", {})[k] = time.perf_counter() - t0
     res["time_vs_K_s"] = {n: {str(k): v for k, v in d.items()} for n, d in scaling.items()}
-    res["time_vs_K_loglog_slope"] = {n: _loglog_slope(np.array(list(d)), np.array(list(d.values())))
-                                     for n, d in scaling.items()}
+    res["time_vs_K_loglog_slope"] = {
+        n: _loglog_slope(np.array(list(d)), np.array(list(d.values()))) for n, d in scaling.items()
+    }
 
     # time against sequence length (the baseline row, end to end)
     lens = np.array(lengths, float)
     times = []
     for n in lengths:
         t0 = time.perf_counter()
-        evaluate_sequence(seq.subset(0, n + 1), [BASELINE], parts.matcher, parts.refiner, parts.estimator, depth,
-                          EvalConfig(progress=False))
+        evaluate_sequence(
+            seq.subset(0, n + 1),
+            [BASELINE],
+            parts.matcher,
+            parts.refiner,
+            parts.estimator,
+            depth,
+            EvalConfig(progress=False),
+        )
         times.append(time.perf_counter() - t0)
     res["time_vs_length_s"] = dict(zip(map(str, lengths), times))
     res["time_vs_length_fit"] = _fit_line(lens, np.array(times))
@@ -260,8 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     res = run(out, args.pairs, args.threads, resolve(args.outputs), args.device, args.ks, args.lengths)
     atomic_save_json(out / "bench.json", res)
     plot(res, out / "bench")
-    keys = ("stages", "end_to_end_pairs_per_s", "ddim_vs_ddpm", "sift_nn", "time_vs_K_loglog_slope",
-            "time_vs_length_fit", "peak_rss_mb", "missing")
+    keys = (
+        "stages",
+        "end_to_end_pairs_per_s",
+        "ddim_vs_ddpm",
+        "sift_nn",
+        "time_vs_K_loglog_slope",
+        "time_vs_length_fit",
+        "peak_rss_mb",
+        "missing",
+    )
     print(json.dumps({k: res.get(k) for k in keys}, indent=1, default=str))
     if "ratio_full_over_baseline" in res:
         print(f"full pipeline / {BASELINE} throughput ratio: {res['ratio_full_over_baseline']:.3f}")

@@ -51,8 +51,11 @@ def run_bench(out: Path, frames: int, height: int, width: int, layouts: tuple[st
             shutil.rmtree(scratch, ignore_errors=True)
     total = sum(r["seconds"] for r in results.values())
     report = {
-        "frames": frames, "height": height, "width": width,
-        "cpu_count": os.cpu_count(), "platform": platform.platform(),
+        "frames": frames,
+        "height": height,
+        "width": width,
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
         "layouts": results,
         "frames_per_s": round(frames * len(results) / total, 3) if total > 0 else None,
     }

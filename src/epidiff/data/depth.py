@@ -65,8 +65,13 @@ class DepthProvider:
             ``image_right/``).
     """
 
-    def __init__(self, seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None,
-                 sgbm: SGBMConfig | None = None) -> None:
+    def __init__(
+        self,
+        seq: StereoSequence,
+        source: str = "auto",
+        cache_dir: str | Path | None = None,
+        sgbm: SGBMConfig | None = None,
+    ) -> None:
         if source not in DEPTH_SOURCES:
             raise DatasetError(f"depth source: expected one of {DEPTH_SOURCES}, got {source!r}")
         has_depth, has_right = seq.depth_paths is not None, seq.right_paths is not None
@@ -74,14 +79,19 @@ class DepthProvider:
             if not (has_depth or has_right):
                 raise DatasetError(
                     f"{seq.root}: no depth for sequence {seq.name!r}: neither dataset depth "
-                    f"({_missing(seq, 'depth')}) nor right images for StereoSGBM ({_missing(seq, 'right')})")
+                    f"({_missing(seq, 'depth')}) nor right images for StereoSGBM ({_missing(seq, 'right')})"
+                )
             source = "dataset" if has_depth else "sgbm"
         if source == "dataset" and not has_depth:
-            raise DatasetError(f"{seq.root}: depth source 'dataset' requested but sequence {seq.name!r} has no "
-                               f"depth files ({_missing(seq, 'depth')} not found)")
+            raise DatasetError(
+                f"{seq.root}: depth source 'dataset' requested but sequence {seq.name!r} has no "
+                f"depth files ({_missing(seq, 'depth')} not found)"
+            )
         if source == "sgbm" and not has_right:
-            raise DatasetError(f"{seq.root}: SGBM depth needs right images, and sequence {seq.name!r} has none "
-                               f"({_missing(seq, 'right')} not found)")
+            raise DatasetError(
+                f"{seq.root}: SGBM depth needs right images, and sequence {seq.name!r} has none "
+                f"({_missing(seq, 'right')} not found)"
+            )
         self.seq = seq
         self.source = source
         self.sgbm = sgbm or SGBMConfig()
@@ -97,8 +107,16 @@ class DepthProvider:
             except OSError as exc:
                 raise DatasetError(f"{path}: cannot read the image for SGBM depth ({exc.strerror})") from exc
             ident.append([str(Path(path).name), st.st_size, st.st_mtime_ns])
-        key = json.dumps({"images": ident, "fx": float(self.seq.K[0, 0]), "baseline_m": self.seq.baseline_m,
-                          "sgbm": dataclasses.asdict(self.sgbm)}, sort_keys=True, default=str)
+        key = json.dumps(
+            {
+                "images": ident,
+                "fx": float(self.seq.K[0, 0]),
+                "baseline_m": self.seq.baseline_m,
+                "sgbm": dataclasses.asdict(self.sgbm),
+            },
+            sort_keys=True,
+            default=str,
+        )
         return hashlib.sha1(key.encode()).hexdigest()[:12]
 
     def _cache_path(self, i: int) -> Path | None:
@@ -116,8 +134,11 @@ class DepthProvider:
         except FileNotFoundError:
             return None
         except (OSError, ValueError, EOFError) as exc:
-            warnings.warn(f"{path}: unreadable SGBM depth cache entry ({exc}); removed, recomputing it",
-                          DepthCacheWarning, stacklevel=3)
+            warnings.warn(
+                f"{path}: unreadable SGBM depth cache entry ({exc}); removed, recomputing it",
+                DepthCacheWarning,
+                stacklevel=3,
+            )
             path.unlink(missing_ok=True)
             return None
 
@@ -148,8 +169,9 @@ class DepthProvider:
         """Compute and cache the depth of frames ``0..n-1`` (all by default); no-op for dataset depth."""
         if self.source == "dataset" or self.cache_dir is None:
             return
-        for i in tqdm(range(len(self.seq) if n is None else n), desc=f"{self.seq.name}: SGBM depth",
-                      disable=not progress):
+        for i in tqdm(
+            range(len(self.seq) if n is None else n), desc=f"{self.seq.name}: SGBM depth", disable=not progress
+        ):
             p = self._cache_path(i)
             if p is None or not p.is_file():
                 self(i)

@@ -27,8 +27,16 @@ def _check_dataset(dataset: str) -> None:
         raise ConfigError(f"dataset: expected one of {DATASETS}, got {dataset!r}")
 
 
-def render_default_dataset(root: str | Path, eval_seq: str, kitti_eval, kitti_train, tartanair,
-                           env: str = "neighborhood", difficulty: str = "Easy", traj: str = "P000") -> dict:
+def render_default_dataset(
+    root: str | Path,
+    eval_seq: str,
+    kitti_eval,
+    kitti_train,
+    tartanair,
+    env: str = "neighborhood",
+    difficulty: str = "Easy",
+    traj: str = "P000",
+) -> dict:
     """Render KITTI-layout sequences 00-10 (``eval_seq`` with ``kitti_eval``'s length, the others
     with ``kitti_train``'s) and one TartanAir-layout trajectory. Finished sequences with the same
     configuration are skipped by the renderer.
@@ -47,8 +55,15 @@ def render_default_dataset(root: str | Path, eval_seq: str, kitti_eval, kitti_tr
     return {"kitti": root / "kitti", "tartanair": Path(ta)}
 
 
-def open_sequence(dataset: str, root: str | Path, seq: str | int = "09", env: str = "neighborhood",
-                  difficulty: str = "Easy", traj: str | int = "P000", n_frames: int | None = None) -> StereoSequence:
+def open_sequence(
+    dataset: str,
+    root: str | Path,
+    seq: str | int = "09",
+    env: str = "neighborhood",
+    difficulty: str = "Easy",
+    traj: str | int = "P000",
+    n_frames: int | None = None,
+) -> StereoSequence:
     """The sequence notebook 01 checks: KITTI ``seq`` for "render" and "kitti", else the trajectory."""
     _check_dataset(dataset)
     root = Path(root)
@@ -65,12 +80,15 @@ def kitti_training_sequences(root: str | Path, seqs=KITTI_TRAIN_SEQS) -> list[St
         if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file():
             out.append(load_kitti_sequence(root, s))
     if not out:
-        raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(seqs)} (sequences/SS with poses/SS.txt)")
+        raise DatasetError(
+            f"{root}: no KITTI-layout training sequence among {list(seqs)} (sequences/SS with poses/SS.txt)"
+        )
     return out
 
 
-def training_sequences(dataset: str, root: str | Path, env: str = "neighborhood", difficulty: str = "Easy",
-                       traj: str | int = "P000") -> list[StereoSequence]:
+def training_sequences(
+    dataset: str, root: str | Path, env: str = "neighborhood", difficulty: str = "Easy", traj: str | int = "P000"
+) -> list[StereoSequence]:
     """Training sequences: KITTI layouts 00-08 (those present), or the one TartanAir trajectory."""
     _check_dataset(dataset)
     root = Path(root)
@@ -86,7 +104,11 @@ def save_pair_index(seqs: list[StereoSequence], max_baseline: int, out_path: str
     "pairs": [[seq_idx, i, j], ...]}``; the same dict is returned.
     """
     index = build_pair_index([len(s) for s in seqs], max_baseline)
-    rec = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s in seqs],
-           "max_baseline": int(max_baseline), "n_pairs": int(len(index)), "pairs": index.tolist()}
+    rec = {
+        "sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s in seqs],
+        "max_baseline": int(max_baseline),
+        "n_pairs": int(len(index)),
+        "pairs": index.tolist(),
+    }
     atomic_save_json(out_path, rec)
     return rec

@@ -69,8 +69,9 @@ def apply_frame_range(seq: Any, value: Any, name: str = "frames") -> Any:
     start, stop = r
     n = len(seq)
     if start >= n or (stop is not None and stop > n):
-        raise ConfigError(f"{name}: range {start}:{'' if stop is None else stop} lies outside "
-                          f"{seq.name!r} of {seq.root} ({n} frames)")
+        raise ConfigError(
+            f"{name}: range {start}:{'' if stop is None else stop} lies outside {seq.name!r} of {seq.root} ({n} frames)"
+        )
     return seq.subset(start, None if stop is None else stop - start)
 
 
@@ -88,8 +89,9 @@ def check_disjoint(a: Any, b: Any, name_a: str, name_b: str) -> None:
     hi = min(hi_a, hi_b)
     if lo < hi:
         shared = f"{lo}:{'' if hi == float('inf') else int(hi)}"
-        raise ConfigError(f"{name_a} ({a!r}) and {name_b} ({b!r}) share frames {shared}; "
-                          "training frames must not be test frames")
+        raise ConfigError(
+            f"{name_a} ({a!r}) and {name_b} ({b!r}) share frames {shared}; training frames must not be test frames"
+        )
 
 
 def check_held_out(train_seqs: Any, eval_seq: Any, what: str = "eval") -> None:
@@ -105,6 +107,8 @@ def check_held_out(train_seqs: Any, eval_seq: Any, what: str = "eval") -> None:
     train = {p.resolve() for s in train_seqs for p in map(Path, s.left_paths)}
     shared = [p for p in map(Path, eval_seq.left_paths) if p.resolve() in train]
     if shared:
-        raise ConfigError(f"{what}: {len(shared)} frame(s) of {eval_seq.name!r} ({eval_seq.root}) are training "
-                          f"frames too, first {shared[0].name}; choose another sequence or set the training "
-                          "frame range (train_frames) and the first evaluated frame (eval_first_frame) apart")
+        raise ConfigError(
+            f"{what}: {len(shared)} frame(s) of {eval_seq.name!r} ({eval_seq.root}) are training "
+            f"frames too, first {shared[0].name}; choose another sequence or set the training "
+            "frame range (train_frames) and the first evaluated frame (eval_first_frame) apart"
+        )

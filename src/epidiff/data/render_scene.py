@@ -7,6 +7,17 @@ from epidiff.data.render.textures import LUMA, PHOTOS, TextureAtlas, build_atlas
 from epidiff.data.render.trajectory import Road, car_trajectory, drone_trajectory, make_road, smooth_noise
 
 __all__ = [
-    "TextureAtlas", "build_atlas", "Road", "Scene", "make_road", "build_street_scene",
-    "car_trajectory", "drone_trajectory", "raycast", "UP", "LUMA", "PHOTOS", "smooth_noise",
+    "TextureAtlas",
+    "build_atlas",
+    "Road",
+    "Scene",
+    "make_road",
+    "build_street_scene",
+    "car_trajectory",
+    "drone_trajectory",
+    "raycast",
+    "UP",
+    "LUMA",
+    "PHOTOS",
+    "smooth_noise",
 ]

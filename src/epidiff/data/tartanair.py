@@ -199,8 +199,10 @@ def load_tartanair_trajectory(
     if depth_dir.is_dir():
         depth = [depth_dir / f"{s}_left_depth.npy" for s in stems]
     if right is None and depth is None:
-        raise DatasetError(f"{folder}: neither image_right/ nor depth_left/ found; need one of them for metric "
-                           "scale (depth_left/: the dataset's depth, image_right/: StereoSGBM depth)")
+        raise DatasetError(
+            f"{folder}: neither image_right/ nor depth_left/ found; need one of them for metric "
+            "scale (depth_left/: the dataset's depth, image_right/: StereoSGBM depth)"
+        )
     for paths, what in ((right, "right image"), (depth, "depth map")):
         for p in paths or ():
             if not p.is_file():
@@ -232,8 +234,9 @@ def load_tartanair_trajectory(
     )
 
 
-def tartanair_depth(seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None,
-                    sgbm: SGBMConfig | None = None) -> DepthProvider:
+def tartanair_depth(
+    seq: StereoSequence, source: str = "auto", cache_dir: str | Path | None = None, sgbm: SGBMConfig | None = None
+) -> DepthProvider:
     """Left-frame depth of a TartanAir trajectory, ``provider(i) -> float32 (480, 640)`` metres.
 
     Args:
@@ -255,6 +258,7 @@ def tartanair_depth(seq: StereoSequence, source: str = "auto", cache_dir: str | 
             ``depth_left/`` / ``image_right/``).
     """
     if not isinstance(seq, StereoSequence) or seq.layout != "tartanair":
-        raise ConfigError(f"tartanair_depth: expected a TartanAir StereoSequence, got "
-                          f"{getattr(seq, 'layout', type(seq).__name__)!r}")
+        raise ConfigError(
+            f"tartanair_depth: expected a TartanAir StereoSequence, got {getattr(seq, 'layout', type(seq).__name__)!r}"
+        )
     return DepthProvider(seq, source, cache_dir, sgbm)

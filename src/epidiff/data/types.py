@@ -47,8 +47,7 @@ def read_image(path: Path, color: bool = False, expected_size: tuple[int, int] |
     size = (int(img.shape[0]), int(img.shape[1]))
     if expected_size is not None and size != tuple(expected_size):
         raise DatasetError(
-            f"{path}: image size (H, W) = {size}, expected {tuple(expected_size)} "
-            "like the other images of the sequence"
+            f"{path}: image size (H, W) = {size}, expected {tuple(expected_size)} like the other images of the sequence"
         )
     if color:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -170,9 +169,7 @@ class StereoSequence:
         except (OSError, ValueError, EOFError) as exc:
             raise DatasetError(f"{path}: could not be read as a .npy depth map ({exc})") from exc
         if depth.dtype != np.float32 or depth.shape != self.image_size:
-            raise DatasetError(
-                f"{path}: depth map is {depth.dtype} {depth.shape}, expected float32 {self.image_size}"
-            )
+            raise DatasetError(f"{path}: depth map is {depth.dtype} {depth.shape}, expected float32 {self.image_size}")
         valid = float(np.count_nonzero(np.isfinite(depth) & (depth > 0))) / max(depth.size, 1)
         if valid < MIN_VALID_DEPTH_FRACTION:
             raise DatasetError(

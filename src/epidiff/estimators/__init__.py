@@ -24,6 +24,7 @@ from .base import (
     recover_pose_cv2,
     register_estimator,
 )
+
 # registration order = the order of ESTIMATORS: RANSAC, MAGSAC++, MAGSAC, 8-point
 from .opencv import MagsacPPConfig, MagsacPPEstimator, RansacConfig, RansacEstimator
 from .magsac import MagsacConfig, MagsacEstimator

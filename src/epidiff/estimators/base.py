@@ -127,8 +127,7 @@ def precheck_motion(x0: np.ndarray, x1: np.ndarray, min_flow_px: float, min_poin
     flow = float(np.median(np.linalg.norm(x1 - x0, axis=1)))
     if flow < min_flow_px:
         return (
-            f"degenerate: median flow {flow:.3g} px < min_flow_px {min_flow_px:g} "
-            "(zero motion, translation undefined)"
+            f"degenerate: median flow {flow:.3g} px < min_flow_px {min_flow_px:g} (zero motion, translation undefined)"
         )
     return None
 
@@ -246,9 +245,7 @@ class CheckedEstimator:
         raise NotImplementedError
 
 
-def check_robust_params(
-    name: str, prob: float, threshold_px: float, max_iters: int, min_flow_px: float
-) -> None:
+def check_robust_params(name: str, prob: float, threshold_px: float, max_iters: int, min_flow_px: float) -> None:
     """The parameters every sampling estimator shares (``name``: the configuration class, for messages)."""
     if not 0.0 < prob < 1.0:
         raise ConfigError(f"{name}.prob: expected in (0, 1), got {prob}")

@@ -36,8 +36,9 @@ class EightPointEstimator(CheckedEstimator):
     def __init__(self, cfg: EightPointConfig | None = None) -> None:
         self.cfg = cfg if cfg is not None else EightPointConfig()
 
-    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
-              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
+    ) -> EstimatorResult:
         """The 8-point on all correspondences, then the chirality test; every one counts as an inlier."""
         E = weighted_eight_point(a, b, None, Km, Km)
         if not np.all(np.isfinite(E)):
@@ -45,5 +46,6 @@ class EightPointEstimator(CheckedEstimator):
         R, t, n_front = recover_pose(E, normalize_with_K(a, Km), normalize_with_K(b, Km))
         if n_front == 0:
             return EstimatorResult.failure(len(a), "8-point: no decomposition puts points in front of both cameras")
-        return EstimatorResult(E=E, R=R, t=t, inliers=np.ones(len(a), bool), ok=True, status="ok",
-                               n_in_front=int(n_front))
+        return EstimatorResult(
+            E=E, R=R, t=t, inliers=np.ones(len(a), bool), ok=True, status="ok", n_in_front=int(n_front)
+        )

@@ -51,8 +51,7 @@ class MagsacConfig:
             )
         if not 1 <= self.min_iters <= self.max_iters:
             raise ConfigError(
-                f"MagsacConfig.min_iters: expected in [1, max_iters={self.max_iters}], "
-                f"got {self.min_iters}"
+                f"MagsacConfig.min_iters: expected in [1, max_iters={self.max_iters}], got {self.min_iters}"
             )
         require_at_least(self, ("partition_num",), "MagsacConfig.")
 

@@ -102,14 +102,18 @@ def uniform_assignment_sampson_px2(seq: Any, pairs: Sequence[tuple[int, int]], g
 
 def _remedy(supervised_weight: float) -> str:
     if supervised_weight <= 0:
-        return ("Set supervised_weight: 1.0 (the depth-supervised matching term) with depth for the training data: "
-                "train_depth: sgbm where the dataset has no depth (real KITTI), e.g. "
-                "`-p train_depth sgbm -p supervised_weight 1.0`, train long enough and check this again. "
-                "The pure Sampson loss (supervised_weight 0) has no term that tells a true match from one that "
-                "merely lies on its epipolar line; the loss is not switched automatically.")
-    return ("The depth-supervised term is on already (supervised_weight "
-            f"{supervised_weight:g}): check that the training data have depth (train_depth: sgbm on real KITTI) "
-            "and train longer (epochs, max_steps_per_epoch 0).")
+        return (
+            "Set supervised_weight: 1.0 (the depth-supervised matching term) with depth for the training data: "
+            "train_depth: sgbm where the dataset has no depth (real KITTI), e.g. "
+            "`-p train_depth sgbm -p supervised_weight 1.0`, train long enough and check this again. "
+            "The pure Sampson loss (supervised_weight 0) has no term that tells a true match from one that "
+            "merely lies on its epipolar line; the loss is not switched automatically."
+        )
+    return (
+        "The depth-supervised term is on already (supervised_weight "
+        f"{supervised_weight:g}): check that the training data have depth (train_depth: sgbm on real KITTI) "
+        "and train longer (epochs, max_steps_per_epoch 0)."
+    )
 
 
 #: A matcher whose held-out matches lie within this many pixels of their true position (known
@@ -118,12 +122,18 @@ def _remedy(supervised_weight: float) -> str:
 MAX_TRUE_ERROR_PX = 3.0
 
 
-def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None = None, *,
-                    uniform_sampson_px2: float | None = None, supervised_weight: float = 0.0,
-                    min_matches: float = MIN_MATCHES, min_flow_ratio: float = MIN_FLOW_RATIO,
-                    max_failure_fraction: float = MAX_FAILURE_FRACTION,
-                    max_sampson_fraction: float = MAX_SAMPSON_FRACTION,
-                    name: str = "Sparse Epi Matcher") -> str | None:
+def stage1_collapse(
+    row: Mapping[str, Any],
+    reference: Mapping[str, Any] | None = None,
+    *,
+    uniform_sampson_px2: float | None = None,
+    supervised_weight: float = 0.0,
+    min_matches: float = MIN_MATCHES,
+    min_flow_ratio: float = MIN_FLOW_RATIO,
+    max_failure_fraction: float = MAX_FAILURE_FRACTION,
+    max_sampson_fraction: float = MAX_SAMPSON_FRACTION,
+    name: str = "Sparse Epi Matcher",
+) -> str | None:
     """Whether a trained Stage-1 matcher collapsed, from its held-out numbers (module docstring).
 
     Args:
@@ -149,9 +159,12 @@ def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None 
     """
     if not isinstance(row, Mapping):
         raise ConfigError(f"stage1_collapse: row must be a mapping of held-out numbers, got {type(row).__name__}")
-    for key, v, lo, hi in (("min_matches", min_matches, 0.0, math.inf), ("min_flow_ratio", min_flow_ratio, 0.0, 1.0),
-                           ("max_failure_fraction", max_failure_fraction, 0.0, 1.0),
-                           ("max_sampson_fraction", max_sampson_fraction, 0.0, math.inf)):
+    for key, v, lo, hi in (
+        ("min_matches", min_matches, 0.0, math.inf),
+        ("min_flow_ratio", min_flow_ratio, 0.0, 1.0),
+        ("max_failure_fraction", max_failure_fraction, 0.0, 1.0),
+        ("max_sampson_fraction", max_sampson_fraction, 0.0, math.inf),
+    ):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= float(v) <= hi:
             raise ConfigError(f"stage1_collapse: {key} must be a number in [{lo}, {hi}], got {v!r}")
     found = []
@@ -165,16 +178,29 @@ def stage1_collapse(row: Mapping[str, Any], reference: Mapping[str, Any] | None 
     ref_flow = _num(reference, "median_flow_px") if isinstance(reference, Mapping) else float("nan")
     true_err = _num(row, "median_true_error_px")  # where depth gives the true match (rendered data)
     accurate = math.isfinite(true_err) and true_err <= MAX_TRUE_ERROR_PX  # slow matches that are right
-    if (not accurate and math.isfinite(flow) and math.isfinite(ref_flow) and ref_flow > 0
-            and flow < min_flow_ratio * ref_flow):
-        found.append(f"median flow of the matches {flow:.3g} px, {flow / ref_flow:.2f} x the reference's "
-                     f"{ref_flow:.3g} px on the same pairs (< {min_flow_ratio:g} x): the matches are pulled towards "
-                     "x1 = x0, which lies on the epipolar line under forward motion and carries no translation")
+    if (
+        not accurate
+        and math.isfinite(flow)
+        and math.isfinite(ref_flow)
+        and ref_flow > 0
+        and flow < min_flow_ratio * ref_flow
+    ):
+        found.append(
+            f"median flow of the matches {flow:.3g} px, {flow / ref_flow:.2f} x the reference's "
+            f"{ref_flow:.3g} px on the same pairs (< {min_flow_ratio:g} x): the matches are pulled towards "
+            "x1 = x0, which lies on the epipolar line under forward motion and carries no translation"
+        )
     samp = _num(row, "median_gt_sampson_px2")
-    if (uniform_sampson_px2 is not None and math.isfinite(samp) and math.isfinite(float(uniform_sampson_px2))
-            and samp >= max_sampson_fraction * float(uniform_sampson_px2)):
-        found.append(f"median GT-F Sampson {samp:.3g} px^2, >= {max_sampson_fraction:g} x the "
-                     f"{float(uniform_sampson_px2):.3g} px^2 of a uniform assignment on the same pairs")
+    if (
+        uniform_sampson_px2 is not None
+        and math.isfinite(samp)
+        and math.isfinite(float(uniform_sampson_px2))
+        and samp >= max_sampson_fraction * float(uniform_sampson_px2)
+    ):
+        found.append(
+            f"median GT-F Sampson {samp:.3g} px^2, >= {max_sampson_fraction:g} x the "
+            f"{float(uniform_sampson_px2):.3g} px^2 of a uniform assignment on the same pairs"
+        )
     if not found:
         return None
     return f"Stage-1 collapse: the trained {name} shows " + "; ".join(found) + ". " + _remedy(float(supervised_weight))

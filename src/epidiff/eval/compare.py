@@ -30,8 +30,13 @@ from .methods import REFINERS, MethodSpec
 from .metrics import rre_deg, rte_m
 from .pipeline import RowResult, gt_relative, n_runs, rerun_results
 
-__all__ = ["trajectory_relative_errors", "refiner_effect", "refiner_effect_markdown", "repeated_runs",
-           "repeats_markdown"]
+__all__ = [
+    "trajectory_relative_errors",
+    "refiner_effect",
+    "refiner_effect_markdown",
+    "repeated_runs",
+    "repeats_markdown",
+]
 
 
 def trajectory_relative_errors(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,8 +51,9 @@ def trajectory_relative_errors(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.
     """
     T_gt, T_est = np.asarray(T_gt, np.float64), np.asarray(T_est, np.float64)
     if T_gt.shape != T_est.shape or T_gt.ndim != 3 or T_gt.shape[1:] != (4, 4):
-        raise ValueError(f"trajectory_relative_errors: expected two (N, 4, 4) stacks, got {T_gt.shape} "
-                         f"and {T_est.shape}")
+        raise ValueError(
+            f"trajectory_relative_errors: expected two (N, 4, 4) stacks, got {T_gt.shape} and {T_est.shape}"
+        )
     # point transform i -> j is inv(T_i_j) with T_i_j = inv(T_w_i) T_w_j
     P_gt = invert_T(relative_pose(T_gt[:-1], T_gt[1:]))
     P_est = invert_T(relative_pose(T_est[:-1], T_est[1:]))
@@ -90,8 +96,14 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
         ok_b = np.array([p.ok for p in base.pairs], bool)
         ok_r = np.array([p.ok for p in r.pairs], bool)
         both = ok_b & ok_r
-        rec = {"estimator": s.estimator, "base": base.spec.name, "refined": s.name, "pairs": len(r.pairs),
-               "common_pairs": int(both.sum()), "failures": [int((~ok_b).sum()), int((~ok_r).sum())]}
+        rec = {
+            "estimator": s.estimator,
+            "base": base.spec.name,
+            "refined": s.name,
+            "pairs": len(r.pairs),
+            "common_pairs": int(both.sum()),
+            "failures": [int((~ok_b).sum()), int((~ok_r).sum())],
+        }
         for key, attr, unit in (("RRE", "rre_deg", "deg"), ("RTE", "rte_m", "m")):
             vb = np.array([getattr(p, attr) for p in base.pairs], float)
             vr = np.array([getattr(p, attr) for p in r.pairs], float)
@@ -120,7 +132,8 @@ def _mean_over_runs(records: Sequence[dict]) -> dict:
     out["common_pairs"] = float(np.mean([r["common_pairs"] for r in records]))
     out["refined_lower"] = {
         key: int(sum(r[key][0] is not None and r[key][1] is not None and r[key][1] < r[key][0] for r in records))
-        for key in ("RRE_all_deg", "RTE_all_m")}
+        for key in ("RRE_all_deg", "RTE_all_m")
+    }
     return out
 
 
@@ -143,13 +156,18 @@ def repeated_runs(results: Sequence[RowResult], T_gt: np.ndarray) -> dict | None
         return None
     runs = [rerun_results(results, k, T_gt) for k in range(n)]
     repeated = {r.spec.name for r in results if r.reruns}
-    rows = {r.spec.name: {key: [_finite(run[idx].row[key]) for run in runs]
-                          for key in ("RRE_deg", "RTE_m", "ATE_m", "failures")}
-            for idx, r in enumerate(results) if r.reruns}
+    rows = {
+        r.spec.name: {
+            key: [_finite(run[idx].row[key]) for run in runs] for key in ("RRE_deg", "RTE_m", "ATE_m", "failures")
+        }
+        for idx, r in enumerate(results)
+        if r.reruns
+    }
     effect = {}
     for ref in REFINERS:
-        per_run = [[rec for rec in refiner_effect(run, T_gt, ref) if {rec["base"], rec["refined"]} & repeated]
-                   for run in runs]
+        per_run = [
+            [rec for rec in refiner_effect(run, T_gt, ref) if {rec["base"], rec["refined"]} & repeated] for run in runs
+        ]
         if per_run[0]:
             effect[ref] = [_mean_over_runs([recs[k] for recs in per_run]) for k in range(len(per_run[0]))]
     return {"runs": n, "rows": rows, "refiner_effect": effect}
@@ -162,8 +180,10 @@ def _pair(v: list, digits: int) -> str:
 
 def refiner_effect_markdown(records: Sequence[dict]) -> str:
     """A markdown table of :func:`refiner_effect` records (``base -> refined`` per cell)."""
-    head = ("| estimator | failures | RRE own (deg) | RRE common (deg) | RRE all (deg) | RTE own (m) "
-            "| RTE common (m) | RTE all (m) | ATE (m) | common pairs |")
+    head = (
+        "| estimator | failures | RRE own (deg) | RRE common (deg) | RRE all (deg) | RTE own (m) "
+        "| RTE common (m) | RTE all (m) | ATE (m) | common pairs |"
+    )
     lines = [head, "|" + "---|" * 10]
     for r in records:
         f = r["failures"]  # counts, or their mean over runs (repeats)
@@ -171,7 +191,8 @@ def refiner_effect_markdown(records: Sequence[dict]) -> str:
             f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r['RRE_deg'], 3)} "
             f"| {_pair(r['RRE_common_deg'], 3)} "
             f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r['RTE_m'], 3)} | {_pair(r['RTE_common_m'], 3)} "
-            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |")
+            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |"
+        )
     return "\n".join(lines)
 
 
@@ -187,12 +208,22 @@ def repeats_markdown(rep: dict | None) -> str:
         return "-" if not len(x) else f"{x.mean():.{digits}f} ({x.min():.{digits}f} .. {x.max():.{digits}f})"
 
     n = rep["runs"]
-    lines = [f"Rows of an estimator that cannot be seeded, over {n} runs on the same correspondences: "
-             "mean (min .. max).", "", "| row | RRE (deg) | RTE (m) | ATE (m) | failures |", "|---|---|---|---|---|"]
-    lines += [f"| {name} | {stat(v['RRE_deg'], 3)} | {stat(v['RTE_m'], 3)} | {stat(v['ATE_m'], 2)} "
-              f"| {stat(v['failures'], 1)} |" for name, v in rep["rows"].items()]
+    lines = [
+        f"Rows of an estimator that cannot be seeded, over {n} runs on the same correspondences: mean (min .. max).",
+        "",
+        "| row | RRE (deg) | RTE (m) | ATE (m) | failures |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {name} | {stat(v['RRE_deg'], 3)} | {stat(v['RTE_m'], 3)} | {stat(v['ATE_m'], 2)} "
+        f"| {stat(v['failures'], 1)} |"
+        for name, v in rep["rows"].items()
+    ]
     for ref, recs in rep["refiner_effect"].items():
-        lower = "; ".join(f"{r['estimator']}: RRE all lower in {r['refined_lower']['RRE_all_deg']} / {n}, "
-                          f"RTE all lower in {r['refined_lower']['RTE_all_m']} / {n} runs" for r in recs)
+        lower = "; ".join(
+            f"{r['estimator']}: RRE all lower in {r['refined_lower']['RRE_all_deg']} / {n}, "
+            f"RTE all lower in {r['refined_lower']['RTE_all_m']} / {n} runs"
+            for r in recs
+        )
         lines += ["", f"{ref} vs no refiner, mean over the {n} runs ({lower}):", "", refiner_effect_markdown(recs)]
     return "\n".join(lines)

@@ -27,8 +27,14 @@ def gt_fundamental(seq: StereoSequence, i: int, j: int) -> np.ndarray:
     return fundamental_from_essential(essential_from_Rt(R, t), seq.K)
 
 
-def gt_sampson_check(seq: StereoSequence, matcher: Matcher, n_pairs: int = 10, stride: int = 1,
-                     good_quantile: float = 0.8, progress: bool = True) -> dict:
+def gt_sampson_check(
+    seq: StereoSequence,
+    matcher: Matcher,
+    n_pairs: int = 10,
+    stride: int = 1,
+    good_quantile: float = 0.8,
+    progress: bool = True,
+) -> dict:
     """Median ground-truth-F Sampson distance of reference matches on consecutive pairs.
 
     Per pair the "good" matches are those below the pair's ``good_quantile`` Sampson quantile
@@ -58,8 +64,12 @@ def gt_sampson_check(seq: StereoSequence, matcher: Matcher, n_pairs: int = 10, s
             per_pair.append(float("nan"))
         if first is None:
             first = (i, j, corr, Fm)
-    return {"per_pair_median_px2": per_pair, "median_px2": float(np.nanmedian(per_pair)),
-            "matches": counts, "first_pair": first}
+    return {
+        "per_pair_median_px2": per_pair,
+        "median_px2": float(np.nanmedian(per_pair)),
+        "matches": counts,
+        "first_pair": first,
+    }
 
 
 class BlankFrameWarning(UserWarning):
@@ -70,8 +80,9 @@ class BlankFrameWarning(UserWarning):
 BLANK_STD_LEVELS = 2.0
 
 
-def blank_frames(seq: StereoSequence, max_std: float = BLANK_STD_LEVELS, max_frames: int | None = 300,
-                 warn: bool = True) -> list[tuple[Path, float]]:
+def blank_frames(
+    seq: StereoSequence, max_std: float = BLANK_STD_LEVELS, max_frames: int | None = 300, warn: bool = True
+) -> list[tuple[Path, float]]:
     """Left and right image files that are blank or nearly uniform (a cheap read of each).
 
     Each image is decoded at a quarter of its size in grey (``cv2.IMREAD_REDUCED_GRAYSCALE_4``,
@@ -91,8 +102,11 @@ def blank_frames(seq: StereoSequence, max_std: float = BLANK_STD_LEVELS, max_fra
     n = len(seq)
     if max_frames is not None and not (isinstance(max_frames, int) and max_frames >= 1):
         raise ConfigError(f"max_frames: expected an integer >= 1 or None, got {max_frames!r}")
-    idx = range(n) if max_frames is None or n <= max_frames else np.unique(
-        np.linspace(0, n - 1, max_frames).round().astype(int)).tolist()
+    idx = (
+        range(n)
+        if max_frames is None or n <= max_frames
+        else np.unique(np.linspace(0, n - 1, max_frames).round().astype(int)).tolist()
+    )
     found: list[tuple[Path, float]] = []
     for i in idx:
         for paths in (seq.left_paths, seq.right_paths):
@@ -106,6 +120,10 @@ def blank_frames(seq: StereoSequence, max_std: float = BLANK_STD_LEVELS, max_fra
         names = ", ".join(f"{p} (std {s:.2f})" if np.isfinite(s) else f"{p} (does not decode)" for p, s in found[:10])
         more = f" and {len(found) - 10} more" if len(found) > 10 else ""
         checked = f"{len(idx)} of {n}" if len(idx) < n else f"all {n}"
-        warnings.warn(f"{seq.name}: {len(found)} blank or nearly uniform image(s) (grey std < {max_std:g} levels) "
-                      f"among {checked} frames checked: {names}{more}", BlankFrameWarning, stacklevel=2)
+        warnings.warn(
+            f"{seq.name}: {len(found)} blank or nearly uniform image(s) (grey std < {max_std:g} levels) "
+            f"among {checked} frames checked: {names}{more}",
+            BlankFrameWarning,
+            stacklevel=2,
+        )
     return found

@@ -51,6 +51,8 @@ def kitti_relative_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, flo
     err = segment_errors(T_gt, T_est)
     if len(err) == 0:
         return {"t_rel_pct": None, "r_rel_deg_per_100m": None, "segments": 0}
-    return {"t_rel_pct": float(100.0 * err[:, 2].mean()),
-            "r_rel_deg_per_100m": float(np.degrees(err[:, 1].mean()) * 100.0),
-            "segments": int(len(err))}
+    return {
+        "t_rel_pct": float(100.0 * err[:, 2].mean()),
+        "r_rel_deg_per_100m": float(np.degrees(err[:, 1].mean()) * 100.0),
+        "segments": int(len(err)),
+    }

@@ -43,7 +43,9 @@ def _depth_at_nearest(x: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return depth[v, u].astype(np.float64)
 
 
-def true_positions(x0: np.ndarray, depth0: np.ndarray, K: np.ndarray, T_i_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def true_positions(
+    x0: np.ndarray, depth0: np.ndarray, K: np.ndarray, T_i_j: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact positions in frame j of frame-i pixels from frame i's depth (``P = z K^-1 x``, the paper's Sec. III).
 
     Args:
@@ -84,9 +86,17 @@ def consecutive_pairs(seq: StereoSequence, n_pairs: int, baseline: int = 1, star
     return [(k, k + int(baseline)) for k in ks]
 
 
-def _pair_record(seq: StereoSequence, i: int, j: int, corr: Correspondences, seconds: float,
-                 estimator: Any, depth0: np.ndarray | None, true_error_px: float,
-                 far_depth_m: float) -> dict[str, Any]:
+def _pair_record(
+    seq: StereoSequence,
+    i: int,
+    j: int,
+    corr: Correspondences,
+    seconds: float,
+    estimator: Any,
+    depth0: np.ndarray | None,
+    true_error_px: float,
+    far_depth_m: float,
+) -> dict[str, Any]:
     n = len(corr)
     rec: dict[str, Any] = {"seq": seq.name, "i": int(i), "j": int(j), "matches": n, "seconds": float(seconds)}
     rec["median_flow_px"] = float(np.median(np.linalg.norm(corr.x1 - corr.x0, axis=1))) if n else float("nan")
@@ -140,15 +150,21 @@ def summarise_pairs(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         err = np.concatenate([np.asarray(r["true_error_px"], float) for r in records])
         out["median_true_error_px"] = float(np.median(err)) if err.size else float("nan")
         for k in [k for k in records[0] if k.startswith("precision_")]:
-            out[k] = float(np.mean(err < float(k[len("precision_"):-2]))) if err.size else 0.0
+            out[k] = float(np.mean(err < float(k[len("precision_") : -2]))) if err.size else 0.0
     out["per_pair"] = [{k: v for k, v in r.items() if k not in ("sampson_px2", "true_error_px")} for r in records]
     return out
 
 
-def evaluate_matchers(seqs_pairs: SeqPairs, matchers: Mapping[str, Matcher], estimator: str = "MAGSAC++",
-                      estimator_cfg: Mapping[str, Any] | None = None, warmup: bool = True,
-                      true_error_px: float = 5.0, far_depth_m: float = 100.0,
-                      progress: bool = True) -> dict[str, dict[str, Any]]:
+def evaluate_matchers(
+    seqs_pairs: SeqPairs,
+    matchers: Mapping[str, Matcher],
+    estimator: str = "MAGSAC++",
+    estimator_cfg: Mapping[str, Any] | None = None,
+    warmup: bool = True,
+    true_error_px: float = 5.0,
+    far_depth_m: float = 100.0,
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
     """Run every matcher on the same pairs and summarise matches, inliers and GT-F Sampson.
 
     Args:

@@ -29,8 +29,12 @@ TABLE_I_ROWS: tuple[str, ...] = tuple(
 TABLE_II_ROWS: tuple[str, ...] = tuple(r for r in TABLE_I_ROWS if r != "Deep Fundamental Matrix")
 #: Reference rows beyond the paper: classical SIFT rows (no trained checkpoint), and the DDPM's
 #: non-learned prior alone ("Consensus", :mod:`epidiff.refiners.consensus_refiner`) before MAGSAC++.
-REFERENCE_ROWS: tuple[str, ...] = ("SIFT + RANSAC", "SIFT + MAGSAC", "SIFT + MAGSAC++",
-                                   "Sparse Epi Matcher + Consensus + MAGSAC++")
+REFERENCE_ROWS: tuple[str, ...] = (
+    "SIFT + RANSAC",
+    "SIFT + MAGSAC",
+    "SIFT + MAGSAC++",
+    "Sparse Epi Matcher + Consensus + MAGSAC++",
+)
 
 
 @dataclass(frozen=True)

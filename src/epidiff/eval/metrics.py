@@ -151,9 +151,7 @@ def stereo_scale(
     Rm = _as_rot(R, "stereo_scale: R")
     t = np.asarray(t_unit, np.float64).reshape(-1)
     if Km.shape != (3, 3) or Rm.shape != (3, 3) or t.shape != (3,):
-        raise ValueError(
-            f"stereo_scale: expected K (3,3), R (3,3), t (3,), got {Km.shape}, {Rm.shape}, {t.shape}"
-        )
+        raise ValueError(f"stereo_scale: expected K (3,3), R (3,3), t (3,), got {Km.shape}, {Rm.shape}, {t.shape}")
     inliers = np.zeros(len(P), bool)
     tn = np.linalg.norm(t)
     valid = np.isfinite(P).all(1) & np.isfinite(x).all(1) & (P[:, 2] > 0)
@@ -218,9 +216,7 @@ def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
 
     A, B = np.asarray(T_gt, np.float64), np.asarray(T_est, np.float64)
     if A.ndim != 3 or A.shape[1:] != (4, 4) or B.shape != A.shape or len(A) < 2:
-        raise ValueError(
-            f"absolute_metrics: expected two (N, 4, 4) trajectories, N >= 2, got {A.shape}, {B.shape}"
-        )
+        raise ValueError(f"absolute_metrics: expected two (N, 4, 4) trajectories, N >= 2, got {A.shape}, {B.shape}")
     ref = PosePath3D(poses_se3=list(A))
     est = PosePath3D(poses_se3=list(B))
 

@@ -35,8 +35,22 @@ _PATH_PARAMS = ("out_dir", "kitti_root", "tartanair_root", "depth_cache", "table
 _OTHER_PARAMS = ("device", "seq", "env", "difficulty", "traj")
 
 #: Every parameter of notebooks 05 and 06 (each notebook has a subset).
-EVAL_PARAMS = ("seed", "first_frame", "n_frames", "stride", "scale", "repeats", "methods",
-               "sgbm_num_disparities", "sgbm_block_size") + CHECKPOINT_PARAMS + _PATH_PARAMS + _OTHER_PARAMS
+EVAL_PARAMS = (
+    (
+        "seed",
+        "first_frame",
+        "n_frames",
+        "stride",
+        "scale",
+        "repeats",
+        "methods",
+        "sgbm_num_disparities",
+        "sgbm_block_size",
+    )
+    + CHECKPOINT_PARAMS
+    + _PATH_PARAMS
+    + _OTHER_PARAMS
+)
 
 
 def check_int(value: Any, name: str, minimum: int | None = None, also: tuple[int, ...] = ()) -> int:
@@ -99,24 +113,31 @@ def check_methods(methods: Any, table: str | None = None) -> str | list[str]:
     known = _known_parts()
     table_rows = list(TABLES[table]) if table is not None else sorted(set(TABLE_I_ROWS) | set(TABLE_II_ROWS))
     table_rows += [r for r in REFERENCE_ROWS if r not in table_rows]
-    listing = (f"known matchers: {known['matchers']}; refiners: {known['refiners']}; "
-               f"estimators: {known['estimators']}; table{' ' + table if table else ''} rows: {table_rows}")
+    listing = (
+        f"known matchers: {known['matchers']}; refiners: {known['refiners']}; "
+        f"estimators: {known['estimators']}; table{' ' + table if table else ''} rows: {table_rows}"
+    )
     for row in rows:
         try:
             spec = parse_method(row)
         except ConfigError:
-            raise ConfigError(f"methods: cannot parse row {row!r} (expected 'MATCHER + ESTIMATOR' or "
-                              f"'MATCHER + REFINER + ESTIMATOR'); {listing}") from None
-        bad = [f"{kind[:-1]} {part!r}" for kind, part in
-               (("matchers", spec.matcher), ("refiners", spec.refiner), ("estimators", spec.estimator))
-               if part is not None and part not in known[kind]]
+            raise ConfigError(
+                f"methods: cannot parse row {row!r} (expected 'MATCHER + ESTIMATOR' or "
+                f"'MATCHER + REFINER + ESTIMATOR'); {listing}"
+            ) from None
+        bad = [
+            f"{kind[:-1]} {part!r}"
+            for kind, part in (("matchers", spec.matcher), ("refiners", spec.refiner), ("estimators", spec.estimator))
+            if part is not None and part not in known[kind]
+        ]
         if bad:
             raise ConfigError(f"methods: row {row!r} names an unknown {' and '.join(bad)}; {listing}")
     return rows
 
 
-def check_eval_params(namespace: Mapping[str, Any] | None = None, /, *, table: str | None = None,
-                      frames: int | None = None, **params: Any) -> dict[str, Any]:
+def check_eval_params(
+    namespace: Mapping[str, Any] | None = None, /, *, table: str | None = None, frames: int | None = None, **params: Any
+) -> dict[str, Any]:
     """Check the parameters of notebook 05 / 06 and return them normalised (``"4"`` -> ``4``).
 
     Args:
@@ -149,8 +170,14 @@ def check_eval_params(namespace: Mapping[str, Any] | None = None, /, *, table: s
     given = {k: namespace[k] for k in EVAL_PARAMS if namespace is not None and k in namespace}
     given.update(params)
     out = dict(given)
-    for name, minimum in (("seed", 0), ("first_frame", 0), ("stride", 1), ("repeats", 1),
-                          ("sgbm_num_disparities", 1), ("sgbm_block_size", 1)):
+    for name, minimum in (
+        ("seed", 0),
+        ("first_frame", 0),
+        ("stride", 1),
+        ("repeats", 1),
+        ("sgbm_num_disparities", 1),
+        ("sgbm_block_size", 1),
+    ):
         if name in given:
             out[name] = check_int(given[name], name, minimum)
     if "n_frames" in given:
@@ -167,19 +194,26 @@ def check_eval_params(namespace: Mapping[str, Any] | None = None, /, *, table: s
             raise ConfigError(f"{name}: expected a path (text), got {given[name]!r} ({type(given[name]).__name__})")
     stride, n, first = out.get("stride", 1), out.get("n_frames", -1), out.get("first_frame", 0)
     if n != -1 and n <= stride:
-        raise ConfigError(f"n_frames: {n} frames with stride {stride} give no pair; expected n_frames >= "
-                          f"stride + 1 = {stride + 1}, or -1 for the whole sequence")
+        raise ConfigError(
+            f"n_frames: {n} frames with stride {stride} give no pair; expected n_frames >= "
+            f"stride + 1 = {stride + 1}, or -1 for the whole sequence"
+        )
     if frames is not None:
         frames = check_int(frames, "frames", 0)
         if first >= frames:
-            raise ConfigError(f"first_frame: {first} is past the last frame; the sequence has {frames} "
-                              f"frames (0..{frames - 1})")
+            raise ConfigError(
+                f"first_frame: {first} is past the last frame; the sequence has {frames} frames (0..{frames - 1})"
+            )
         left = frames - first
         if n != -1 and n > left:
-            raise ConfigError(f"n_frames: {n} frames asked from first_frame {first}, but the sequence has only "
-                              f"{left} there ({frames} frames in all); use n_frames -1 for all of them")
+            raise ConfigError(
+                f"n_frames: {n} frames asked from first_frame {first}, but the sequence has only "
+                f"{left} there ({frames} frames in all); use n_frames -1 for all of them"
+            )
         used = left if n == -1 else n
         if used <= stride:
-            raise ConfigError(f"first_frame / n_frames / stride: {first} / {n} / {stride} leave {used} frame(s) of "
-                              f"the {frames} and no pair; a pair needs stride + 1 = {stride + 1} frames")
+            raise ConfigError(
+                f"first_frame / n_frames / stride: {first} / {n} / {stride} leave {used} frame(s) of "
+                f"the {frames} and no pair; a pair needs stride + 1 = {stride + 1} frames"
+            )
     return out

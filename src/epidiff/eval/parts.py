@@ -70,8 +70,11 @@ def split_available(rows: Iterable[str]) -> tuple[list[str], list[str]]:
     ok, missing = [], []
     for name in rows:
         s = parse_method(name)
-        has = implemented(s.matcher, "matcher") and implemented(s.estimator, "estimator") and (
-            s.refiner is None or implemented(s.refiner, "refiner"))
+        has = (
+            implemented(s.matcher, "matcher")
+            and implemented(s.estimator, "estimator")
+            and (s.refiner is None or implemented(s.refiner, "refiner"))
+        )
         (ok if has else missing).append(name)
     return ok, missing
 
@@ -113,14 +116,16 @@ class Parts:
         if name not in REFINERS:
             raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
         if name in LEARNED:
-            return _from_checkpoint(name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)),
-                                    device=self.cfg.device)
+            return _from_checkpoint(
+                name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device
+            )
         return REFINERS[name](device=self.cfg.device)
 
     def estimator(self, name: str):
         if name not in self._estimators:
             raise ConfigError(f"methods: unknown estimator {name!r}; known: {sorted(self._estimators)}")
         if name in LEARNED:
-            return _from_checkpoint(name, make_estimator, name, checkpoint=str(self.cfg.checkpoint(name)),
-                                    device=self.cfg.device)
+            return _from_checkpoint(
+                name, make_estimator, name, checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device
+            )
         return make_estimator(name)

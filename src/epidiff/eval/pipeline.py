@@ -147,8 +147,10 @@ def evaluate_sequence(
         raise ConfigError("scale='stereo' needs a depth provider")
     pairs = [(i, i + cfg.stride) for i in range(0, len(seq) - cfg.stride, cfg.stride)]
     if not pairs:
-        raise ConfigError(f"stride: {cfg.stride} leaves no pair in the {len(seq)} frame(s) of {seq.name!r}; "
-                          f"a pair needs stride + 1 = {cfg.stride + 1} frames")
+        raise ConfigError(
+            f"stride: {cfg.stride} leaves no pair in the {len(seq)} frame(s) of {seq.name!r}; "
+            f"a pair needs stride + 1 = {cfg.stride + 1} frames"
+        )
     specs = [parse_method(m) for m in methods]
     if len({s.name for s in specs}) != len(specs):
         raise ConfigError(f"methods: duplicate rows in {list(methods)}")
@@ -163,7 +165,8 @@ def evaluate_sequence(
     # depth of frame i is needed only for the stereo scale and by estimators that lift points;
     # otherwise (oracle scale, classical rows) no SGBM runs at all
     needs_depth = depth is not None and (
-        cfg.scale == "stereo" or any(getattr(e, "uses_depth", False) for e in estimators.values()))
+        cfg.scale == "stereo" or any(getattr(e, "uses_depth", False) for e in estimators.values())
+    )
 
     K = np.ascontiguousarray(seq.K, dtype=np.float64)
     frames = [0] + [j for _, j in pairs]
@@ -231,8 +234,7 @@ def rerun_results(results: Sequence[RowResult], run: int, T_gt: np.ndarray) -> l
     if run == 0:
         return list(results)
     gt = gt_relative(np.asarray(T_gt, np.float64))
-    return [_finish(RowResult(r.spec, r.reruns[run - 1], seconds=float("nan")), gt) if r.reruns else r
-            for r in results]
+    return [_finish(RowResult(r.spec, r.reruns[run - 1], seconds=float("nan")), gt) if r.reruns else r for r in results]
 
 
 def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> Correspondences:
@@ -250,8 +252,17 @@ def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> 
     return matcher.match_features(features[(name, i)], features[(name, j)])
 
 
-def _estimate_pair(estimator, corr: Correspondences, K: np.ndarray, i: int, j: int, T_i_j_gt: np.ndarray,
-                   F_gt: np.ndarray, depth_i: np.ndarray | None, cfg: EvalConfig) -> PairRecord:
+def _estimate_pair(
+    estimator,
+    corr: Correspondences,
+    K: np.ndarray,
+    i: int,
+    j: int,
+    T_i_j_gt: np.ndarray,
+    F_gt: np.ndarray,
+    depth_i: np.ndarray | None,
+    cfg: EvalConfig,
+) -> PairRecord:
     n = len(corr)
     # learned estimators that lift correspondences (GraphDiffSVD) get frame i's depth
     kw = {"depth0": depth_i} if getattr(estimator, "uses_depth", False) else {}
@@ -274,7 +285,12 @@ def _estimate_pair(estimator, corr: Correspondences, K: np.ndarray, i: int, j: i
     F_est = fundamental_from_essential(out.E, K)
     x0, x1 = corr.x0[used], corr.x1[used]
     return PairRecord(
-        i, j, True, out.status, n, int(used.sum()),
+        i,
+        j,
+        True,
+        out.status,
+        n,
+        int(used.sum()),
         rre_deg=float(metrics.rre_deg(out.R, R_gt)),
         rte_m=float(metrics.rte_m(t_est, t_gt)),
         sampson_px2=float(np.mean(sampson_distance(x0, x1, F_est))) if len(x0) else float("nan"),
@@ -295,8 +311,9 @@ def _relative_poses(pairs: Sequence[PairRecord]) -> np.ndarray:
     return np.stack(out) if out else np.zeros((0, 4, 4))
 
 
-def write_trajectories(results: Sequence[RowResult], T_gt: np.ndarray, times: np.ndarray,
-                       out_dir: str | Path) -> dict[str, Path]:
+def write_trajectories(
+    results: Sequence[RowResult], T_gt: np.ndarray, times: np.ndarray, out_dir: str | Path
+) -> dict[str, Path]:
     """``gt.kitti.txt`` and ``<slug>.kitti.txt`` / ``.tum.txt`` per row (evo-readable).
 
     Poses are relative to the first evaluated frame, as the estimated trajectories are.
@@ -320,9 +337,22 @@ def per_pair_table(results: Sequence[RowResult]) -> list[dict]:
     rows = []
     for r in results:
         for p in r.pairs:
-            rows.append({"method": r.spec.name, "i": p.i, "j": p.j, "ok": p.ok, "status": p.status,
-                         "n_corr": p.n_corr, "n_used": p.n_used, "RRE_deg": p.rre_deg, "RTE_m": p.rte_m,
-                         "Sampson_px2": p.sampson_px2, "Sampson_gt_px2": p.sampson_gt_px2, "scale": p.scale})
+            rows.append(
+                {
+                    "method": r.spec.name,
+                    "i": p.i,
+                    "j": p.j,
+                    "ok": p.ok,
+                    "status": p.status,
+                    "n_corr": p.n_corr,
+                    "n_used": p.n_used,
+                    "RRE_deg": p.rre_deg,
+                    "RTE_m": p.rte_m,
+                    "Sampson_px2": p.sampson_px2,
+                    "Sampson_gt_px2": p.sampson_gt_px2,
+                    "scale": p.scale,
+                }
+            )
     return rows
 
 
@@ -336,5 +366,15 @@ def gt_relative(T_gt: np.ndarray) -> np.ndarray:
     return invert_T(T_gt[0]) @ T_gt
 
 
-__all__ = ["EvalConfig", "PairRecord", "RowResult", "evaluate_sequence", "write_trajectories",
-           "per_pair_table", "table_rows", "gt_relative", "n_runs", "rerun_results"]
+__all__ = [
+    "EvalConfig",
+    "PairRecord",
+    "RowResult",
+    "evaluate_sequence",
+    "write_trajectories",
+    "per_pair_table",
+    "table_rows",
+    "gt_relative",
+    "n_runs",
+    "rerun_results",
+]

@@ -62,10 +62,20 @@ def _final(p: str | Path, out: Path, final_dir: str | Path | None) -> Path:
         return p
 
 
-def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str], parts_cfg: parts_mod.PartsConfig,
-                   eval_cfg: EvalConfig, depth, out_dir: str | Path, paper_csv: str | Path,
-                   table_out: str | Path, caption: str, dataset_info: dict,
-                   final_dir: str | Path | None = None) -> dict:
+def run_evaluation(
+    seq: StereoSequence,
+    table: str,
+    methods: str | Sequence[str],
+    parts_cfg: parts_mod.PartsConfig,
+    eval_cfg: EvalConfig,
+    depth,
+    out_dir: str | Path,
+    paper_csv: str | Path,
+    table_out: str | Path,
+    caption: str,
+    dataset_info: dict,
+    final_dir: str | Path | None = None,
+) -> dict:
     """Evaluate, then write ``out_dir/metrics.json``, ``out_dir/trajectories/`` and the table files.
 
     Args:
@@ -93,11 +103,14 @@ def run_evaluation(seq: StereoSequence, table: str, methods: str | Sequence[str]
     metrics = {
         "table": [{k: _finite_or_none(v) for k, v in r.items()} for r in table_recs],
         "not_implemented": missing,
-        "dataset": dataset_info | {"frames": len(frames), "pairs": n_pairs, "stride": eval_cfg.stride,
-                                   "scale": eval_cfg.scale},
-        "timing": {"wall_s": wall, "pairs_per_s_all_rows": n_pairs / wall if wall > 0 else None,
-                   "per_row_s": {r.spec.name: r.seconds for r in results},
-                   "machine": platform.processor() or platform.machine()},
+        "dataset": dataset_info
+        | {"frames": len(frames), "pairs": n_pairs, "stride": eval_cfg.stride, "scale": eval_cfg.scale},
+        "timing": {
+            "wall_s": wall,
+            "pairs_per_s_all_rows": n_pairs / wall if wall > 0 else None,
+            "per_row_s": {r.spec.name: r.seconds for r in results},
+            "machine": platform.processor() or platform.machine(),
+        },
         "per_pair": [{k: _finite_or_none(v) for k, v in rec.items()} for rec in per_pair_table(results)],
         "files": {k: str(_final(v, out, final_dir)) for k, v in table_paths.items()},
         # each "M + DDPM + E" (and "M + Consensus + E") row beside its "M + E" row on the same pairs

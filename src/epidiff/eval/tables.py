@@ -80,8 +80,9 @@ def merge_with_paper(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, f
     return out
 
 
-def write_table(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]], out_prefix: str | Path,
-                caption: str) -> dict[str, Path]:
+def write_table(
+    rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]], out_prefix: str | Path, caption: str
+) -> dict[str, Path]:
     """Write ``<out_prefix>.csv``, ``.md`` and ``.tex`` (atomically).
 
     Args:
@@ -108,8 +109,12 @@ def write_table(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]
             w.writerow({k: ("" if rec.get(k) is None else rec.get(k)) for k in keys})
 
     head = ["Method"] + [h for _, _, h in COLUMNS] + [h for _, h in EXTRA_COLUMNS]
-    md = [f"**{caption}** Each cell: ours / paper (ours - paper).", "",
-          "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    md = [
+        f"**{caption}** Each cell: ours / paper (ours - paper).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for rec in merged:
         cells = [rec["method"]]
         for key, _, _ in COLUMNS:
@@ -122,10 +127,16 @@ def write_table(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]
     with atomic_write(paths[".md"]) as fh:
         fh.write("\n".join(md) + "\n")
 
-    tex = ["\\begin{table}[t]", "\\centering", f"\\caption{{{_tex_escape(caption)}}}",
-           "\\begin{tabular}{l" + "r" * (2 * len(COLUMNS)) + "}", "\\toprule",
-           "Method & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex_escape(h)}}}" for _, _, h in COLUMNS)
-           + " \\\\", " & " + " & ".join(["ours & paper"] * len(COLUMNS)) + " \\\\", "\\midrule"]
+    tex = [
+        "\\begin{table}[t]",
+        "\\centering",
+        f"\\caption{{{_tex_escape(caption)}}}",
+        "\\begin{tabular}{l" + "r" * (2 * len(COLUMNS)) + "}",
+        "\\toprule",
+        "Method & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex_escape(h)}}}" for _, _, h in COLUMNS) + " \\\\",
+        " & " + " & ".join(["ours & paper"] * len(COLUMNS)) + " \\\\",
+        "\\midrule",
+    ]
     for rec in merged:
         vals = []
         for key, _, _ in COLUMNS:

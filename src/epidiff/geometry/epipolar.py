@@ -113,9 +113,7 @@ def _check_mat(fn: str, name: str, m: Array, rows: int = 3, cols: int = 3) -> No
 
 def _check_same_n(fn: str, x0: Array, x1: Array) -> None:
     if x0.shape[-2] != x1.shape[-2]:
-        raise ConfigError(
-            f"{fn}: x0 and x1 must hold the same number of points N, got {_shape(x0)} and {_shape(x1)}"
-        )
+        raise ConfigError(f"{fn}: x0 and x1 must hold the same number of points N, got {_shape(x0)} and {_shape(x1)}")
 
 
 def _check_pair(fn: str, x0: Array, x1: Array, names: tuple[str, str] = ("x0", "x1")) -> None:
@@ -245,9 +243,7 @@ def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) 
 
 
 @exact_geometry()
-def epipolar_line_projection(
-    x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS
-) -> tuple[Array, Array]:
+def epipolar_line_projection(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) -> tuple[Array, Array]:
     """Pseudo ground truth: each keypoint projected onto its ground-truth epipolar line (Sec. III-E).
 
     ``l1 = F x0``, ``x1_gt = x1 - (l1^T x1) / (l1x^2 + l1y^2) [l1x, l1y]``;

@@ -118,7 +118,7 @@ class _ProjectEssential(torch.autograd.Function):
         floor = ctx.eps * (S[..., 0] ** 2)[..., None] + tiny  # (*, 1)
         s0, s1, s2 = S[..., 0:1], S[..., 1:2], S[..., 2:3]
         X = torch.zeros_like(P)
-        X[..., 0, 1] = ((P[..., 0, 1] - P[..., 1, 0]) / torch.clamp(s0 + s1, min=tiny)[..., 0])
+        X[..., 0, 1] = (P[..., 0, 1] - P[..., 1, 0]) / torch.clamp(s0 + s1, min=tiny)[..., 0]
         X[..., 1, 0] = -X[..., 0, 1]
         for i, si in ((0, s0), (1, s1)):
             gap = torch.clamp(si * si - s2 * s2, min=0.0)
@@ -179,9 +179,7 @@ def hartley_normalization(x: Array, w: Array | None = None) -> tuple[Array, Arra
     z = s[..., 0] * 0
     o = z + 1
     sc = s[..., 0]
-    T = _stack(
-        [_stack([sc, z, -sc * c[..., 0]], -1), _stack([z, sc, -sc * c[..., 1]], -1), _stack([z, z, o], -1)], -2
-    )
+    T = _stack([_stack([sc, z, -sc * c[..., 0]], -1), _stack([z, sc, -sc * c[..., 1]], -1), _stack([z, z, o], -1)], -2)
     return x_n, T
 
 
@@ -251,13 +249,18 @@ def weighted_eight_point(
 
 
 def weighted_eight_point_torch(
-    x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor | None = None,
-    K0: torch.Tensor | None = None, K1: torch.Tensor | None = None,
+    x0: torch.Tensor,
+    x1: torch.Tensor,
+    w: torch.Tensor | None = None,
+    K0: torch.Tensor | None = None,
+    K1: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Batched differentiable :func:`weighted_eight_point`: ``x0, x1 (B, N, 2)``, ``w (B, N)`` -> ``(B, 3, 3)``."""
     if not isinstance(x0, torch.Tensor) or x0.ndim != 3:
-        raise ConfigError(f"weighted_eight_point_torch: x0 must be a (B, N, 2) tensor, got {type(x0).__name__} "
-                          f"of shape {tuple(getattr(x0, 'shape', ()))}")
+        raise ConfigError(
+            f"weighted_eight_point_torch: x0 must be a (B, N, 2) tensor, got {type(x0).__name__} "
+            f"of shape {tuple(getattr(x0, 'shape', ()))}"
+        )
     return weighted_eight_point(x0, x1, w, K0, K1)
 
 
@@ -352,9 +355,7 @@ def triangulate(P0: Array, P1: Array, x0: Array, x1: Array) -> Array:
 
 
 @exact_geometry()
-def recover_pose(
-    E: Array, x0n: Array, x1n: Array, max_depth: float = float("inf")
-) -> tuple[Array, Array, Any]:
+def recover_pose(E: Array, x0n: Array, x1n: Array, max_depth: float = float("inf")) -> tuple[Array, Array, Any]:
     """Pose from an essential matrix by the chirality test (H&Z Sec. 9.6.3; as ``cv2.recoverPose``).
 
     Each of the four decompositions triangulates all correspondences (DLT); the one with the most

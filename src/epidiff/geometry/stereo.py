@@ -104,10 +104,17 @@ def sgbm_disparity(left_u8: np.ndarray, right_u8: np.ndarray, cfg: SGBMConfig | 
     if left.shape != right.shape:
         raise ConfigError(f"sgbm_disparity: left and right differ in shape, {left.shape} vs {right.shape}")
     sgbm = cv2.StereoSGBM_create(
-        minDisparity=cfg.min_disparity, numDisparities=cfg.num_disparities, blockSize=cfg.block_size,
-        P1=cfg.p1, P2=cfg.p2, disp12MaxDiff=cfg.disp12_max_diff, preFilterCap=cfg.pre_filter_cap,
-        uniquenessRatio=cfg.uniqueness, speckleWindowSize=cfg.speckle_window,
-        speckleRange=cfg.speckle_range, mode=_MODES[cfg.mode],
+        minDisparity=cfg.min_disparity,
+        numDisparities=cfg.num_disparities,
+        blockSize=cfg.block_size,
+        P1=cfg.p1,
+        P2=cfg.p2,
+        disp12MaxDiff=cfg.disp12_max_diff,
+        preFilterCap=cfg.pre_filter_cap,
+        uniquenessRatio=cfg.uniqueness,
+        speckleWindowSize=cfg.speckle_window,
+        speckleRange=cfg.speckle_range,
+        mode=_MODES[cfg.mode],
     )
     raw = sgbm.compute(np.ascontiguousarray(left), np.ascontiguousarray(right))
     disp = raw.astype(np.float32) / 16.0
@@ -216,8 +223,12 @@ def lift_keypoints(
         au, av = uu - u0, vv - v0
         z = np.zeros(len(x))
         valid = inside.copy()
-        for wgt, vi, ui in (((1 - au) * (1 - av), v0, u0), (au * (1 - av), v0, u1),
-                            ((1 - au) * av, v1, u0), (au * av, v1, u1)):  # the 4 corners
+        for wgt, vi, ui in (
+            ((1 - au) * (1 - av), v0, u0),
+            (au * (1 - av), v0, u1),
+            ((1 - au) * av, v1, u0),
+            (au * av, v1, u1),
+        ):  # the 4 corners
             z = z + wgt * np.where(ok_px[vi, ui], dep[vi, ui], 0.0)
             valid &= ok_px[vi, ui] | (wgt == 0)
     rays = np.concatenate([x, np.ones((len(x), 1))], 1) @ np.linalg.inv(K).T

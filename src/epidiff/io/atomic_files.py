@@ -115,9 +115,7 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
 
 
-def atomic_save_json(
-    path: str | os.PathLike[str], obj: Any, indent: int | None = 2, allow_nan: bool = True
-) -> None:
+def atomic_save_json(path: str | os.PathLike[str], obj: Any, indent: int | None = 2, allow_nan: bool = True) -> None:
     """Write ``obj`` as JSON atomically (numpy scalars/arrays and paths are converted).
 
     Args:
@@ -130,7 +128,6 @@ def atomic_save_json(
     text = json.dumps(obj, indent=indent, allow_nan=allow_nan, default=_json_default)
     with atomic_write(path, "w") as fh:
         fh.write(text + "\n")
-
 
 
 _ATOMIC_TMP = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{8}\.tmp$")  # atomic_write's temporary files

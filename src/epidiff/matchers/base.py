@@ -57,16 +57,12 @@ class Correspondences:
         if x0.ndim != 2 or x0.shape[1] != 2:
             raise ConfigError(f"Correspondences.x0: expected shape (N, 2), got {x0.shape}")
         if x1.shape != x0.shape:
-            raise ConfigError(
-                f"Correspondences.x1: expected shape {x0.shape} like x0, got {x1.shape}"
-            )
+            raise ConfigError(f"Correspondences.x1: expected shape {x0.shape} like x0, got {x1.shape}")
         if not (np.isfinite(x0).all() and np.isfinite(x1).all()):
             raise ConfigError("Correspondences: x0 and x1 must be finite pixel coordinates")
         scores = np.ascontiguousarray(self.scores, dtype=np.float64).reshape(-1)
         if scores.shape != (len(x0),):
-            raise ConfigError(
-                f"Correspondences.scores: expected shape ({len(x0)},), got {np.shape(self.scores)}"
-            )
+            raise ConfigError(f"Correspondences.scores: expected shape ({len(x0)},), got {np.shape(self.scores)}")
         object.__setattr__(self, "x0", x0)
         object.__setattr__(self, "x1", x1)
         object.__setattr__(self, "scores", scores)
@@ -76,9 +72,7 @@ class Correspondences:
                 continue
             d = np.asarray(d)
             if d.ndim != 2 or d.shape[0] != len(x0):
-                raise ConfigError(
-                    f"Correspondences.{name}: expected shape ({len(x0)}, D), got {d.shape}"
-                )
+                raise ConfigError(f"Correspondences.{name}: expected shape ({len(x0)}, D), got {d.shape}")
             object.__setattr__(self, name, d)
         if (self.desc0 is None) != (self.desc1 is None):
             raise ConfigError("Correspondences: give both desc0 and desc1 or neither")

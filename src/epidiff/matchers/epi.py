@@ -120,8 +120,9 @@ def load_sparse_epi_matcher(
     if raw.get("format") == TRAIN_CHECKPOINT_FORMAT or "model_name" in raw:
         return rebuild_model(raw, path, expect="sparse_epi_matcher", overrides=overrides).model  # type: ignore[return-value]
     if "model" not in raw or "config" not in raw:
-        raise CheckpointError(f"{path}: expected a training checkpoint or a dict with 'model' and 'config', "
-                              f"got keys {sorted(raw)}")
+        raise CheckpointError(
+            f"{path}: expected a training checkpoint or a dict with 'model' and 'config', got keys {sorted(raw)}"
+        )
     cfg, state = _plain_config(raw["config"], path), raw["model"]
     try:
         # the weights come from the file: never re-read the ResNet file named in the config
@@ -193,8 +194,10 @@ class SparseEpiMatcherRunner:
         if not len(images):
             return []
         if self.model.training:
-            raise RuntimeError("SparseEpiMatcherRunner.extract_batch: the model must be in eval mode "
-                               "(BatchNorm would mix the images of the batch)")
+            raise RuntimeError(
+                "SparseEpiMatcherRunner.extract_batch: the model must be in eval mode "
+                "(BatchNorm would mix the images of the batch)"
+            )
         prep = [self._prepare(im) for im in images]
         chans = {p[0].shape[0] for p in prep}
         arrs = [p[0] for p in prep]
@@ -203,7 +206,7 @@ class SparseEpiMatcherRunner:
         x = torch.from_numpy(np.stack(arrs)).to(self.device)
         with torch.inference_mode():
             feats = self.model.extract(x.float() / 255.0)
-            rows = [{k: v[b: b + 1].clone() for k, v in feats.items()} for b in range(len(prep))]
+            rows = [{k: v[b : b + 1].clone() for k, v in feats.items()} for b in range(len(prep))]
         return [EpiFeatures(r, scale, shape) for r, (_, scale, shape) in zip(rows, prep)]
 
     def match_features(self, f0: EpiFeatures, f1: EpiFeatures) -> Correspondences:

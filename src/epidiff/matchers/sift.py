@@ -98,9 +98,7 @@ def ratio_mutual_match(
     d0 = np.ascontiguousarray(desc0, dtype=np.float32)
     d1 = np.ascontiguousarray(desc1, dtype=np.float32)
     if d0.ndim != 2 or d1.ndim != 2 or d0.shape[1] != d1.shape[1]:
-        raise ConfigError(
-            f"ratio_mutual_match: expected (N0, D) and (N1, D) descriptors, got {d0.shape}, {d1.shape}"
-        )
+        raise ConfigError(f"ratio_mutual_match: expected (N0, D) and (N1, D) descriptors, got {d0.shape}, {d1.shape}")
     n0, n1 = d0.shape[0], d1.shape[0]
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64))
     if n0 == 0 or n1 < 2:
@@ -180,9 +178,7 @@ class SiftMatcher:
 
     def match_features(self, f0: SiftFeatures, f1: SiftFeatures) -> Correspondences:
         """Match precomputed features of image i (``f0``) to image j (``f1``)."""
-        i0, i1, r = ratio_mutual_match(
-            f0.desc, f1.desc, self.cfg.ratio, self.cfg.mutual, self.cfg.block_rows
-        )
+        i0, i1, r = ratio_mutual_match(f0.desc, f1.desc, self.cfg.ratio, self.cfg.mutual, self.cfg.block_rows)
         order = np.argsort(r, kind="stable")
         i0, i1, r = i0[order], i1[order], r[order]
         ret_d = self.cfg.return_descriptors

@@ -22,8 +22,17 @@ from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
 from epidiff.geometry.precision import exact_geometry
 
-__all__ = ["check_pos_int", "check_pos_num", "masked_context_norm", "WeightNet", "check_batch", "point_features",
-           "pixel_sampson", "essential_distance", "PointSetModel"]
+__all__ = [
+    "check_pos_int",
+    "check_pos_num",
+    "masked_context_norm",
+    "WeightNet",
+    "check_batch",
+    "point_features",
+    "pixel_sampson",
+    "essential_distance",
+    "PointSetModel",
+]
 
 
 def masked_context_norm(h: torch.Tensor, mask: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
@@ -83,8 +92,9 @@ def check_batch(fn: str, x0: Any, x1: Any, K: Any, mask: Any) -> None:
     if K.shape != (x0.shape[0], 3, 3):
         raise ConfigError(f"{fn}: K must be (B, 3, 3) = {(x0.shape[0], 3, 3)}, got {tuple(K.shape)}")
     if mask.shape != x0.shape[:2] or mask.dtype != torch.bool:
-        raise ConfigError(f"{fn}: mask must be a bool (B, N) = {tuple(x0.shape[:2])} tensor, got "
-                          f"{mask.dtype} {tuple(mask.shape)}")
+        raise ConfigError(
+            f"{fn}: mask must be a bool (B, N) = {tuple(x0.shape[:2])} tensor, got {mask.dtype} {tuple(mask.shape)}"
+        )
 
 
 @exact_geometry()
@@ -114,6 +124,7 @@ def pixel_sampson(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor, K: torch.
 @exact_geometry()
 def essential_distance(E: torch.Tensor, E_gt: torch.Tensor) -> torch.Tensor:
     """``min(||E^ - G^||_F, ||E^ + G^||_F)`` of unit-Frobenius ``E^, G^``: ``(*, 3, 3) -> (*)``."""
+
     def unit(M: torch.Tensor) -> torch.Tensor:
         return M / M.flatten(-2).norm(dim=-1).clamp(min=1e-12)[..., None, None]
 

@@ -43,11 +43,27 @@ from epidiff.geometry.epipolar import epipolar_line_projection, fundamental_from
 from epidiff.geometry.precision import exact_geometry
 from epidiff.geometry.solvers import weighted_eight_point_torch
 
-from .baseline_parts import (PointSetModel, WeightNet, check_batch, essential_distance, masked_context_norm,
-                             pixel_sampson, point_features)
+from .baseline_parts import (
+    PointSetModel,
+    WeightNet,
+    check_batch,
+    essential_distance,
+    masked_context_norm,
+    pixel_sampson,
+    point_features,
+)
 
-__all__ = ["DFMConfig", "DeepFundamentalMatrix", "WeightNet", "masked_context_norm", "essential_distance",
-           "pixel_sampson", "virtual_loss", "check_batch", "weighted_count"]
+__all__ = [
+    "DFMConfig",
+    "DeepFundamentalMatrix",
+    "WeightNet",
+    "masked_context_norm",
+    "essential_distance",
+    "pixel_sampson",
+    "virtual_loss",
+    "check_batch",
+    "weighted_count",
+]
 
 
 @dataclass(frozen=True)
@@ -91,8 +107,15 @@ class DFMConfig:
 
 
 @exact_geometry()
-def virtual_loss(x0: torch.Tensor, x1: torch.Tensor, mask: torch.Tensor, E: torch.Tensor, E_gt: torch.Tensor,
-                 K: torch.Tensor, clip_px: float) -> torch.Tensor:
+def virtual_loss(
+    x0: torch.Tensor,
+    x1: torch.Tensor,
+    mask: torch.Tensor,
+    E: torch.Tensor,
+    E_gt: torch.Tensor,
+    K: torch.Tensor,
+    clip_px: float,
+) -> torch.Tensor:
     """Virtual-correspondence loss (Ranftl & Koltun 2018, eq. 10, clipped Sampson form), ``(B,)``.
 
     ``x1_v`` = ``x1`` projected onto the ground-truth epipolar line of ``x0``; the loss is the
@@ -125,7 +148,9 @@ class DeepFundamentalMatrix(PointSetModel):
         # network 0: points only; networks 1..D-1: points + previous weight + log residual
         self.nets = nn.ModuleList([WeightNet(4 if d == 0 else 6, c.hidden, c.blocks) for d in range(c.iterations)])
 
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(
+        self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """Run the D iterations.
 
         Args:
@@ -148,8 +173,9 @@ class DeepFundamentalMatrix(PointSetModel):
                 f = feat
             else:
                 wf, rf = (w_prev.detach(), r_prev.detach()) if self.cfg.detach_residuals else (w_prev, r_prev)
-                f = torch.cat([feat, wf.float()[..., None],
-                               torch.log1p(rf / self.cfg.residual_scale_px2).float()[..., None]], -1)
+                f = torch.cat(
+                    [feat, wf.float()[..., None], torch.log1p(rf / self.cfg.residual_scale_px2).float()[..., None]], -1
+                )
             logits = net(f, mask)  # the only part that runs under autocast
             with exact_geometry():
                 w = torch.sigmoid(logits.double()) * mask.double()
@@ -168,7 +194,11 @@ class DeepFundamentalMatrix(PointSetModel):
         c = self.cfg
         E_gt = batch["E_gt"]
         ed = torch.stack([essential_distance(E, E_gt) for E in out["E"]])  # (D, B)
-        vl = torch.stack([virtual_loss(batch["x0"], batch["x1"], batch["mask"], E, E_gt, batch["K"], c.virt_clip_px)
-                          for E in out["E"]])
+        vl = torch.stack(
+            [
+                virtual_loss(batch["x0"], batch["x1"], batch["mask"], E, E_gt, batch["K"], c.virt_clip_px)
+                for E in out["E"]
+            ]
+        )
         total = (c.e_weight * ed + c.virt_weight * vl).mean(0)
         return {"total": total, "e_dist": ed.mean(0), "virt": vl.mean(0), "e_dist_last": ed[-1]}

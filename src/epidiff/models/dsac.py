@@ -102,8 +102,9 @@ class DSACConfig:
         check_int("DSACConfig.seed", self.seed, minimum=0)
 
 
-def sample_minimal_sets(q: torch.Tensor, H: int, k: int = 8,
-                        generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_minimal_sets(
+    q: torch.Tensor, H: int, k: int = 8, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw ``H`` ordered sets of ``k`` distinct indices per row of ``q`` and their log-probability.
 
     Args:
@@ -149,8 +150,15 @@ class DSAC(PointSetModel):
         tau = self.cfg.inlier_px**2
         return torch.sigmoid((self.cfg.softness / tau) * (tau - d))
 
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor,
-                generator: torch.Generator | None = None, hypotheses: int | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        x0: torch.Tensor,
+        x1: torch.Tensor,
+        K: torch.Tensor,
+        mask: torch.Tensor,
+        generator: torch.Generator | None = None,
+        hypotheses: int | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Sample, score, select and refine.
 
         Args:
@@ -177,8 +185,16 @@ class DSAC(PointSetModel):
         with exact_geometry():
             return self._consensus(x0, x1, K, mask, logits, H, generator)
 
-    def _consensus(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor,
-                   logits: torch.Tensor, H: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    def _consensus(
+        self,
+        x0: torch.Tensor,
+        x1: torch.Tensor,
+        K: torch.Tensor,
+        mask: torch.Tensor,
+        logits: torch.Tensor,
+        H: int,
+        generator: torch.Generator | None,
+    ) -> dict[str, torch.Tensor]:
         """Steps 2-5 of the module docstring from the weight logits (float64)."""
         c = self.cfg
         n_valid = mask.sum(-1)
@@ -188,15 +204,19 @@ class DSAC(PointSetModel):
         q = (1.0 - c.uniform_mix) * w / w.sum(-1, keepdim=True).clamp(min=1e-12) + c.uniform_mix * m / n_valid[:, None]
         idx, log_q = sample_minimal_sets(q, H, 8, generator)
         with torch.no_grad():
+
             def pick(x: torch.Tensor) -> torch.Tensor:
-                return torch.gather(x[:, None].expand(B, H, N, 2), 2, idx[..., None].expand(B, H, 8, 2)).reshape(B * H, 8, 2)
+                return torch.gather(x[:, None].expand(B, H, N, 2), 2, idx[..., None].expand(B, H, 8, 2)).reshape(
+                    B * H, 8, 2
+                )
 
             KH = K[:, None].expand(B, H, 3, 3).reshape(B * H, 3, 3)
             E_h = weighted_eight_point_torch(pick(x0), pick(x1), None, K0=KH).view(B, H, 3, 3)
             finite = torch.isfinite(E_h).flatten(-2).all(-1)  # (B, H)
             E_h = torch.where(finite[..., None, None], E_h, torch.zeros_like(E_h))
-            d = pixel_sampson(x0[:, None].expand(B, H, N, 2), x1[:, None].expand(B, H, N, 2), E_h,
-                              K[:, None].expand(B, H, 3, 3))
+            d = pixel_sampson(
+                x0[:, None].expand(B, H, N, 2), x1[:, None].expand(B, H, N, 2), E_h, K[:, None].expand(B, H, 3, 3)
+            )
             soft = self._soft(d) * m[:, None]  # (B, H, N), no gradient: hypotheses are fixed
         scores = (soft * w[:, None]).sum(-1) / w.sum(-1, keepdim=True).clamp(min=1e-12)
         scores = torch.where(finite, scores, torch.full_like(scores, -1.0))
@@ -209,8 +229,17 @@ class DSAC(PointSetModel):
             E = weighted_eight_point_torch(x0, x1, w * s + 1e-9 * m, K0=K)
         with torch.no_grad():
             soft_final = self._soft(pixel_sampson(x0, x1, E, K)) * m
-        return {"w": w, "idx": idx, "log_q": log_q, "E_h": E_h, "scores": scores, "p": p, "best": best,
-                "E": E, "soft_inliers": soft_final}
+        return {
+            "w": w,
+            "idx": idx,
+            "log_q": log_q,
+            "E_h": E_h,
+            "scores": scores,
+            "p": p,
+            "best": best,
+            "E": E,
+            "soft_inliers": soft_final,
+        }
 
     @exact_geometry()
     def loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

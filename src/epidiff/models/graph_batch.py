@@ -63,8 +63,9 @@ def sample_graph_masks(
     valid = np.asarray(valid, bool)
     n = len(x0)
     if x0.shape != (n, 2) or P.shape != (n, 3) or valid.shape != (n,):
-        raise ConfigError(f"sample_graph_masks: expected x0 (N, 2), P (N, 3), valid (N,), got "
-                          f"{x0.shape}, {P.shape}, {valid.shape}")
+        raise ConfigError(
+            f"sample_graph_masks: expected x0 (N, 2), P (N, 3), valid (N,), got {x0.shape}, {P.shape}, {valid.shape}"
+        )
     k3d, k2d = _check_k("k3d", k3d), _check_k("k2d", k2d)
     valid = valid & np.isfinite(P).all(1)
     eye = np.eye(n, dtype=bool)
@@ -99,8 +100,12 @@ def pad_masks(masks: list[np.ndarray | torch.Tensor], n: int) -> torch.Tensor:
 
 
 def batch_graph_masks(
-    x0: torch.Tensor | np.ndarray, P: torch.Tensor | np.ndarray, valid: torch.Tensor | np.ndarray,
-    mask: torch.Tensor | np.ndarray, k3d: int, k2d: int,
+    x0: torch.Tensor | np.ndarray,
+    P: torch.Tensor | np.ndarray,
+    valid: torch.Tensor | np.ndarray,
+    mask: torch.Tensor | np.ndarray,
+    k3d: int,
+    k2d: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Masks of a padded batch (CPU; scipy MST per sample).
 
@@ -121,8 +126,10 @@ def batch_graph_masks(
         raise ConfigError(f"batch_graph_masks: x0 must be (B, N, 2), got {x0n.shape}")
     B, N = x0n.shape[:2]
     if Pn.shape != (B, N, 3) or vn.shape != (B, N) or mn.shape != (B, N):
-        raise ConfigError(f"batch_graph_masks: expected P (B, N, 3), valid and mask (B, N) for "
-                          f"(B, N) = {(B, N)}, got {Pn.shape}, {vn.shape}, {mn.shape}")
+        raise ConfigError(
+            f"batch_graph_masks: expected P (B, N, 3), valid and mask (B, N) for "
+            f"(B, N) = {(B, N)}, got {Pn.shape}, {vn.shape}, {mn.shape}"
+        )
     m3s, m2s = [], []
     for b in range(B):
         keep = np.flatnonzero(mn[b].astype(bool))
@@ -149,8 +156,9 @@ def knn_mask_torch(x: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """
     k = _check_k("k", k)
     if x.ndim != 3 or mask.shape != x.shape[:2]:
-        raise ConfigError(f"knn_mask_torch: expected x (B, N, D) and mask (B, N), got {tuple(x.shape)}, "
-                          f"{tuple(mask.shape)}")
+        raise ConfigError(
+            f"knn_mask_torch: expected x (B, N, D) and mask (B, N), got {tuple(x.shape)}, {tuple(mask.shape)}"
+        )
     B, N, _ = x.shape
     eye = torch.eye(N, dtype=torch.bool, device=x.device).expand(B, N, N)
     kk = min(k, N - 1)

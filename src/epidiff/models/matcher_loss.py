@@ -146,8 +146,14 @@ def gt_geometry(batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.
 
 @exact_geometry()
 def project_with_depth(
-    x0: torch.Tensor, depth0: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
-    R: torch.Tensor, t: torch.Tensor, image_hw: tuple[int, int], max_depth: float = float("inf"),
+    x0: torch.Tensor,
+    depth0: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    image_hw: tuple[int, int],
+    max_depth: float = float("inf"),
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """True positions in image 1 of image-0 pixels, from image-0 depth (``P = z K0^-1 x``).
 
@@ -196,8 +202,11 @@ class SparseEpiMatcherLoss:
             ``q*`` and the image size); ``None`` means the defaults.
     """
 
-    def __init__(self, cfg: SparseEpiMatcherLossConfig | Mapping[str, Any] | None = None,
-                 model_cfg: SparseEpiMatcherConfig | None = None) -> None:
+    def __init__(
+        self,
+        cfg: SparseEpiMatcherLossConfig | Mapping[str, Any] | None = None,
+        model_cfg: SparseEpiMatcherConfig | None = None,
+    ) -> None:
         self.cfg = cfg if isinstance(cfg, SparseEpiMatcherLossConfig) else from_dict(SparseEpiMatcherLossConfig, cfg)
         model_cfg = model_cfg if model_cfg is not None else SparseEpiMatcherConfig()
         self.cell_hw, self.grid_hw = tuple(model_cfg.token_cell_hw), tuple(model_cfg.grid_hw)
@@ -230,12 +239,14 @@ class SparseEpiMatcherLoss:
         q_true = valid = None
         if need_true:
             H, W = self.grid_hw[0] * self.cell_hw[0], self.grid_hw[1] * self.cell_hw[1]
-            q_true, valid = project_with_depth(p0.detach(), batch["depth0"], batch["K0"].to(dt), batch["K1"].to(dt),
-                                               R, t, (H, W), cfg.max_depth_m)
+            q_true, valid = project_with_depth(
+                p0.detach(), batch["depth0"], batch["K0"].to(dt), batch["K1"].to(dt), R, t, (H, W), cfg.max_depth_m
+            )
             q_true_f, valid_f = q_true, valid
             if p0f is not p0:
-                q_true_f, valid_f = project_with_depth(p0f.detach(), batch["depth0"], batch["K0"].to(dt),
-                                                       batch["K1"].to(dt), R, t, (H, W), cfg.max_depth_m)
+                q_true_f, valid_f = project_with_depth(
+                    p0f.detach(), batch["depth0"], batch["K0"].to(dt), batch["K1"].to(dt), R, t, (H, W), cfg.max_depth_m
+                )
         if mode == "radius":
             mask_c = valid & ((soft1.detach() - q_true).norm(dim=-1) < cfg.mask_radius_px)
             mask_f = valid_f & ((fine1.detach() - q_true_f).norm(dim=-1) < cfg.mask_radius_px)
@@ -267,8 +278,11 @@ class SparseEpiMatcherLoss:
             if "fine_valid0" in out:
                 hit = hit * out["fine_valid0"].to(dt)
             fsup = _wmean(huber_sampson(((fine1 - q_true_f) ** 2).sum(-1), cfg.huber_px), hit * valid_f.to(dt))
-        total = (cfg.coarse_weight * L_c + cfg.fine_weight * L_f
-                 + cfg.supervised_weight * (nll + cfg.supervised_fine_weight * fsup))
+        total = (
+            cfg.coarse_weight * L_c
+            + cfg.fine_weight * L_f
+            + cfg.supervised_weight * (nll + cfg.supervised_fine_weight * fsup)
+        )
         return {
             "total": total,
             "sampson_coarse": L_c,

@@ -34,8 +34,17 @@ from .dsac import DSAC, DSACConfig
 from .graph_svd import GraphDiffSVD, GraphSVDConfig
 from .matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 
-__all__ = ["ModelSpec", "MODELS", "LEGACY_TASKS", "TRAIN_CHECKPOINT_FORMAT", "LoadedModel", "known_models",
-           "describe_model", "rebuild_model", "load_model"]
+__all__ = [
+    "ModelSpec",
+    "MODELS",
+    "LEGACY_TASKS",
+    "TRAIN_CHECKPOINT_FORMAT",
+    "LoadedModel",
+    "known_models",
+    "describe_model",
+    "rebuild_model",
+    "load_model",
+]
 
 #: ``format`` of the checkpoints written by :mod:`epidiff.train` (its version 1 is read here).
 TRAIN_CHECKPOINT_FORMAT = "epidiff-train-checkpoint"
@@ -63,16 +72,20 @@ class ModelSpec:
     on_load: Mapping[str, Any] = field(default_factory=dict)
 
 
-MODELS: Mapping[str, ModelSpec] = MappingProxyType({
-    "sparse_epi_matcher": ModelSpec("sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher,
-                                    on_load={"resnet_weights": None}),
-    # no "prior": the plain process ("zero"); no "consensus_model": the fundamental matrix ("F")
-    "ddpm": ModelSpec("ddpm", DDPMConfig, KeypointDiffusion,
-                      missing_defaults={"prior": "zero", "consensus_model": "F"}),
-    "graph_diff_svd": ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
-    "dsac": ModelSpec("dsac", DSACConfig, DSAC),
-    "dfm": ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
-})
+MODELS: Mapping[str, ModelSpec] = MappingProxyType(
+    {
+        "sparse_epi_matcher": ModelSpec(
+            "sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher, on_load={"resnet_weights": None}
+        ),
+        # no "prior": the plain process ("zero"); no "consensus_model": the fundamental matrix ("F")
+        "ddpm": ModelSpec(
+            "ddpm", DDPMConfig, KeypointDiffusion, missing_defaults={"prior": "zero", "consensus_model": "F"}
+        ),
+        "graph_diff_svd": ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
+        "dsac": ModelSpec("dsac", DSACConfig, DSAC),
+        "dfm": ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
+    }
+)
 
 
 def _task_model(params: Mapping[str, Any]) -> dict[str, Any]:
@@ -88,13 +101,15 @@ def _matcher_task_model(params: Mapping[str, Any]) -> dict[str, Any]:
 
 #: Training tasks of checkpoints without ``model_name``: task name -> (model name, function of
 #: the stored ``task_params`` giving the model configuration as the task builds it).
-LEGACY_TASKS: Mapping[str, tuple[str, Callable[[Mapping[str, Any]], dict[str, Any]]]] = MappingProxyType({
-    "matcher": ("sparse_epi_matcher", _matcher_task_model),
-    "ddpm": ("ddpm", _task_model),
-    "graph": ("graph_diff_svd", _task_model),
-    "dsac": ("dsac", _task_model),
-    "dfm": ("dfm", _task_model),
-})
+LEGACY_TASKS: Mapping[str, tuple[str, Callable[[Mapping[str, Any]], dict[str, Any]]]] = MappingProxyType(
+    {
+        "matcher": ("sparse_epi_matcher", _matcher_task_model),
+        "ddpm": ("ddpm", _task_model),
+        "graph": ("graph_diff_svd", _task_model),
+        "dsac": ("dsac", _task_model),
+        "dfm": ("dfm", _task_model),
+    }
+)
 
 
 def known_models() -> list[str]:
@@ -146,17 +161,20 @@ def _identify(ckpt: Mapping[str, Any], path: Path) -> tuple[str, dict[str, Any],
     if "model_name" in ckpt:
         name, cfg = ckpt["model_name"], ckpt.get("model_config")
         if not isinstance(name, str) or name not in MODELS:
-            raise CheckpointError(f"{path}: holds model {name!r}, which is not a known model; "
-                                  f"known: {known_models()}")
+            raise CheckpointError(f"{path}: holds model {name!r}, which is not a known model; known: {known_models()}")
         if not isinstance(cfg, Mapping):
-            raise CheckpointError(f"{path}: 'model_config' must be a dict of {MODELS[name].config_cls.__name__} "
-                                  f"fields, got {type(cfg).__name__}")
+            raise CheckpointError(
+                f"{path}: 'model_config' must be a dict of {MODELS[name].config_cls.__name__} "
+                f"fields, got {type(cfg).__name__}"
+            )
         return name, dict(cfg), f"a {name!r} model"
     if ckpt.get("format") == TRAIN_CHECKPOINT_FORMAT:
         task, params = ckpt.get("task"), ckpt.get("task_params")
         if not isinstance(task, str) or task not in LEGACY_TASKS:
-            raise CheckpointError(f"{path}: holds task {task!r} and no model name; that task names no known "
-                                  f"model (tasks: {sorted(LEGACY_TASKS)}; models: {known_models()})")
+            raise CheckpointError(
+                f"{path}: holds task {task!r} and no model name; that task names no known "
+                f"model (tasks: {sorted(LEGACY_TASKS)}; models: {known_models()})"
+            )
         if not isinstance(params, Mapping):
             raise CheckpointError(f"{path}: 'task_params' must be a dict, got {type(params).__name__}")
         name, to_config = LEGACY_TASKS[task]
@@ -165,8 +183,10 @@ def _identify(ckpt: Mapping[str, Any], path: Path) -> tuple[str, dict[str, Any],
         except (TypeError, ValueError, AttributeError) as exc:
             raise CheckpointError(f"{path}: task {task!r} parameters give no {name!r} configuration ({exc})") from exc
         return name, cfg, f"a {name!r} model (task {task!r})"
-    raise CheckpointError(f"{path}: holds no model name (expected an epidiff training checkpoint or a dict with "
-                          f"'model_name', 'model_config' and 'model'; got keys {sorted(map(str, ckpt))})")
+    raise CheckpointError(
+        f"{path}: holds no model name (expected an epidiff training checkpoint or a dict with "
+        f"'model_name', 'model_config' and 'model'; got keys {sorted(map(str, ckpt))})"
+    )
 
 
 def rebuild_model(
@@ -186,8 +206,10 @@ def rebuild_model(
     p = Path(path)
     names = _expected(expect)
     if ckpt.get("format") == TRAIN_CHECKPOINT_FORMAT and ckpt.get("format_version") not in _TRAIN_CHECKPOINT_VERSIONS:
-        raise CheckpointError(f"{p}: format_version {ckpt.get('format_version')!r} is not supported "
-                              f"(this epidiff reads {list(_TRAIN_CHECKPOINT_VERSIONS)})")
+        raise CheckpointError(
+            f"{p}: format_version {ckpt.get('format_version')!r} is not supported "
+            f"(this epidiff reads {list(_TRAIN_CHECKPOINT_VERSIONS)})"
+        )
     name, stored, holds = _identify(ckpt, p)
     if names is not None and name not in names:
         raise CheckpointError(f"{p}: holds {holds}, expected {' or '.join(map(repr, names))}")
@@ -247,8 +269,10 @@ def load_model(
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
-        raise CheckpointError(f"{p}: cannot be read as a checkpoint ({type(exc).__name__}: {exc}); the file is "
-                              "truncated, corrupt or not a torch.save file") from exc
+        raise CheckpointError(
+            f"{p}: cannot be read as a checkpoint ({type(exc).__name__}: {exc}); the file is "
+            "truncated, corrupt or not a torch.save file"
+        ) from exc
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{p}: expected a checkpoint dict, got {type(ckpt).__name__}")
     return rebuild_model(ckpt, p, device=device, expect=expect, overrides=overrides)

@@ -14,7 +14,9 @@ import numpy as np  # noqa: E402
 from ..io.atomic import atomic_write  # noqa: E402
 
 
-def save_figure(fig: plt.Figure, path: str | Path, formats: Sequence[str] = ("png", "pdf"), dpi: int = 130) -> list[Path]:
+def save_figure(
+    fig: plt.Figure, path: str | Path, formats: Sequence[str] = ("png", "pdf"), dpi: int = 130
+) -> list[Path]:
     """Save ``fig`` as ``path`` with each suffix in ``formats`` (atomically) and close it."""
     base = Path(path)
     base.parent.mkdir(parents=True, exist_ok=True)
@@ -39,8 +41,17 @@ def _epiline_segments(lines: np.ndarray, width: int) -> np.ndarray:
     return np.stack([np.broadcast_to(xs, ys.shape), ys], axis=-1)
 
 
-def plot_data_check(left: np.ndarray, right: np.ndarray, depth: np.ndarray | None, img_j: np.ndarray,
-                    x0: np.ndarray, x1: np.ndarray, F_gt: np.ndarray, title: str, n_lines: int = 40) -> plt.Figure:
+def plot_data_check(
+    left: np.ndarray,
+    right: np.ndarray,
+    depth: np.ndarray | None,
+    img_j: np.ndarray,
+    x0: np.ndarray,
+    x1: np.ndarray,
+    F_gt: np.ndarray,
+    title: str,
+    n_lines: int = 40,
+) -> plt.Figure:
     """Stereo pair, depth, and ground-truth epipolar lines (of frame i's matches) over frame j.
 
     Args:
@@ -86,8 +97,9 @@ def row_colors(names: Sequence[str]) -> dict[str, tuple]:
     return {n: cmap(k % cmap.N) for k, n in enumerate(dict.fromkeys(names))}
 
 
-def plot_per_pair_errors(per_pair: Sequence[Mapping], keys: Sequence[str] = ("RRE_deg", "RTE_m", "Sampson_gt_px2"),
-                         title: str = "") -> plt.Figure:
+def plot_per_pair_errors(
+    per_pair: Sequence[Mapping], keys: Sequence[str] = ("RRE_deg", "RTE_m", "Sampson_gt_px2"), title: str = ""
+) -> plt.Figure:
     """Per-pair error of every row (one panel per metric; failures marked with x)."""
     methods = list(dict.fromkeys(r["method"] for r in per_pair))
     colors = row_colors(methods)
@@ -139,8 +151,16 @@ def plot_trajectories(T_gt: np.ndarray, trajs: Mapping[str, np.ndarray], title: 
     return fig
 
 
-def plot_realigned_keypoints(img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, x1_refined: np.ndarray,
-                             F_gt: np.ndarray, title: str = "", n: int = 60, zoom: int = 4) -> plt.Figure:
+def plot_realigned_keypoints(
+    img1: np.ndarray,
+    x0: np.ndarray,
+    x1: np.ndarray,
+    x1_refined: np.ndarray,
+    F_gt: np.ndarray,
+    title: str = "",
+    n: int = 60,
+    zoom: int = 4,
+) -> plt.Figure:
     """Paper "Result Plots (b)": matched keypoints in image j before (red) and after DDPM
     realignment (cyan) with their ground-truth epipolar lines ``F x0`` (green); the right panel
     zooms into a few keypoints so the sub-pixel moves are visible."""
@@ -149,7 +169,7 @@ def plot_realigned_keypoints(img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, x
     pick = np.random.default_rng(0).choice(len(x0), size=min(n, len(x0)), replace=False) if len(x0) else []
     lines = (F_gt @ np.c_[x0, np.ones(len(x0))].T).T if len(x0) else np.zeros((0, 3))
     for k in pick:
-        seg = _epiline_segments(lines[k:k + 1], img1.shape[1])[0]
+        seg = _epiline_segments(lines[k : k + 1], img1.shape[1])[0]
         ax[0].plot(seg[:, 0], seg[:, 1], "-", color="lime", lw=0.4, alpha=0.6)
     if len(pick):
         ax[0].plot(x1[pick, 0], x1[pick, 1], "o", ms=3, color="red", label="matched")
@@ -179,8 +199,9 @@ def plot_realigned_keypoints(img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, x
     return fig
 
 
-def plot_steiner_graph(img: np.ndarray, x: np.ndarray, P: np.ndarray, edges: np.ndarray, is_mst: np.ndarray,
-                       title: str = "") -> plt.Figure:
+def plot_steiner_graph(
+    img: np.ndarray, x: np.ndarray, P: np.ndarray, edges: np.ndarray, is_mst: np.ndarray, title: str = ""
+) -> plt.Figure:
     """A Steiner graph over lifted keypoints (paper Sec. III-D): MST edges (orange, thick) and
     kNN edges (blue, thin), (a) on the image and (b) over the 3-D points (camera frame, top view
     x-z and height -y)."""

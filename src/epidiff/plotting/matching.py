@@ -27,9 +27,19 @@ def _grey_rgb(img: np.ndarray) -> np.ndarray:
     return a
 
 
-def plot_sparse_matches(img0: np.ndarray, img1: np.ndarray, x0: np.ndarray, x1: np.ndarray, F_gt: np.ndarray,
-                        title: str = "", max_lines: int = 300, vmin_px2: float = 1e-2, vmax_px2: float = 1e2,
-                        seed: int = 0, layout: str = "horizontal") -> plt.Figure:
+def plot_sparse_matches(
+    img0: np.ndarray,
+    img1: np.ndarray,
+    x0: np.ndarray,
+    x1: np.ndarray,
+    F_gt: np.ndarray,
+    title: str = "",
+    max_lines: int = 300,
+    vmin_px2: float = 1e-2,
+    vmax_px2: float = 1e2,
+    seed: int = 0,
+    layout: str = "horizontal",
+) -> plt.Figure:
     """Matches of a pair drawn as lines between the two images, coloured by GT-F Sampson.
 
     Colour is the ground-truth-F Sampson distance ``d(x0, x1)`` (paper's ``d_S``) on a log scale
@@ -60,12 +70,12 @@ def plot_sparse_matches(img0: np.ndarray, img1: np.ndarray, x0: np.ndarray, x1: 
     gap = max(4, min(h0, w0) // 40)
     if layout == "vertical":
         canvas = np.full((h0 + gap + h1, max(w0, w1), 3), 255, a.dtype)
-        canvas[:h0, :w0], canvas[h0 + gap:, :w1] = a, b
+        canvas[:h0, :w0], canvas[h0 + gap :, :w1] = a, b
         off = np.array([0.0, h0 + gap])
         figsize = (11, 11 * canvas.shape[0] / canvas.shape[1] + 0.8)
     else:
         canvas = np.full((max(h0, h1), w0 + gap + w1, 3), 255, a.dtype)
-        canvas[:h0, :w0], canvas[:h1, w0 + gap:] = a, b
+        canvas[:h0, :w0], canvas[:h1, w0 + gap :] = a, b
         off = np.array([w0 + gap, 0.0])
         figsize = (14, 14 * canvas.shape[0] / canvas.shape[1] + 1.0)
     d = sampson_distance(x0, x1, np.asarray(F_gt, float)) if len(x0) else np.zeros(0)
@@ -85,8 +95,9 @@ def plot_sparse_matches(img0: np.ndarray, img1: np.ndarray, x0: np.ndarray, x1: 
         ax.scatter(seg[:, 1, 0], seg[:, 1, 1], s=4, c=cmap(norm(dc)))
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
     if layout == "horizontal":
-        fig.colorbar(sm, ax=ax, orientation="horizontal", fraction=0.06, pad=0.03, shrink=0.4,
-                     label="GT-F Sampson (px$^2$)")
+        fig.colorbar(
+            sm, ax=ax, orientation="horizontal", fraction=0.06, pad=0.03, shrink=0.4, label="GT-F Sampson (px$^2$)"
+        )
     else:
         fig.colorbar(sm, ax=ax, fraction=0.025, pad=0.01, shrink=0.6, label="GT-F Sampson (px$^2$)")
     med = float(np.median(d)) if len(d) else float("nan")
@@ -95,8 +106,9 @@ def plot_sparse_matches(img0: np.ndarray, img1: np.ndarray, x0: np.ndarray, x1: 
     return fig
 
 
-def plot_loss_curves(history: Sequence[Mapping[str, float]], keys: Sequence[str] = ("total",),
-                     title: str = "") -> plt.Figure:
+def plot_loss_curves(
+    history: Sequence[Mapping[str, float]], keys: Sequence[str] = ("total",), title: str = ""
+) -> plt.Figure:
     """Training and validation loss per epoch (``train_<key>`` / ``val_<key>`` of the history).
 
     Args:

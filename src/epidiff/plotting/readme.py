@@ -26,8 +26,9 @@ from ..paths import repo_root
 __all__ = ["results_block", "speed_block", "epoch_times_block", "render_blocks", "update_readme", "main"]
 
 BENCH_RESULTS = Path("figures") / "bench" / "gpu_check" / "results.json"
-_BLOCK = re.compile(r"(<!-- BEGIN generated: (?P<name>[\w-]+)[^>]*-->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)",
-                    re.S)
+_BLOCK = re.compile(
+    r"(<!-- BEGIN generated: (?P<name>[\w-]+)[^>]*-->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S
+)
 
 
 def _section_table(report: str, heading: str) -> list[list[str]]:
@@ -59,8 +60,10 @@ def results_block(report: str) -> str:
         col = {name: head.index(name) for name in ("Method", "RRE (deg)", "RTE (m)", "ATE (m)", "pairs", "failures")}
         out += [f"**{heading}**", "", "| row | RRE (deg) | RTE (m) | ATE (m) | failures |", "|---|---|---|---|---|"]
         for r in rows[1:]:
-            out.append(f"| {r[col['Method']]} | {_ours(r[col['RRE (deg)']])} | {_ours(r[col['RTE (m)']])} | "
-                       f"{_ours(r[col['ATE (m)']])} | {r[col['failures']]} / {r[col['pairs']]} |")
+            out.append(
+                f"| {r[col['Method']]} | {_ours(r[col['RRE (deg)']])} | {_ours(r[col['RTE (m)']])} | "
+                f"{_ours(r[col['ATE (m)']])} | {r[col['failures']]} / {r[col['pairs']]} |"
+            )
         out.append("")
     return "\n".join(out)
 
@@ -83,19 +86,27 @@ def _machine(res: dict[str, Any]) -> str:
 
 def speed_block(res: dict[str, Any]) -> str:
     """Per-stage training speed and per-row evaluation time of one GPU-check run."""
-    lines = [f"Run: `{res['command']}` on {_machine(res)}.", "",
-             "| stage | batch | input | pairs/s | s / step | peak GPU memory (MB) | peak RSS (MB) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Run: `{res['command']}` on {_machine(res)}.",
+        "",
+        "| stage | batch | input | pairs/s | s / step | peak GPU memory (MB) | peak RSS (MB) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, st in res["stages"].items():
         hw = "x".join(str(v) for v in st.get("image_hw") or []) or "-"
-        lines.append(f"| {name} | {st.get('batch_size', '-')} | {hw} | {_fmt(st.get('steady_pairs_per_s'))} | "
-                     f"{_fmt(st.get('s_per_step'), 3)} | {_fmt(st.get('peak_gpu_mem_mb'), 0)} | "
-                     f"{_fmt(st.get('peak_rss_mb'), 0)} |")
+        lines.append(
+            f"| {name} | {st.get('batch_size', '-')} | {hw} | {_fmt(st.get('steady_pairs_per_s'))} | "
+            f"{_fmt(st.get('s_per_step'), 3)} | {_fmt(st.get('peak_gpu_mem_mb'), 0)} | "
+            f"{_fmt(st.get('peak_rss_mb'), 0)} |"
+        )
     rows = res.get("eval", {}).get("rows", {})
     if rows:
         base = rows.get("SIFT + MAGSAC++", {}).get("seconds_per_pair")
-        lines += ["", "| row (evaluation, rendered seq 09) | s / pair | vs SIFT + MAGSAC++ | failures |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            "| row (evaluation, rendered seq 09) | s / pair | vs SIFT + MAGSAC++ | failures |",
+            "|---|---|---|---|",
+        ]
         for name, r in rows.items():
             t = r.get("seconds_per_pair")
             ratio = f"{t / base:.1f}x" if t and base else "-"
@@ -105,15 +116,20 @@ def speed_block(res: dict[str, Any]) -> str:
 
 def epoch_times_block(res: dict[str, Any]) -> str:
     """Time of one `paper` epoch per stage over KITTI 00-08, from the measured rates of one run."""
-    lines = [f"One `paper` epoch per stage over KITTI 00-08, projected from the rates that `{res['command']}` "
-             f"measured on {_machine(res)} (`python -m epidiff.bench.gpu_check --device cuda` gives the GPU's):",
-             "", "| stage | training pairs | one epoch (h) | the paper's epochs | all epochs (h) | data build, once (h) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"One `paper` epoch per stage over KITTI 00-08, projected from the rates that `{res['command']}` "
+        f"measured on {_machine(res)} (`python -m epidiff.bench.gpu_check --device cuda` gives the GPU's):",
+        "",
+        "| stage | training pairs | one epoch (h) | the paper's epochs | all epochs (h) | data build, once (h) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, p in res["projection"].items():
         build = p.get("data_build_s")
-        lines.append(f"| {name} | {p.get('train_pairs', '-')} | {_fmt(p['s_per_epoch'] / 3600.0)} | "
-                     f"{p.get('paper_epochs', '-')} | {_fmt(p.get('hours_paper_epochs'), 1)} | "
-                     f"{_fmt(None if build is None else build / 3600.0, 1)} |")
+        lines.append(
+            f"| {name} | {p.get('train_pairs', '-')} | {_fmt(p['s_per_epoch'] / 3600.0)} | "
+            f"{p.get('paper_epochs', '-')} | {_fmt(p.get('hours_paper_epochs'), 1)} | "
+            f"{_fmt(None if build is None else build / 3600.0, 1)} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -131,6 +147,7 @@ def render_blocks(root: Path | None = None) -> dict[str, str]:
 
 def update_readme(text: str, blocks: dict[str, str]) -> str:
     """``text`` with the body of each named generated block replaced (blocks not given: kept)."""
+
     def sub(m: re.Match) -> str:
         name = m.group("name")
         body = blocks.get(name, m.group("body"))
@@ -151,7 +168,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}")
         return 2
     if a.check:
-        print("README.md is up to date" if new == old else "README.md is out of date: run python -m epidiff.plotting.readme")
+        print(
+            "README.md is up to date"
+            if new == old
+            else "README.md is out of date: run python -m epidiff.plotting.readme"
+        )
         return 0 if new == old else 1
     path.write_text(new)
     print(f"wrote {path}")

@@ -21,8 +21,14 @@ from ..paths import repo_root
 from ..eval.methods import slugify
 from ..io.atomic import atomic_write, remove_stale_temps
 
-NOTEBOOK_OF = {"01": "01_data_prep", "02": "02_train_matcher", "03": "03_train_ddpm", "04": "04_train_graph_svd",
-               "05": "05_eval_kitti", "06": "06_eval_tartanair"}
+NOTEBOOK_OF = {
+    "01": "01_data_prep",
+    "02": "02_train_matcher",
+    "03": "03_train_ddpm",
+    "04": "04_train_graph_svd",
+    "05": "05_eval_kitti",
+    "06": "06_eval_tartanair",
+}
 
 
 def load_metrics(out_dirs: Mapping[str, Path]) -> dict[str, dict | None]:
@@ -38,12 +44,15 @@ def read_paper_sampson_per_frame(path: str | Path) -> tuple[np.ndarray, np.ndarr
     """The paper's figure values: (initial, refined) Sampson per frame pair."""
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    return (np.array([float(r["initial_sparse_sampson"]) for r in rows]),
-            np.array([float(r["ddpm_refined_sampson"]) for r in rows]))
+    return (
+        np.array([float(r["initial_sparse_sampson"]) for r in rows]),
+        np.array([float(r["ddpm_refined_sampson"]) for r in rows]),
+    )
 
 
-def plot_sampson_per_frame(initial: np.ndarray, refined: np.ndarray, paper: tuple[np.ndarray, np.ndarray],
-                           label: str) -> plt.Figure:
+def plot_sampson_per_frame(
+    initial: np.ndarray, refined: np.ndarray, paper: tuple[np.ndarray, np.ndarray], label: str
+) -> plt.Figure:
     """Sampson error per frame pair, initial sparse matches vs DDPM refinement (ours beside the paper)."""
     fig, ax = plt.subplots(1, 2, figsize=(12, 3.8))
     for a, (ini, ref, title) in zip(ax, ((initial, refined, f"ours ({label})"), (*paper, "paper"))):
@@ -129,23 +138,37 @@ def _training_summary(key: str, m: dict) -> list[str]:
     """Markdown lines summarising a training notebook's metrics.json (held-out evaluation)."""
     held = m.get("held_out") or {}
     if key == "02":
-        out = [f"Held-out `{held.get('sequence')}`, {len(held.get('pairs', []))} pairs, training "
-               f"{_fmt(m.get('train_seconds'))} s, best epoch {m.get('best_epoch')}.", "",
-               "| matcher | matches/pair | inlier ratio | median GT-F Sampson (px^2) |", "|---|---|---|---|"]
+        out = [
+            f"Held-out `{held.get('sequence')}`, {len(held.get('pairs', []))} pairs, training "
+            f"{_fmt(m.get('train_seconds'))} s, best epoch {m.get('best_epoch')}.",
+            "",
+            "| matcher | matches/pair | inlier ratio | median GT-F Sampson (px^2) |",
+            "|---|---|---|---|",
+        ]
         for name, r in held.get("matchers", {}).items():
-            out.append(f"| {name} | {_fmt(r.get('matches_per_pair'))} | {_fmt(r.get('inlier_ratio'))} | "
-                       f"{_fmt(r.get('median_gt_sampson_px2'))} |")
+            out.append(
+                f"| {name} | {_fmt(r.get('matches_per_pair'))} | {_fmt(r.get('inlier_ratio'))} | "
+                f"{_fmt(r.get('median_gt_sampson_px2'))} |"
+            )
         return out
     if key == "03":
-        return [f"Held-out `{held.get('sequence')}` ({held.get('pairs')} pairs, noise {held.get('noise_px')} px): mean "
-                f"GT-F Sampson {_fmt(held.get('mean_initial_sampson_px2'))} -> {_fmt(held.get('mean_refined_sampson_px2'))} "
-                f"px^2 ({_fmt(held.get('reduction_pct'))} %), {held.get('pairs_improved')} pairs improved; training "
-                f"{_fmt(m.get('train_seconds'))} s."]
-    out = [f"Held-out `{held.get('sequence')}`, {held.get('frames')} frames, scale {held.get('scale')}.", "",
-           "| row | RRE (deg) | RTE (m) | ATE (m) | failures / pairs |", "|---|---|---|---|---|"]
+        return [
+            f"Held-out `{held.get('sequence')}` ({held.get('pairs')} pairs, noise {held.get('noise_px')} px): mean "
+            f"GT-F Sampson {_fmt(held.get('mean_initial_sampson_px2'))} -> {_fmt(held.get('mean_refined_sampson_px2'))} "
+            f"px^2 ({_fmt(held.get('reduction_pct'))} %), {held.get('pairs_improved')} pairs improved; training "
+            f"{_fmt(m.get('train_seconds'))} s."
+        ]
+    out = [
+        f"Held-out `{held.get('sequence')}`, {held.get('frames')} frames, scale {held.get('scale')}.",
+        "",
+        "| row | RRE (deg) | RTE (m) | ATE (m) | failures / pairs |",
+        "|---|---|---|---|---|",
+    ]
     for r in held.get("rows", []):
-        out.append(f"| {r['method']} | {_fmt(r['RRE_deg'])} | {_fmt(r['RTE_m'])} | {_fmt(r['ATE_m'])} | "
-                   f"{r['failures']} / {r['pairs']} |")
+        out.append(
+            f"| {r['method']} | {_fmt(r['RRE_deg'])} | {_fmt(r['RTE_m'])} | {_fmt(r['ATE_m'])} | "
+            f"{r['failures']} / {r['pairs']} |"
+        )
     return out
 
 
@@ -161,21 +184,34 @@ def _shown(path: object) -> str:
         return str(Path(*p.parts[-2:]))
 
 
-def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], figures: Mapping[str, list[Path]],
-                 readme: Path, commands: list[str]) -> Path:
+def write_report(
+    path: Path,
+    profile: str,
+    metrics: Mapping[str, dict | None],
+    figures: Mapping[str, list[Path]],
+    readme: Path,
+    commands: list[str],
+) -> Path:
     """Write ``REPORT.md``: data, both tables beside the paper, training summaries, figures, commands."""
     path = Path(path)
-    lines = [f"# EpiDiffVO reproduction report (profile `{profile}`)", "",
-             "Generated by `notebooks/07_figures.ipynb` from the saved outputs of notebooks 01-06; every "
-             "number below is read from their `metrics.json` and table files.", ""]
+    lines = [
+        f"# EpiDiffVO reproduction report (profile `{profile}`)",
+        "",
+        "Generated by `notebooks/07_figures.ipynb` from the saved outputs of notebooks 01-06; every "
+        "number below is read from their `metrics.json` and table files.",
+        "",
+    ]
     m01 = metrics.get("01")
     lines += ["## Data", ""]
     if m01:
-        lines += [f"- dataset `{m01['dataset']}` at `{_shown(m01['root'])}`; checked sequence `{m01['sequence']}`: "
-                  f"{m01['frames']} frames, {m01['image_size'][0]}x{m01['image_size'][1]} px, baseline "
-                  f"{m01['baseline_m']:.4f} m, fx {m01['fx']:.2f}",
-                  f"- ground-truth-F Sampson of SIFT matches (median over pairs): {m01['gt_sampson_median_px2']:.4f} px^2",
-                  f"- training pair index: {m01['pairs']} pairs", ""]
+        lines += [
+            f"- dataset `{m01['dataset']}` at `{_shown(m01['root'])}`; checked sequence `{m01['sequence']}`: "
+            f"{m01['frames']} frames, {m01['image_size'][0]}x{m01['image_size'][1]} px, baseline "
+            f"{m01['baseline_m']:.4f} m, fx {m01['fx']:.2f}",
+            f"- ground-truth-F Sampson of SIFT matches (median over pairs): {m01['gt_sampson_median_px2']:.4f} px^2",
+            f"- training pair index: {m01['pairs']} pairs",
+            "",
+        ]
     else:
         lines += [_missing("01"), ""]
     for key, title in (("05", "Table I (KITTI)"), ("06", "Table II (TartanAir)")):
@@ -187,17 +223,23 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
         md = Path(m["files"][".md"])
         lines += [md.read_text().strip() if md.is_file() else f"_table file {md} missing_", ""]
         d = m["dataset"]
-        lines += [f"Data: `{_shown(d.get('root'))}`, {d['frames']} frames, {d['pairs']} pairs, scale `{d['scale']}`. "
-                  f"Wall time {m['timing']['wall_s']:.1f} s for all rows."]
+        lines += [
+            f"Data: `{_shown(d.get('root'))}`, {d['frames']} frames, {d['pairs']} pairs, scale `{d['scale']}`. "
+            f"Wall time {m['timing']['wall_s']:.1f} s for all rows."
+        ]
         if m.get("not_implemented"):
             lines += ["", f"Rows not built by this library version: {', '.join(m['not_implemented'])}."]
         lines += [""]
         for ref, recs in (m.get("refiner_effect") or {}).items():
             if recs:
-                lines += [f"**{ref} vs no refiner, same matcher and estimator** (own: each row over its own "
-                          "successful pairs, as in the table; common: the pairs both rows solved; all: every pair, "
-                          "a failure scored with the motion its trajectory repeats there):", "",
-                          refiner_effect_markdown(recs), ""]
+                lines += [
+                    f"**{ref} vs no refiner, same matcher and estimator** (own: each row over its own "
+                    "successful pairs, as in the table; common: the pairs both rows solved; all: every pair, "
+                    "a failure scored with the motion its trajectory repeats there):",
+                    "",
+                    refiner_effect_markdown(recs),
+                    "",
+                ]
         if m.get("repeats"):
             lines += [repeats_markdown(m["repeats"]), ""]
     lines += ["## Training", ""]
@@ -215,15 +257,26 @@ def write_report(path: Path, profile: str, metrics: Mapping[str, dict | None], f
             lines += [f"### {name}", "", f"![{name}]({pngs[0].name})", ""]
         else:
             lines += [f"### {name}", "", "_not available (its source notebook has not run)_", ""]
-    lines += ["## Commands", "", "```bash", *commands, "```", "", "## Interpretations", "",
-              interpretations_section(readme), ""]
+    lines += [
+        "## Commands",
+        "",
+        "```bash",
+        *commands,
+        "```",
+        "",
+        "## Interpretations",
+        "",
+        interpretations_section(readme),
+        "",
+    ]
     with atomic_write(path) as fh:
         fh.write("\n".join(lines))
     return path
 
 
-def make_all_figures(metrics: Mapping[str, dict | None], out_dirs: Mapping[str, Path], figures_dir: Path,
-                     paper_sampson_csv: Path) -> dict[str, list[Path]]:
+def make_all_figures(
+    metrics: Mapping[str, dict | None], out_dirs: Mapping[str, Path], figures_dir: Path, paper_sampson_csv: Path
+) -> dict[str, list[Path]]:
     """Every figure of the paper from saved outputs, as PNG and PDF in ``figures_dir``.
 
     Returns ``{figure name: written paths}``; a figure whose inputs are missing maps to ``[]``.
@@ -237,18 +290,25 @@ def make_all_figures(metrics: Mapping[str, dict | None], out_dirs: Mapping[str, 
     figs: dict[str, list[Path]] = {}
     m03 = metrics.get("03")
     if m03 and m03.get("initial_sampson_px2"):
-        fig = plot_sampson_per_frame(np.asarray(m03["initial_sampson_px2"], float),
-                                     np.asarray(m03["refined_sampson_px2"], float),
-                                     read_paper_sampson_per_frame(paper_sampson_csv), m03.get("matcher", "held-out"))
+        fig = plot_sampson_per_frame(
+            np.asarray(m03["initial_sampson_px2"], float),
+            np.asarray(m03["refined_sampson_px2"], float),
+            read_paper_sampson_per_frame(paper_sampson_csv),
+            m03.get("matcher", "held-out"),
+        )
         figs["Sampson per frame pair: initial vs DDPM"] = save_figure(fig, fdir / "fig_sampson_per_frame")
     else:
         figs["Sampson per frame pair: initial vs DDPM"] = []
-    figs["Matching (a): sparse matches"] = copy_figure(Path(out_dirs["02"]) / "sparse_matches", fdir,
-                                                       "fig_matches_sparse")
-    figs["Matching (b): DDPM-realigned keypoints"] = copy_figure(Path(out_dirs["03"]) / "realigned_keypoints", fdir,
-                                                                 "fig_matches_realigned")
-    for key, name, stem in (("06", "Trajectories, Table II methods (TartanAir)", "fig_trajectories_tartanair"),
-                            ("05", "Trajectories, Table I methods (KITTI)", "fig_trajectories_kitti")):
+    figs["Matching (a): sparse matches"] = copy_figure(
+        Path(out_dirs["02"]) / "sparse_matches", fdir, "fig_matches_sparse"
+    )
+    figs["Matching (b): DDPM-realigned keypoints"] = copy_figure(
+        Path(out_dirs["03"]) / "realigned_keypoints", fdir, "fig_matches_realigned"
+    )
+    for key, name, stem in (
+        ("06", "Trajectories, Table II methods (TartanAir)", "fig_trajectories_tartanair"),
+        ("05", "Trajectories, Table I methods (KITTI)", "fig_trajectories_kitti"),
+    ):
         m = metrics.get(key)
         if m:
             gt, rows = trajectories_from_outputs(Path(out_dirs[key]), m)

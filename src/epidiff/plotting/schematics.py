@@ -25,12 +25,17 @@ def plot_block_diagram() -> plt.Figure:
         ax.add_patch(FancyBboxPatch((x, 0), w, h, boxstyle="round,pad=0.05", fc=color, ec="k", lw=1))
         ax.text(x + w / 2, h / 2, text, ha="center", va="center", fontsize=8)
         if k:
-            ax.add_patch(FancyArrowPatch((x - gap + 0.03, h / 2), (x - 0.03, h / 2), arrowstyle="-|>",
-                                         mutation_scale=14, lw=1.2))
-    for k, lab in ((1, "Stage 1\n$F_1 = L_{samp}$"), (2, "Stage 2\n$F_2 = w_1L_{samp}+w_2L_{ddpm}+w_3L_{rec}$"),
-                   (4, "Stage 3\n$F_3 = w_1L_{align}+w_2L_{epi}+w_3L_{svd}$")):
-        ax.text(k * (w + gap) + w / 2 + (w + gap) / 2 * (k == 4), -0.2, lab, ha="center", va="top", fontsize=8,
-                color="0.25")
+            ax.add_patch(
+                FancyArrowPatch((x - gap + 0.03, h / 2), (x - 0.03, h / 2), arrowstyle="-|>", mutation_scale=14, lw=1.2)
+            )
+    for k, lab in (
+        (1, "Stage 1\n$F_1 = L_{samp}$"),
+        (2, "Stage 2\n$F_2 = w_1L_{samp}+w_2L_{ddpm}+w_3L_{rec}$"),
+        (4, "Stage 3\n$F_3 = w_1L_{align}+w_2L_{epi}+w_3L_{svd}$"),
+    ):
+        ax.text(
+            k * (w + gap) + w / 2 + (w + gap) / 2 * (k == 4), -0.2, lab, ha="center", va="top", fontsize=8, color="0.25"
+        )
     ax.set_xlim(-0.2, len(boxes) * (w + gap))
     ax.set_ylim(-0.9, h + 0.2)
     ax.axis("off")

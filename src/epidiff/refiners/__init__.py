@@ -9,5 +9,11 @@ from .base import REFINERS, register_refiner
 from .ddpm_refiner import DDPMRefiner, make_ddpm_refiner
 from .consensus_refiner import ConsensusRefiner, make_consensus_refiner  # noqa: E402,I001  (after DDPM: table order)
 
-__all__ = ["REFINERS", "register_refiner", "ConsensusRefiner", "DDPMRefiner", "make_consensus_refiner",
-           "make_ddpm_refiner"]
+__all__ = [
+    "REFINERS",
+    "register_refiner",
+    "ConsensusRefiner",
+    "DDPMRefiner",
+    "make_consensus_refiner",
+    "make_ddpm_refiner",
+]

@@ -42,8 +42,13 @@ class ConsensusRefiner:
 
     name = "Consensus"
 
-    def __init__(self, threshold_px: float = _D.geo_threshold_px, clip_px: float = _D.clip_sample * _D.patch_size,
-                 target: str = _D.target, model: str = _D.consensus_model) -> None:
+    def __init__(
+        self,
+        threshold_px: float = _D.geo_threshold_px,
+        clip_px: float = _D.clip_sample * _D.patch_size,
+        target: str = _D.target,
+        model: str = _D.consensus_model,
+    ) -> None:
         if not float(threshold_px) > 0:
             raise ConfigError(f"Consensus refiner threshold_px: expected a number > 0, got {threshold_px!r}")
         if not float(clip_px) > 0:
@@ -59,13 +64,15 @@ class ConsensusRefiner:
         K = np.asarray(K, np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K: expected shape (3, 3), got {K.shape}")
-        est = (consensus_offsets(corr.x0, corr.x1, self.threshold_px, self.target, K, K, self.model)
-               if len(corr) else None)
+        est = (
+            consensus_offsets(corr.x0, corr.x1, self.threshold_px, self.target, K, K, self.model) if len(corr) else None
+        )
         if est is None:
             return corr
         d = np.clip(est[0], -self.clip_px, self.clip_px)
-        return Correspondences(x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores,
-                               desc0=corr.desc0, desc1=corr.desc1)
+        return Correspondences(
+            x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores, desc0=corr.desc0, desc1=corr.desc1
+        )
 
 
 @register_refiner("Consensus")
@@ -74,4 +81,3 @@ def make_consensus_refiner(checkpoint: str | None = None, device: str = "cpu", *
     if checkpoint is not None:
         raise ConfigError(f"Consensus refiner: takes no checkpoint, got {checkpoint!r}")
     return ConsensusRefiner(**kwargs)
-

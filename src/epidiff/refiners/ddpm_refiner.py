@@ -36,8 +36,16 @@ class DDPMRefiner:
 
     name = "DDPM"
 
-    def __init__(self, checkpoint: str, device: str = "cpu", sampler: str = "ddim", steps: int | None = None,
-                 eta: float | None = None, seed: int = 0, n_samples: int | None = None) -> None:
+    def __init__(
+        self,
+        checkpoint: str,
+        device: str = "cpu",
+        sampler: str = "ddim",
+        steps: int | None = None,
+        eta: float | None = None,
+        seed: int = 0,
+        n_samples: int | None = None,
+    ) -> None:
         if sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
         self.device = torch.device(device)
@@ -63,15 +71,16 @@ class DDPMRefiner:
         mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=self.device)
         g = torch.Generator().manual_seed(self.seed)
         with torch.inference_mode():
-            k0 = self.model.sample_mean(cond, mask, self.n_samples, sampler=self.sampler, steps=self.steps,
-                                        eta=self.eta, generator=g)
+            k0 = self.model.sample_mean(
+                cond, mask, self.n_samples, sampler=self.sampler, steps=self.steps, eta=self.eta, generator=g
+            )
         d = k0[0].double().cpu().numpy() * cfg.patch_size
-        return Correspondences(x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores,
-                               desc0=corr.desc0, desc1=corr.desc1)
+        return Correspondences(
+            x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores, desc0=corr.desc0, desc1=corr.desc1
+        )
 
 
 @register_refiner("DDPM")
 def make_ddpm_refiner(checkpoint: str, device: str = "cpu", **kwargs) -> DDPMRefiner:
     """Factory registered as ``REFINERS["DDPM"]``."""
     return DDPMRefiner(checkpoint, device=device, **kwargs)
-

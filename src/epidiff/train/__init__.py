@@ -9,13 +9,40 @@ minimal example. Command line: ``python -m epidiff.train TASK --params file.yaml
 
 from .checkpoint import last_path_for, load_checkpoint, load_model_from_checkpoint, save_checkpoint
 from .distributed import DistInfo, dist_info_from_env, resolve_device
-from .trainer import (Task, TaskBase, TrainConfig, TrainResult, epoch_lr, history_without_timing, make_task,
-                      register_task, registered_tasks, seed_everything, to_device, train)
+from .trainer import (
+    Task,
+    TaskBase,
+    TrainConfig,
+    TrainResult,
+    epoch_lr,
+    history_without_timing,
+    make_task,
+    register_task,
+    registered_tasks,
+    seed_everything,
+    to_device,
+    train,
+)
 from . import toy  # noqa: E402,F401  (registers the "toy" task)
 
 __all__ = [
-    "Task", "TaskBase", "TrainConfig", "TrainResult", "train", "epoch_lr", "register_task", "make_task",
-    "registered_tasks", "seed_everything", "resolve_device", "to_device", "history_without_timing",
-    "load_checkpoint", "load_model_from_checkpoint", "save_checkpoint", "last_path_for",
-    "DistInfo", "dist_info_from_env",
+    "Task",
+    "TaskBase",
+    "TrainConfig",
+    "TrainResult",
+    "train",
+    "epoch_lr",
+    "register_task",
+    "make_task",
+    "registered_tasks",
+    "seed_everything",
+    "resolve_device",
+    "to_device",
+    "history_without_timing",
+    "load_checkpoint",
+    "load_model_from_checkpoint",
+    "save_checkpoint",
+    "last_path_for",
+    "DistInfo",
+    "dist_info_from_env",
 ]

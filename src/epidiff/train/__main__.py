@@ -124,10 +124,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m epidiff.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="registered task name (matcher, ddpm, graph, toy, ...) or module:name")
     ap.add_argument("--params", help="YAML file with 'train:' and 'task:' mappings")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override one parameter (repeatable)")
-    ap.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                    help="import a module that registers tasks (repeatable)")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one parameter (repeatable)",
+    )
+    ap.add_argument(
+        "--import",
+        dest="imports",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import a module that registers tasks (repeatable)",
+    )
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     info = dist_info_from_env()
@@ -145,15 +157,23 @@ def main(argv: list[str] | None = None) -> int:
             importlib.import_module(module)
         task = make_task(task_name, task_p)
         params = getattr(task, "params", None)
-        result = train(task, cfg, params=dict(params) if params is not None else task_p,
-                       progress=not args.no_progress)
+        result = train(task, cfg, params=dict(params) if params is not None else task_p, progress=not args.no_progress)
     except EpidiffError as exc:
         print(f"python -m epidiff.train: error: {one_line(exc)}", file=sys.stderr)
         return 2
     if info.is_main:
-        print(json.dumps({"task": task.name, "best_path": str(result.best_path), "last_path": str(result.last_path),
-                          "best_val": result.best_val, "best_epoch": result.best_epoch,
-                          "epochs": len(result.history)}))
+        print(
+            json.dumps(
+                {
+                    "task": task.name,
+                    "best_path": str(result.best_path),
+                    "last_path": str(result.last_path),
+                    "best_val": result.best_val,
+                    "best_epoch": result.best_epoch,
+                    "epochs": len(result.history),
+                }
+            )
+        )
     return 0
 
 

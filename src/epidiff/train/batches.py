@@ -32,22 +32,27 @@ def to_device(batch: Any, device: torch.device) -> Any:
     if isinstance(batch, (list, tuple)):
         return type(batch)(to_device(v, device) for v in batch)
     if dataclasses.is_dataclass(batch) and not isinstance(batch, type):
-        return dataclasses.replace(batch, **{f.name: to_device(getattr(batch, f.name), device)
-                                             for f in dataclasses.fields(batch) if f.init})
+        return dataclasses.replace(
+            batch, **{f.name: to_device(getattr(batch, f.name), device) for f in dataclasses.fields(batch) if f.init}
+        )
     return batch
 
 
 def check_per_sample(losses: Any, task_name: str) -> None:
     """Check ``losses`` is ``{key: (B,) tensor}`` with ``"total"`` and one B for all keys."""
     if not isinstance(losses, Mapping) or "total" not in losses:
-        raise EpidiffError(f"task {task_name!r}: loss() must return a dict of per-sample tensors with "
-                           f"key 'total', got {type(losses).__name__} {list(losses) if isinstance(losses, Mapping) else ''}")
+        raise EpidiffError(
+            f"task {task_name!r}: loss() must return a dict of per-sample tensors with "
+            f"key 'total', got {type(losses).__name__} {list(losses) if isinstance(losses, Mapping) else ''}"
+        )
     n = None
     for k, v in losses.items():
         if not isinstance(v, torch.Tensor) or v.ndim != 1 or (n is not None and v.shape[0] != n):
             shape = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
-            raise EpidiffError(f"task {task_name!r}: loss()[{k!r}] must be a (B,) tensor of per-sample "
-                               f"losses with one B for every key, got {shape}")
+            raise EpidiffError(
+                f"task {task_name!r}: loss()[{k!r}] must be a (B,) tensor of per-sample "
+                f"losses with one B for every key, got {shape}"
+            )
         n = v.shape[0]
 
 
@@ -59,7 +64,9 @@ def accumulate(sums: dict[str, torch.Tensor], counts: dict[str, int], losses: Ma
         counts[k] = counts.get(k, 0) + int(v.shape[0])
 
 
-def global_means(sums: dict[str, torch.Tensor], counts: dict[str, int], device: torch.device) -> tuple[dict[str, float], int]:
+def global_means(
+    sums: dict[str, torch.Tensor], counts: dict[str, int], device: torch.device
+) -> tuple[dict[str, float], int]:
     """Global mean per key over all ranks, and the global number of samples of ``total``."""
     g_sums, g_counts = reduce_sums({k: float(v) for k, v in sums.items()}, counts, device)
     means = {k: (g_sums[k] / g_counts[k] if g_counts[k] else float("nan")) for k in g_sums}

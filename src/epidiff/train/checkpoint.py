@@ -54,9 +54,24 @@ __all__ = [
 FORMAT = TRAIN_CHECKPOINT_FORMAT
 FORMAT_VERSION = 1
 REQUIRED_KEYS: tuple[str, ...] = (
-    "format", "format_version", "task", "task_params", "train_config", "model", "optimizer",
-    "epoch", "global_step", "rng", "history", "best_val", "best_epoch", "git_commit", "data",
-    "epidiff_version", "torch_version", "world_size",
+    "format",
+    "format_version",
+    "task",
+    "task_params",
+    "train_config",
+    "model",
+    "optimizer",
+    "epoch",
+    "global_step",
+    "rng",
+    "history",
+    "best_val",
+    "best_epoch",
+    "git_commit",
+    "data",
+    "epidiff_version",
+    "torch_version",
+    "world_size",
 )
 
 
@@ -75,8 +90,9 @@ def git_commit(where: str | os.PathLike[str] | None = None) -> str:
     """
     cwd = Path(where) if where is not None else Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True,
-                             text=True, timeout=10, check=False)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10, check=False
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     sha = out.stdout.strip()
@@ -100,8 +116,13 @@ def capture_rng_state(device: torch.device | None = None) -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
         "cuda": cuda,
-        "numpy": {"kind": str(kind), "keys": [int(k) for k in keys], "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "numpy": {
+            "kind": str(kind),
+            "keys": [int(k) for k in keys],
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
         "python": random.getstate(),
     }
 
@@ -112,8 +133,9 @@ def restore_rng_state(state: Mapping[str, Any], device: torch.device | None = No
     if device is not None and device.type == "cuda" and state.get("cuda") is not None:
         torch.cuda.set_rng_state(state["cuda"].cpu(), device)
     n = state["numpy"]
-    np.random.set_state((n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"],
-                         n["has_gauss"], n["cached_gaussian"]))
+    np.random.set_state(
+        (n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
 
@@ -122,8 +144,9 @@ def _check_json(name: str, value: Any, path: Path) -> None:
     try:
         json.dumps(value, allow_nan=True)
     except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: {name} must be JSON-able (plain dicts, lists, numbers, "
-                              f"strings), got {exc}") from None
+        raise CheckpointError(
+            f"{path}: {name} must be JSON-able (plain dicts, lists, numbers, strings), got {exc}"
+        ) from None
 
 
 def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
@@ -158,8 +181,12 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
     """
     p = Path(path)
     payload = dict(state)
-    payload.update(format=FORMAT, format_version=FORMAT_VERSION,
-                   epidiff_version=str(EPIDIFF_VERSION), torch_version=str(torch.__version__))
+    payload.update(
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        epidiff_version=str(EPIDIFF_VERSION),
+        torch_version=str(torch.__version__),
+    )
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{p}: refusing to write a checkpoint without {missing}")
@@ -200,8 +227,10 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> 
         got = type(ckpt).__name__ if not isinstance(ckpt, dict) else f"format={ckpt.get('format')!r}"
         raise CheckpointError(f"{p}: not an epidiff training checkpoint (expected format={FORMAT!r}, got {got})")
     if ckpt.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{p}: format_version {ckpt.get('format_version')!r} is not supported "
-                              f"(this epidiff reads version {FORMAT_VERSION})")
+        raise CheckpointError(
+            f"{p}: format_version {ckpt.get('format_version')!r} is not supported "
+            f"(this epidiff reads version {FORMAT_VERSION})"
+        )
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise CheckpointError(f"{p}: checkpoint lacks the key(s) {missing}")

@@ -91,21 +91,45 @@ class TrainConfig:
         _check(_is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1", self.batch_size)
         _check(isinstance(self.lr, float) and self.lr > 0 and math.isfinite(self.lr), "lr", "a number > 0", self.lr)
         _check(self.lr_schedule in ("constant", "cosine"), "lr_schedule", "'constant' or 'cosine'", self.lr_schedule)
-        _check(isinstance(self.lr_final_ratio, float) and 0 <= self.lr_final_ratio <= 1, "lr_final_ratio",
-               "a number in [0, 1]", self.lr_final_ratio)
-        _check(isinstance(self.weight_decay, float) and self.weight_decay >= 0, "weight_decay",
-               "a number >= 0", self.weight_decay)
-        _check(self.grad_clip is None or (isinstance(self.grad_clip, float) and self.grad_clip > 0),
-               "grad_clip", "None or a number > 0", self.grad_clip)
+        _check(
+            isinstance(self.lr_final_ratio, float) and 0 <= self.lr_final_ratio <= 1,
+            "lr_final_ratio",
+            "a number in [0, 1]",
+            self.lr_final_ratio,
+        )
+        _check(
+            isinstance(self.weight_decay, float) and self.weight_decay >= 0,
+            "weight_decay",
+            "a number >= 0",
+            self.weight_decay,
+        )
+        _check(
+            self.grad_clip is None or (isinstance(self.grad_clip, float) and self.grad_clip > 0),
+            "grad_clip",
+            "None or a number > 0",
+            self.grad_clip,
+        )
         _check(_is_int(self.seed) and 0 <= self.seed < 2**63, "seed", "an integer >= 0", self.seed)
         _check(isinstance(self.device, str), "device", "'cpu', 'cuda' or 'cuda:N'", self.device)
         _check(_is_int(self.num_workers) and self.num_workers >= 0, "num_workers", "an integer >= 0", self.num_workers)
-        _check(self.ckpt_out is None or (isinstance(self.ckpt_out, str) and self.ckpt_out != ""),
-               "ckpt_out", "a file path", self.ckpt_out)
-        _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from != ""),
-               "init_from", "None or a checkpoint path", self.init_from)
-        _check(self.max_steps_per_epoch is None or (_is_int(self.max_steps_per_epoch) and self.max_steps_per_epoch >= 1),
-               "max_steps_per_epoch", "None or an integer >= 1", self.max_steps_per_epoch)
+        _check(
+            self.ckpt_out is None or (isinstance(self.ckpt_out, str) and self.ckpt_out != ""),
+            "ckpt_out",
+            "a file path",
+            self.ckpt_out,
+        )
+        _check(
+            self.init_from is None or (isinstance(self.init_from, str) and self.init_from != ""),
+            "init_from",
+            "None or a checkpoint path",
+            self.init_from,
+        )
+        _check(
+            self.max_steps_per_epoch is None or (_is_int(self.max_steps_per_epoch) and self.max_steps_per_epoch >= 1),
+            "max_steps_per_epoch",
+            "None or an integer >= 1",
+            self.max_steps_per_epoch,
+        )
         _check(_is_int(self.log_every) and self.log_every >= 1, "log_every", "an integer >= 1", self.log_every)
         for f in ("resume", "amp", "deterministic"):
             _check(isinstance(getattr(self, f), bool), f, "true or false", getattr(self, f))
@@ -169,8 +193,6 @@ def check_resume(ckpt: Mapping[str, Any], task_name: str, cfg: TrainConfig, para
     old_cfg = {k: ckpt["train_config"].get(k, defaults.get(k)) for k in new_cfg}
     diff = sorted(k for k in new_cfg if k not in RESUME_FREE_FIELDS and _jsonable(old_cfg[k]) != _jsonable(new_cfg[k]))
     if diff:
-        problems.append("TrainConfig differs in " + ", ".join(
-            f"{k} ({old_cfg[k]!r} -> {new_cfg[k]!r})" for k in diff))
+        problems.append("TrainConfig differs in " + ", ".join(f"{k} ({old_cfg[k]!r} -> {new_cfg[k]!r})" for k in diff))
     if problems:
         raise CheckpointError(f"{path}: cannot resume: {'; '.join(problems)} (resume=false starts afresh)")
-

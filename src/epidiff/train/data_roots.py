@@ -30,8 +30,17 @@ from ..data.types import StereoSequence
 from ..errors import ConfigError, DatasetError
 from ..paths import resolve
 
-__all__ = ["RootSpec", "root_spec", "DepthFn", "load_root_sequences", "load_roots", "present_kitti_seqs",
-           "LAYOUTS", "DEPTH_SOURCES", "KITTI_TRAIN_SEQS"]
+__all__ = [
+    "RootSpec",
+    "root_spec",
+    "DepthFn",
+    "load_root_sequences",
+    "load_roots",
+    "present_kitti_seqs",
+    "LAYOUTS",
+    "DEPTH_SOURCES",
+    "KITTI_TRAIN_SEQS",
+]
 
 LAYOUTS = ("kitti", "render", "tartanair")
 DEPTH_SOURCES = ("auto", "dataset", "sgbm", "none")
@@ -85,8 +94,10 @@ class RootSpec:
         if self.depth not in DEPTH_SOURCES:
             raise ConfigError(f"RootSpec.depth: expected one of {DEPTH_SOURCES}, got {self.depth!r}")
         if self.layout == "render" and self.depth not in ("auto", "dataset"):
-            raise ConfigError(f"RootSpec.depth: layout 'render' uses its exact depth ('auto' or 'dataset'), "
-                              f"got {self.depth!r} (use layout 'kitti' for other depth sources)")
+            raise ConfigError(
+                f"RootSpec.depth: layout 'render' uses its exact depth ('auto' or 'dataset'), "
+                f"got {self.depth!r} (use layout 'kitti' for other depth sources)"
+            )
         if self.seqs is not None:
             if isinstance(self.seqs, (str, int)):
                 raise ConfigError(f"RootSpec.seqs: expected a list of sequence ids, got {self.seqs!r}")
@@ -95,8 +106,9 @@ class RootSpec:
             object.__setattr__(self, "seqs", tuple(normalize_seq_id(s) for s in self.seqs))
         if self.layout != "tartanair" and any(v is not None for v in (self.env, self.difficulty, self.traj)):
             raise ConfigError(f"RootSpec: env / difficulty / traj apply to layout 'tartanair', not {self.layout!r}")
-        if self.n_frames is not None and (isinstance(self.n_frames, bool) or not isinstance(self.n_frames, int)
-                                          or self.n_frames < 2):
+        if self.n_frames is not None and (
+            isinstance(self.n_frames, bool) or not isinstance(self.n_frames, int) or self.n_frames < 2
+        ):
             raise ConfigError(f"RootSpec.n_frames: expected None or an integer >= 2, got {self.n_frames!r}")
         r = parse_frame_range(self.frames, "RootSpec.frames")
         object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
@@ -104,9 +116,15 @@ class RootSpec:
             raise ConfigError(f"RootSpec.sgbm: expected a mapping of SGBMConfig fields, got {self.sgbm!r}")
 
 
-def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str = "auto",
-              depth_cache: str | None = None, n_frames: int | None = None,
-              frames: Any = None) -> dict[str, Any]:
+def root_spec(
+    layout: str,
+    root: str,
+    seqs: str | Sequence[str] = "",
+    depth: str = "auto",
+    depth_cache: str | None = None,
+    n_frames: int | None = None,
+    frames: Any = None,
+) -> dict[str, Any]:
     """A :class:`RootSpec` mapping from notebook-style scalars (checked, JSON-able).
 
     Args:
@@ -146,8 +164,9 @@ def root_spec(layout: str, root: str, seqs: str | Sequence[str] = "", depth: str
 def present_kitti_seqs(root: Path) -> tuple[str, ...]:
     """The sequences of :data:`KITTI_TRAIN_SEQS` that a KITTI-layout ``root`` holds
     (``sequences/SS/`` with ``poses/SS.txt``), in order."""
-    return tuple(s for s in KITTI_TRAIN_SEQS
-                 if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file())
+    return tuple(
+        s for s in KITTI_TRAIN_SEQS if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file()
+    )
 
 
 def _kitti_root(spec: RootSpec) -> Path:
@@ -193,16 +212,18 @@ def load_root_sequences(spec: RootSpec | Mapping[str, Any]) -> tuple[list[Stereo
         spec = from_dict(RootSpec, spec)
     seqs: list[StereoSequence] = []
     if spec.layout == "tartanair":
-        seqs.append(load_tartanair_trajectory(resolve(spec.root), spec.env, spec.difficulty, spec.traj,
-                                              n_frames=spec.n_frames))
+        seqs.append(
+            load_tartanair_trajectory(resolve(spec.root), spec.env, spec.difficulty, spec.traj, n_frames=spec.n_frames)
+        )
     else:
         root = _kitti_root(spec)
         ids = spec.seqs
         if ids is None:
             ids = present_kitti_seqs(root)
             if not ids:
-                raise DatasetError(f"{root}: no KITTI-layout sequence among {list(KITTI_TRAIN_SEQS)} "
-                                   "(sequences/SS with poses/SS.txt)")
+                raise DatasetError(
+                    f"{root}: no KITTI-layout sequence among {list(KITTI_TRAIN_SEQS)} (sequences/SS with poses/SS.txt)"
+                )
         want_depth = spec.layout == "render" or spec.depth in ("auto", "dataset")
         for s in ids:
             has_d = (root / "sequences" / s / "depth_0").is_dir()

@@ -96,9 +96,7 @@ def dist_info_from_env() -> DistInfo:
     if rank >= world:
         raise ConfigError(f"environment variable RANK={rank}: expected < WORLD_SIZE={world}")
     if local_rank >= max(local_world, 1):
-        raise ConfigError(
-            f"environment variable LOCAL_RANK={local_rank}: expected < LOCAL_WORLD_SIZE={local_world}"
-        )
+        raise ConfigError(f"environment variable LOCAL_RANK={local_rank}: expected < LOCAL_WORLD_SIZE={local_world}")
     return DistInfo(world_size=world, rank=rank, local_rank=local_rank, local_world_size=local_world)
 
 
@@ -179,13 +177,11 @@ def init_distributed(info: DistInfo, device: torch.device) -> bool:
     if dist.is_initialized():
         if dist.get_world_size() != info.world_size:
             raise ConfigError(
-                f"WORLD_SIZE={info.world_size} but the existing process group has "
-                f"{dist.get_world_size()} processes"
+                f"WORLD_SIZE={info.world_size} but the existing process group has {dist.get_world_size()} processes"
             )
         return False
     backend = "nccl" if device.type == "cuda" else "gloo"
-    dist.init_process_group(backend=backend, init_method="env://",
-                            world_size=info.world_size, rank=info.rank)
+    dist.init_process_group(backend=backend, init_method="env://", world_size=info.world_size, rank=info.rank)
     return True
 
 
@@ -247,5 +243,7 @@ def reduce_sums(
         buf[1, i] = float(counts.get(k, 0))
     dist.all_reduce(buf, op=dist.ReduceOp.SUM)
     buf = buf.cpu()
-    return ({k: float(buf[0, i]) for i, k in enumerate(keys)},
-            {k: int(round(float(buf[1, i]))) for i, k in enumerate(keys)})
+    return (
+        {k: float(buf[0, i]) for i, k in enumerate(keys)},
+        {k: int(round(float(buf[1, i]))) for i, k in enumerate(keys)},
+    )

@@ -43,8 +43,16 @@ from . import checkpoint as ck
 from .batches import accumulate, check_per_sample, global_means, to_device
 from .config import TrainConfig, TrainResult, check_resume, epoch_lr
 from .determinism import determinism, epoch_seed, seed_worker
-from .distributed import (DistInfo, all_gather_objects, barrier, broadcast_object, cleanup_distributed,
-                          dist_info_from_env, init_distributed, resolve_device)
+from .distributed import (
+    DistInfo,
+    all_gather_objects,
+    barrier,
+    broadcast_object,
+    cleanup_distributed,
+    dist_info_from_env,
+    init_distributed,
+    resolve_device,
+)
 from .task_registry import Task, check_task
 
 __all__ = ["train"]
@@ -83,8 +91,10 @@ def train(task: Task, cfg: TrainConfig, params: dict | None = None, progress: bo
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     info = dist_info_from_env()
     if cfg.batch_size % info.world_size:
-        raise ConfigError(f"TrainConfig.batch_size={cfg.batch_size} is the global batch and must be divisible "
-                          f"by WORLD_SIZE={info.world_size}")
+        raise ConfigError(
+            f"TrainConfig.batch_size={cfg.batch_size} is the global batch and must be divisible "
+            f"by WORLD_SIZE={info.world_size}"
+        )
     device = resolve_device(cfg.device, info)
     if cfg.amp and device.type != "cuda":
         raise ConfigError(f"TrainConfig.amp=True needs a CUDA device, got device={cfg.device!r}")
@@ -101,8 +111,9 @@ def train(task: Task, cfg: TrainConfig, params: dict | None = None, progress: bo
 class _Loop:
     """State of one training run (internal; :func:`train` is the entry point)."""
 
-    def __init__(self, task: Task, cfg: TrainConfig, params: dict, progress: bool, info: DistInfo,
-                 device: torch.device) -> None:
+    def __init__(
+        self, task: Task, cfg: TrainConfig, params: dict, progress: bool, info: DistInfo, device: torch.device
+    ) -> None:
         self.task, self.cfg, self.params, self.info, self.device = task, cfg, params, info, device
         self.show = progress and info.is_main
         self.best_path = resolve(cfg.ckpt_out)  # type: ignore[arg-type]
@@ -128,7 +139,7 @@ class _Loop:
         seed_everything(cfg.seed)
         self.model = self.task.build_model().to(self.device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.scaler = (torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None)
+        self.scaler = torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
         if info.rank:
             seed_everything(cfg.seed + info.rank)  # different dropout / augmentation per rank
         with preserved_rng():  # a match-cache miss may build a network: no draw of it reaches training
@@ -139,23 +150,30 @@ class _Loop:
         per_proc = cfg.batch_size // info.world_size
         self.gen = torch.Generator()
         if info.enabled:
-            self.sampler: Any = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank,
-                                                   shuffle=True, seed=cfg.seed)
+            self.sampler: Any = DistributedSampler(
+                train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=cfg.seed
+            )
             val_ds = Subset(val_ds, range(info.rank, len(val_ds), info.world_size))  # type: ignore[arg-type]
         else:
             self.sampler = RandomSampler(train_ds, generator=self.gen)
-        common = dict(collate_fn=self.task.collate, num_workers=cfg.num_workers,
-                      pin_memory=self.device.type == "cuda", worker_init_fn=seed_worker)
-        self.train_loader = DataLoader(train_ds, batch_size=per_proc, sampler=self.sampler,
-                                       generator=self.gen, **common)
+        common = dict(
+            collate_fn=self.task.collate,
+            num_workers=cfg.num_workers,
+            pin_memory=self.device.type == "cuda",
+            worker_init_fn=seed_worker,
+        )
+        self.train_loader = DataLoader(
+            train_ds, batch_size=per_proc, sampler=self.sampler, generator=self.gen, **common
+        )
         self.val_loader = DataLoader(val_ds, batch_size=per_proc, shuffle=False, **common)
 
     def _init_weights(self) -> None:
         path = resolve(self.cfg.init_from)  # type: ignore[arg-type]
         ckpt = ck.load_checkpoint(path, map_location="cpu")
         if ckpt.get("task") != self.task.name:
-            raise CheckpointError(f"{path}: init_from holds a {ckpt.get('task')!r} checkpoint, "
-                                  f"expected one of task {self.task.name!r}")
+            raise CheckpointError(
+                f"{path}: init_from holds a {ckpt.get('task')!r} checkpoint, expected one of task {self.task.name!r}"
+            )
         try:
             self.model.load_state_dict(ckpt["model"], strict=True)
         except (RuntimeError, KeyError) as exc:
@@ -185,8 +203,10 @@ class _Loop:
         if len(rng) == self.info.world_size:
             ck.restore_rng_state(rng[self.info.rank], self.device)
         else:
-            self._say(f"resume: checkpoint from {len(rng)} process(es), now {self.info.world_size}: "
-                      "RNG states re-seeded (training continues, not bit-identical)")
+            self._say(
+                f"resume: checkpoint from {len(rng)} process(es), now {self.info.world_size}: "
+                "RNG states re-seeded (training continues, not bit-identical)"
+            )
             seed_everything(self.cfg.seed + 1_000_003 * self.epoch + self.info.rank)
         self._say(f"resumed {self.task.name!r} from {self.last_path} after epoch {self.epoch}")
 
@@ -203,8 +223,10 @@ class _Loop:
         if self.info.enabled:
             ids = [self.device.index] if self.device.type == "cuda" else None
             model = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=ids,
-                find_unused_parameters=bool(getattr(self.task, "ddp_find_unused_parameters", False)))
+                self.model,
+                device_ids=ids,
+                find_unused_parameters=bool(getattr(self.task, "ddp_find_unused_parameters", False)),
+            )
         hook = getattr(self.task, "on_epoch_end", None)
         while self.epoch < self.cfg.epochs:
             epoch = self.epoch + 1
@@ -216,21 +238,31 @@ class _Loop:
             row: dict[str, float] = {"epoch": epoch}
             row.update({f"train_{k}": v for k, v in train_means.items()})
             row.update({f"val_{k}": v for k, v in val_means.items()})
-            row.update(lr=float(self.opt.param_groups[0]["lr"]), seconds=time.perf_counter() - t0,
-                       samples_per_s=n_train / max(t_train, 1e-9))
+            row.update(
+                lr=float(self.opt.param_groups[0]["lr"]),
+                seconds=time.perf_counter() - t0,
+                samples_per_s=n_train / max(t_train, 1e-9),
+            )
             self.history.append(row)
             self.epoch = epoch
             improved = val_means["total"] < self.best_val
             if improved:
                 self.best_val, self.best_epoch = val_means["total"], epoch
             self._save(improved)
-            self._say(f"{self.task.name} epoch {epoch}/{self.cfg.epochs}: train_total {row['train_total']:.6g} "
-                      f"val_total {row['val_total']:.6g}{' (best)' if improved else ''} "
-                      f"{row['samples_per_s']:.1f} samples/s")
+            self._say(
+                f"{self.task.name} epoch {epoch}/{self.cfg.epochs}: train_total {row['train_total']:.6g} "
+                f"val_total {row['val_total']:.6g}{' (best)' if improved else ''} "
+                f"{row['samples_per_s']:.1f} samples/s"
+            )
             if hook is not None:
                 hook(epoch, self.last_path)
-        return TrainResult(history=list(self.history), best_path=self.best_path, last_path=self.last_path,
-                           best_val=self.best_val, best_epoch=self.best_epoch)
+        return TrainResult(
+            history=list(self.history),
+            best_path=self.best_path,
+            last_path=self.last_path,
+            best_val=self.best_val,
+            best_epoch=self.best_epoch,
+        )
 
     def _train_epoch(self, model: torch.nn.Module, epoch: int) -> tuple[dict[str, float], int, float]:
         cfg = self.cfg
@@ -244,8 +276,14 @@ class _Loop:
         sums: dict[str, torch.Tensor] = {}
         counts: dict[str, int] = {}
         t0 = time.perf_counter()
-        bar = tqdm(islice(self.train_loader, n_steps), total=n_steps, disable=not self.show, leave=False,
-                   desc=f"{self.task.name} {epoch}/{cfg.epochs} train", dynamic_ncols=True)
+        bar = tqdm(
+            islice(self.train_loader, n_steps),
+            total=n_steps,
+            disable=not self.show,
+            leave=False,
+            desc=f"{self.task.name} {epoch}/{cfg.epochs} train",
+            dynamic_ncols=True,
+        )
         for i, batch in enumerate(bar):
             batch = to_device(batch, self.device)
             with self._autocast():
@@ -270,8 +308,10 @@ class _Loop:
             if (i + 1) % cfg.log_every == 0 or i + 1 == n_steps:
                 running = float(sums["total"]) / counts["total"]
                 if not math.isfinite(running):
-                    raise EpidiffError(f"task {self.task.name!r}: non-finite training loss at epoch {epoch}, "
-                                       f"step {i + 1} (global step {self.step})")
+                    raise EpidiffError(
+                        f"task {self.task.name!r}: non-finite training loss at epoch {epoch}, "
+                        f"step {i + 1} (global step {self.step})"
+                    )
                 bar.set_postfix(total=f"{running:.4g}")
         if not counts:
             raise DatasetError(f"task {self.task.name!r}: epoch {epoch} had no training batch")
@@ -284,8 +324,13 @@ class _Loop:
         self.model.eval()
         sums: dict[str, torch.Tensor] = {}
         counts: dict[str, int] = {}
-        for batch in tqdm(self.val_loader, disable=not self.show, leave=False, dynamic_ncols=True,
-                          desc=f"{self.task.name} {epoch}/{self.cfg.epochs} val"):
+        for batch in tqdm(
+            self.val_loader,
+            disable=not self.show,
+            leave=False,
+            dynamic_ncols=True,
+            desc=f"{self.task.name} {epoch}/{self.cfg.epochs} val",
+        ):
             batch = to_device(batch, self.device)
             with self._autocast():
                 losses = self.task.loss(self.model, batch)
@@ -300,13 +345,21 @@ class _Loop:
         rng = all_gather_objects(ck.capture_rng_state(self.device))  # collective: every rank
         if self.info.is_main:
             state = {
-                "task": self.task.name, "task_params": self.params, "train_config": to_dict(self.cfg),
+                "task": self.task.name,
+                "task_params": self.params,
+                "train_config": to_dict(self.cfg),
                 "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
                 "optimizer": self.opt.state_dict(),
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None,
-                "epoch": self.epoch, "global_step": self.step, "rng": rng, "history": self.history,
-                "best_val": self.best_val, "best_epoch": self.best_epoch, "git_commit": self.git,
-                "data": self.task.describe_data(), "world_size": self.info.world_size,
+                "epoch": self.epoch,
+                "global_step": self.step,
+                "rng": rng,
+                "history": self.history,
+                "best_val": self.best_val,
+                "best_epoch": self.best_epoch,
+                "git_commit": self.git,
+                "data": self.task.describe_data(),
+                "world_size": self.info.world_size,
             }
             described = describe_model(self.model)
             if described is not None:  # lets epidiff.models.load_model rebuild it without the task

@@ -28,11 +28,30 @@ from ..data.types import StereoSequence
 from ..errors import ConfigError, DatasetError
 from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential
 from ..geometry.se3 import point_transform
-from .data_roots import (DEPTH_SOURCES, KITTI_TRAIN_SEQS, LAYOUTS, DepthFn, RootSpec, load_root_sequences,
-                         load_roots, root_spec)
+from .data_roots import (
+    DEPTH_SOURCES,
+    KITTI_TRAIN_SEQS,
+    LAYOUTS,
+    DepthFn,
+    RootSpec,
+    load_root_sequences,
+    load_roots,
+    root_spec,
+)
 
-__all__ = ["RootSpec", "root_spec", "PairDataset", "DepthFn", "load_root_sequences", "load_roots", "split_pairs",
-           "subsample_pairs", "LAYOUTS", "DEPTH_SOURCES", "KITTI_TRAIN_SEQS"]
+__all__ = [
+    "RootSpec",
+    "root_spec",
+    "PairDataset",
+    "DepthFn",
+    "load_root_sequences",
+    "load_roots",
+    "split_pairs",
+    "subsample_pairs",
+    "LAYOUTS",
+    "DEPTH_SOURCES",
+    "KITTI_TRAIN_SEQS",
+]
 
 
 def _check_index(index: Any) -> np.ndarray:
@@ -78,8 +97,10 @@ def split_pairs(index: PairIndex, val_fraction: float, seed: int = 0) -> tuple[P
         cut = int(round((n + 1) * (1.0 - float(val_fraction))))
         train, val = a[a[:, 2] < cut], a[a[:, 1] >= cut]
     if len(train) == 0 or len(val) == 0:
-        raise DatasetError(f"split_pairs: val_fraction={val_fraction} leaves {len(train)} training and {len(val)} "
-                           f"validation pairs from {len(a)} pairs in {len(seqs)} sequence(s); use more frames")
+        raise DatasetError(
+            f"split_pairs: val_fraction={val_fraction} leaves {len(train)} training and {len(val)} "
+            f"validation pairs from {len(a)} pairs in {len(seqs)} sequence(s); use more frames"
+        )
     return np.ascontiguousarray(train), np.ascontiguousarray(val)
 
 
@@ -123,8 +144,14 @@ class PairDataset(Dataset):
         ConfigError: a bad argument or an index row outside the sequences.
     """
 
-    def __init__(self, seqs: Sequence[StereoSequence], index: PairIndex, image_hw: Sequence[int],
-                 depth: Sequence[DepthFn | None] | None = None, channels: int = 1) -> None:
+    def __init__(
+        self,
+        seqs: Sequence[StereoSequence],
+        index: PairIndex,
+        image_hw: Sequence[int],
+        depth: Sequence[DepthFn | None] | None = None,
+        channels: int = 1,
+    ) -> None:
         self.seqs = list(seqs)
         if not self.seqs or not all(isinstance(s, StereoSequence) for s in self.seqs):
             raise ConfigError(f"seqs: expected a non-empty list of StereoSequence, got {seqs!r}")
@@ -149,11 +176,17 @@ class PairDataset(Dataset):
             si, i, j = self.index[:, 0], self.index[:, 1], self.index[:, 2]
             lens = np.array([len(s) for s in self.seqs])
             bad = (si < 0) | (si >= len(self.seqs))
-            bad |= ~bad & ((i < 0) | (j < 0) | (i >= lens[np.clip(si, 0, len(lens) - 1)])
-                           | (j >= lens[np.clip(si, 0, len(lens) - 1)]))
+            bad |= ~bad & (
+                (i < 0)
+                | (j < 0)
+                | (i >= lens[np.clip(si, 0, len(lens) - 1)])
+                | (j >= lens[np.clip(si, 0, len(lens) - 1)])
+            )
             if bad.any():
-                raise ConfigError(f"index: row {self.index[np.argmax(bad)].tolist()} is outside the "
-                                  f"{len(self.seqs)} sequence(s) of lengths {lens.tolist()}")
+                raise ConfigError(
+                    f"index: row {self.index[np.argmax(bad)].tolist()} is outside the "
+                    f"{len(self.seqs)} sequence(s) of lengths {lens.tolist()}"
+                )
 
     def __len__(self) -> int:
         return int(len(self.index))
@@ -194,13 +227,22 @@ class PairDataset(Dataset):
         K_t = torch.from_numpy(K_r)
         T_t = torch.from_numpy(np.ascontiguousarray(T))
         return {
-            "image0": chw(im0), "image1": chw(im1),
-            "K": K_t, "K0": K_t.clone(), "K1": K_t.clone(),
-            "K_orig": torch.from_numpy(seq.K.copy()), "scale_xy": torch.from_numpy(scale),
-            "T_i_j": T_t, "T_0_1": T_t.clone(), "F_gt": torch.from_numpy(np.ascontiguousarray(F_gt)),
-            "depth0": torch.from_numpy(np.ascontiguousarray(d0)), "depth1": torch.from_numpy(np.ascontiguousarray(d1)),
+            "image0": chw(im0),
+            "image1": chw(im1),
+            "K": K_t,
+            "K0": K_t.clone(),
+            "K1": K_t.clone(),
+            "K_orig": torch.from_numpy(seq.K.copy()),
+            "scale_xy": torch.from_numpy(scale),
+            "T_i_j": T_t,
+            "T_0_1": T_t.clone(),
+            "F_gt": torch.from_numpy(np.ascontiguousarray(F_gt)),
+            "depth0": torch.from_numpy(np.ascontiguousarray(d0)),
+            "depth1": torch.from_numpy(np.ascontiguousarray(d1)),
             "has_depth": torch.tensor(fn is not None),
-            "seq_idx": torch.tensor(s), "i": torch.tensor(i), "j": torch.tensor(j),
+            "seq_idx": torch.tensor(s),
+            "i": torch.tensor(i),
+            "j": torch.tensor(j),
         }
 
     def describe(self) -> dict[str, Any]:
@@ -222,9 +264,15 @@ class PairDataset(Dataset):
             "pairs": len(self),
             "image_hw": list(self.image_hw),
             "baselines": sorted({int(b) for b in base}),
-            "sequences": [{"name": self.seqs[s].name, "root": str(self.seqs[s].root), "frames": len(self.seqs[s]),
-                           "pairs": int((self.index[:, 0] == s).sum()), "depth": self.depth[s] is not None}
-                          for s in used],
+            "sequences": [
+                {
+                    "name": self.seqs[s].name,
+                    "root": str(self.seqs[s].root),
+                    "frames": len(self.seqs[s]),
+                    "pairs": int((self.index[:, 0] == s).sum()),
+                    "depth": self.depth[s] is not None,
+                }
+                for s in used
+            ],
             "sha256": h.hexdigest(),
         }
-

@@ -105,16 +105,22 @@ def make_task(name: str, params: Mapping[str, Any] | None = None) -> Task:
         try:
             importlib.import_module(_KNOWN_TASK_MODULES[name])
         except ImportError as exc:
-            raise ConfigError(f"task {name!r}: its module {_KNOWN_TASK_MODULES[name]} cannot be imported ({exc})") from exc
+            raise ConfigError(
+                f"task {name!r}: its module {_KNOWN_TASK_MODULES[name]} cannot be imported ({exc})"
+            ) from exc
     if name not in _REGISTRY:
-        raise ConfigError(f"task {name!r} is not registered; known: {registered_tasks()} "
-                          "(import the module that registers it first)")
+        raise ConfigError(
+            f"task {name!r} is not registered; known: {registered_tasks()} (import the module that registers it first)"
+        )
     return _REGISTRY[name](dict(params or {}))
 
 
 def check_task(task: Any) -> None:
     """Raise ``TypeError`` naming what ``task`` lacks of the :class:`Task` protocol."""
-    missing = [a for a in ("name", "build_model", "train_dataset", "val_dataset", "collate", "loss",
-                           "describe_data") if not hasattr(task, a)]
+    missing = [
+        a
+        for a in ("name", "build_model", "train_dataset", "val_dataset", "collate", "loss", "describe_data")
+        if not hasattr(task, a)
+    ]
     if missing:
         raise TypeError(f"task: {type(task).__name__} does not implement the Task protocol, missing {missing}")

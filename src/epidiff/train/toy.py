@@ -76,8 +76,9 @@ class ToyRegressionTask(TaskBase):
         self.W = rng.normal(size=(c.dim_in, c.dim_out))
         self.b = rng.normal(size=c.dim_out)
         self._x = {s: rng.normal(size=(n, c.dim_in)) for s, n in (("train", c.n_train), ("val", c.n_val))}
-        self._y = {s: np.tanh(x) @ self.W + self.b + c.noise * rng.normal(size=(len(x), c.dim_out))
-                   for s, x in self._x.items()}
+        self._y = {
+            s: np.tanh(x) @ self.W + self.b + c.noise * rng.normal(size=(len(x), c.dim_out)) for s, x in self._x.items()
+        }
 
     def _dataset(self, split: str) -> Dataset:
         return TensorDataset(torch.from_numpy(self._x[split]).float(), torch.from_numpy(self._y[split]).float())
@@ -85,8 +86,12 @@ class ToyRegressionTask(TaskBase):
     def build_model(self) -> torch.nn.Module:
         """MLP ``dim_in -> hidden (tanh, dropout) -> dim_out``."""
         c = self.cfg
-        return torch.nn.Sequential(torch.nn.Linear(c.dim_in, c.hidden), torch.nn.Tanh(),
-                                   torch.nn.Dropout(float(c.dropout)), torch.nn.Linear(c.hidden, c.dim_out))
+        return torch.nn.Sequential(
+            torch.nn.Linear(c.dim_in, c.hidden),
+            torch.nn.Tanh(),
+            torch.nn.Dropout(float(c.dropout)),
+            torch.nn.Linear(c.hidden, c.dim_out),
+        )
 
     def train_dataset(self) -> Dataset:
         """``n_train`` pairs ``(x (dim_in,), y (dim_out,))`` float32."""

@@ -11,5 +11,17 @@ from .config import TrainConfig, TrainResult, epoch_lr, history_without_timing
 from .loop import train
 from .task_registry import Task, TaskBase, make_task, register_task, registered_tasks
 
-__all__ = ["Task", "TaskBase", "TrainConfig", "TrainResult", "epoch_lr", "register_task", "make_task",
-           "registered_tasks", "seed_everything", "train", "to_device", "history_without_timing"]
+__all__ = [
+    "Task",
+    "TaskBase",
+    "TrainConfig",
+    "TrainResult",
+    "epoch_lr",
+    "register_task",
+    "make_task",
+    "registered_tasks",
+    "seed_everything",
+    "train",
+    "to_device",
+    "history_without_timing",
+]

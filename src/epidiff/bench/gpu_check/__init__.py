@@ -42,5 +42,20 @@ from .projection import KITTI_TRAIN_FRAMES, paper_epoch_pairs, project
 from .run import run_check
 from .settings import EVAL_SEQ, STAGES, WARMUP_STEPS, notebook_parameters, setting, stage_settings, steps_plan
 
-__all__ = ["KITTI_TRAIN_FRAMES", "STAGES", "main", "notebook_parameters", "paper_epoch_pairs", "run_check",
-           "setting", "stage_settings", "DEFAULTS", "EVAL_SEQ", "QUICK", "UsageError", "WARMUP_STEPS", "project", "steps_plan"]
+__all__ = [
+    "KITTI_TRAIN_FRAMES",
+    "STAGES",
+    "main",
+    "notebook_parameters",
+    "paper_epoch_pairs",
+    "run_check",
+    "setting",
+    "stage_settings",
+    "DEFAULTS",
+    "EVAL_SEQ",
+    "QUICK",
+    "UsageError",
+    "WARMUP_STEPS",
+    "project",
+    "steps_plan",
+]

@@ -18,10 +18,25 @@ __all__ = ["QUICK", "DEFAULTS", "UsageError", "main"]
 #: First line of ``--help``.
 DESCRIPTION = "GPU check: the paper path end to end on one device, with the time of one paper epoch per stage."
 #: Sizes of ``--quick`` (a CPU wiring run); explicit arguments win.
-QUICK = {"steps": 2, "frames": 4, "image_hw": [96, 128], "train_seqs": 2, "train_frames": 6, "pairs": 16,
-         "val_pairs": 4, "min_corr": 8}
-DEFAULTS = {"steps": 300, "frames": 100, "train_seqs": 3, "train_frames": 200, "pairs": 200, "val_pairs": 32,
-            "min_corr": None}
+QUICK = {
+    "steps": 2,
+    "frames": 4,
+    "image_hw": [96, 128],
+    "train_seqs": 2,
+    "train_frames": 6,
+    "pairs": 16,
+    "val_pairs": 4,
+    "min_corr": 8,
+}
+DEFAULTS = {
+    "steps": 300,
+    "frames": 100,
+    "train_seqs": 3,
+    "train_frames": 200,
+    "pairs": 200,
+    "val_pairs": 32,
+    "min_corr": None,
+}
 
 
 class UsageError(Exception):
@@ -36,25 +51,59 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m epidiff.bench.gpu_check", description=DESCRIPTION)
     p.add_argument("--device", default="cuda", help="cpu or cuda (cuda:N)")
-    p.add_argument("--out", type=Path, default=Path("outputs/bench/gpu_check"),
-                   help="folder for the data, checkpoints, plots, results.json and REPORT.md")
-    p.add_argument("--steps", type=int, default=None, help=f"optimisation steps per stage (default {DEFAULTS['steps']})")
-    p.add_argument("--frames", type=int, default=None, help=f"frames of the evaluation sequence (default {DEFAULTS['frames']})")
-    p.add_argument("--image-hw", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="image and network size (default: the paper profile's task image_hw, 480 640)")
-    p.add_argument("--train-seqs", type=int, default=None,
-                   help=f"rendered training sequences, 00 on (default {DEFAULTS['train_seqs']}; Stage 1 holds out whole sequences)")
-    p.add_argument("--train-frames", type=int, default=None,
-                   help=f"frames per training sequence (default {DEFAULTS['train_frames']})")
-    p.add_argument("--pairs", type=int, default=None,
-                   help=f"matched training pairs of stages 2-3 (default {DEFAULTS['pairs']})")
-    p.add_argument("--val-pairs", type=int, default=None,
-                   help=f"Stage 1 validation pairs per epoch (default {DEFAULTS['val_pairs']})")
-    p.add_argument("--num-workers", type=int, default=None,
-                   help="DataLoader workers of every stage (default: the notebooks' setting)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("outputs/bench/gpu_check"),
+        help="folder for the data, checkpoints, plots, results.json and REPORT.md",
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help=f"optimisation steps per stage (default {DEFAULTS['steps']})"
+    )
+    p.add_argument(
+        "--frames", type=int, default=None, help=f"frames of the evaluation sequence (default {DEFAULTS['frames']})"
+    )
+    p.add_argument(
+        "--image-hw",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="image and network size (default: the paper profile's task image_hw, 480 640)",
+    )
+    p.add_argument(
+        "--train-seqs",
+        type=int,
+        default=None,
+        help=f"rendered training sequences, 00 on (default {DEFAULTS['train_seqs']}; Stage 1 holds out whole sequences)",
+    )
+    p.add_argument(
+        "--train-frames",
+        type=int,
+        default=None,
+        help=f"frames per training sequence (default {DEFAULTS['train_frames']})",
+    )
+    p.add_argument(
+        "--pairs", type=int, default=None, help=f"matched training pairs of stages 2-3 (default {DEFAULTS['pairs']})"
+    )
+    p.add_argument(
+        "--val-pairs",
+        type=int,
+        default=None,
+        help=f"Stage 1 validation pairs per epoch (default {DEFAULTS['val_pairs']})",
+    )
+    p.add_argument(
+        "--num-workers",
+        type=int,
+        default=None,
+        help="DataLoader workers of every stage (default: the notebooks' setting)",
+    )
     p.add_argument("--render-workers", type=int, default=None, help="rendering processes (default: CPUs available)")
-    p.add_argument("--quick", action="store_true",
-                   help=f"tiny sizes for a CPU wiring run ({', '.join(f'{k}={v}' for k, v in QUICK.items())})")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"tiny sizes for a CPU wiring run ({', '.join(f'{k}={v}' for k, v in QUICK.items())})",
+    )
     return p
 
 
@@ -67,8 +116,10 @@ def _resolve_args(a: argparse.Namespace) -> dict[str, Any]:
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
     base = {**DEFAULTS, **(QUICK if a.quick else {})}
-    v = {k: getattr(a, k) if getattr(a, k) is not None else base.get(k)
-         for k in ("steps", "frames", "train_seqs", "train_frames", "pairs", "val_pairs")}
+    v = {
+        k: getattr(a, k) if getattr(a, k) is not None else base.get(k)
+        for k in ("steps", "frames", "train_seqs", "train_frames", "pairs", "val_pairs")
+    }
     v["min_corr"] = base["min_corr"]
     for k, lo in (("steps", 1), ("frames", 3), ("train_seqs", 2), ("train_frames", 4), ("pairs", 2), ("val_pairs", 1)):
         if v[k] < lo:
@@ -114,9 +165,21 @@ def main(argv: list[str] | None = None) -> int:
 
     command = " ".join([prog] + [shlex.quote(x) for x in argv])
     try:
-        res = run_check(resolve(a.out), v["device"], v["steps"], v["frames"], v["image_hw"], v["train_seqs"],
-                        v["train_frames"], v["pairs"], v["val_pairs"], v["num_workers"], v["render_workers"],
-                        v["min_corr"], command)
+        res = run_check(
+            resolve(a.out),
+            v["device"],
+            v["steps"],
+            v["frames"],
+            v["image_hw"],
+            v["train_seqs"],
+            v["train_frames"],
+            v["pairs"],
+            v["val_pairs"],
+            v["num_workers"],
+            v["render_workers"],
+            v["min_corr"],
+            command,
+        )
     except EpidiffError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1

@@ -21,8 +21,9 @@ def _render_one(root: str, sid: str, cfg_dict: dict) -> str:
     return sid
 
 
-def render_data(out: Path, image_hw: Sequence[int], train_seqs: Sequence[str], train_frames: int,
-                eval_frames: int, workers: int) -> dict[str, Any]:
+def render_data(
+    out: Path, image_hw: Sequence[int], train_seqs: Sequence[str], train_frames: int, eval_frames: int, workers: int
+) -> dict[str, Any]:
     """Render (or reuse) the KITTI-layout training sequences and sequence 09 under ``out/data/kitti``.
 
     Training sequences of 00-08 not asked for are removed, so that the tasks that take "the
@@ -53,9 +54,16 @@ def render_data(out: Path, image_hw: Sequence[int], train_seqs: Sequence[str], t
             futs = [ex.submit(_render_one, str(root), sid, cfg) for sid, cfg in jobs]
             for f in tqdm(futs, desc=f"render ({n} processes)", dynamic_ncols=True):
                 f.result()
-    return {"root": str(root), "train_seqs": list(train_seqs), "train_frames": int(train_frames),
-            "eval_seq": EVAL_SEQ, "eval_frames": int(eval_frames), "image_hw": [H, W],
-            "render_s": time.perf_counter() - t0, "render_processes": n}
+    return {
+        "root": str(root),
+        "train_seqs": list(train_seqs),
+        "train_frames": int(train_frames),
+        "eval_seq": EVAL_SEQ,
+        "eval_frames": int(eval_frames),
+        "image_hw": [H, W],
+        "render_s": time.perf_counter() - t0,
+        "render_processes": n,
+    }
 
 
 def matcher_task(s: dict, data: dict, image_hw: Sequence[int], val_pairs: int, work: Path) -> tuple[Any, dict]:
@@ -70,22 +78,26 @@ def matcher_task(s: dict, data: dict, image_hw: Sequence[int], val_pairs: int, w
     root = {**task["roots"][0], "root": data["root"], "seqs": list(data["train_seqs"])}
     if root.get("depth") == "sgbm" or "depth_cache" in root:
         root["depth_cache"] = str(work / "sgbm")
-    over = {"roots": [root], "image_hw": [int(v) for v in image_hw], "max_pairs": None,
-            "max_val_pairs": int(val_pairs)}
+    over = {"roots": [root], "image_hw": [int(v) for v in image_hw], "max_pairs": None, "max_val_pairs": int(val_pairs)}
     return MatcherTask({**task, **over, "split_seed": int(s["seed"])}), over
 
 
-def matched_data(s: dict, data_root: str, matcher_ckpt: str, device: str, pairs: int, min_corr: int | None,
-                  work: Path) -> tuple[dict, dict]:
+def matched_data(
+    s: dict, data_root: str, matcher_ckpt: str, device: str, pairs: int, min_corr: int | None, work: Path
+) -> tuple[dict, dict]:
     """Parameters of the matched-pair tasks as notebooks 03 / 04 build them from the profile's
     ``task`` (``device`` and ``data_seed`` filled in), and the check's overrides of that mapping.
 
     The matching (and the DDPM refinement of Stage 3's data) runs on ``device``.
     """
     task = s["task"]
-    over: dict[str, Any] = {"data": "render", "root": data_root,
-                            "matcher_ckpt": matcher_ckpt if task["matcher"] == "Sparse Epi Matcher" else None,
-                            "max_pairs": int(pairs), "match_cache": str(work / "matches")}
+    over: dict[str, Any] = {
+        "data": "render",
+        "root": data_root,
+        "matcher_ckpt": matcher_ckpt if task["matcher"] == "Sparse Epi Matcher" else None,
+        "max_pairs": int(pairs),
+        "match_cache": str(work / "matches"),
+    }
     if min_corr is not None:
         over["min_corr"] = int(min_corr)
     return {**task, **over, "device": device, "data_seed": int(s["seed"])}, over

@@ -28,8 +28,14 @@ def machine_info(device: str) -> dict[str, Any]:
     """Device name, torch / CUDA versions, CPU model and thread count."""
     import torch
 
-    info = {"device": device, "torch": torch.__version__, "cuda": torch.version.cuda, "cpu": _cpu_model(),
-            "cpu_threads": torch.get_num_threads(), "python": platform.python_version()}
+    info = {
+        "device": device,
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "cpu": _cpu_model(),
+        "cpu_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+    }
     if device.startswith("cuda"):
         info["device_name"] = torch.cuda.get_device_name(torch.device(device))
         info["cudnn"] = torch.backends.cudnn.version()

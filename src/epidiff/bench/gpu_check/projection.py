@@ -13,8 +13,17 @@ __all__ = ["KITTI_TRAIN_FRAMES", "paper_epoch_pairs", "project"]
 
 
 #: Frames of the KITTI odometry training sequences 00-08 (public, fixed).
-KITTI_TRAIN_FRAMES: dict[str, int] = {"00": 4541, "01": 1101, "02": 4661, "03": 801, "04": 271,
-                                      "05": 2761, "06": 1101, "07": 1101, "08": 4071}
+KITTI_TRAIN_FRAMES: dict[str, int] = {
+    "00": 4541,
+    "01": 1101,
+    "02": 4661,
+    "03": 801,
+    "04": 271,
+    "05": 2761,
+    "06": 1101,
+    "07": 1101,
+    "08": 4071,
+}
 
 
 def paper_epoch_pairs(stage: str, s: dict, task_cfg: Any = None) -> dict[str, Any]:
@@ -43,8 +52,14 @@ def paper_epoch_pairs(stage: str, s: dict, task_cfg: Any = None) -> dict[str, An
         tr = subsample_pairs(tr, cfg.max_pairs, cfg.split_seed)
         va = subsample_pairs(va, cfg.max_val_pairs, cfg.split_seed + 1)
         held = sorted({seqs[k] for k in np.unique(va[:, 0])})
-        return {"sequences": seqs, "pairs": int(len(index)), "train_pairs": int(len(tr)), "val_pairs": int(len(va)),
-                "val_sequences": held, "exact": True}
+        return {
+            "sequences": seqs,
+            "pairs": int(len(index)),
+            "train_pairs": int(len(tr)),
+            "val_pairs": int(len(va)),
+            "val_sequences": held,
+            "exact": True,
+        }
     seqs = list(KITTI_TRAIN_FRAMES)
     n = len(build_pair_index([KITTI_TRAIN_FRAMES[q] for q in seqs], int(task["max_baseline"])))
     n = min(n, int(task["max_pairs"])) if task["max_pairs"] else n
@@ -62,8 +77,15 @@ def project(stage: str, rec: dict, s: dict, task_cfg: Any) -> dict[str, Any]:
     epoch_s = train_s + val_s
     # building the data of a matched-pair task (matching, refinement, descriptors / lifting) runs once per training
     data_s = p["pairs"] * rec["data_s_per_pair"] if stage != "matcher" else None
-    return {**p, "batch_size": rec["batch_size"], "steps_per_epoch": math.ceil(p["train_pairs"] / rec["batch_size"]),
-            "data_build_s": data_s,
-            "train_s_per_epoch": train_s, "train_s_per_epoch_whole_epoch_rate": train_s_whole,
-            "val_s_per_epoch": val_s, "s_per_epoch": epoch_s, "paper_epochs": epochs,
-            "hours_paper_epochs": epochs * epoch_s / 3600.0}
+    return {
+        **p,
+        "batch_size": rec["batch_size"],
+        "steps_per_epoch": math.ceil(p["train_pairs"] / rec["batch_size"]),
+        "data_build_s": data_s,
+        "train_s_per_epoch": train_s,
+        "train_s_per_epoch_whole_epoch_rate": train_s_whole,
+        "val_s_per_epoch": val_s,
+        "s_per_epoch": epoch_s,
+        "paper_epochs": epochs,
+        "hours_paper_epochs": epochs * epoch_s / 3600.0,
+    }

@@ -28,14 +28,18 @@ def evaluate_rows(data: dict, ckpts: dict[str, str], device: str, s05: dict) -> 
     out: dict[str, Any] = {}
     t0 = time.perf_counter()
     try:
-        results = {r.spec.name: r for r in evaluate_sequence(seq, rows, parts.matcher, parts.refiner, parts.estimator,
-                                                             depth, cfg)}
+        results = {
+            r.spec.name: r
+            for r in evaluate_sequence(seq, rows, parts.matcher, parts.refiner, parts.estimator, depth, cfg)
+        }
         errors: dict[str, str] = {}
     except Exception as exc:  # noqa: BLE001 - find the failing rows: each row alone
         results, errors = {}, {}
         for row in rows:
             try:
-                results[row] = evaluate_sequence(seq, [row], parts.matcher, parts.refiner, parts.estimator, depth, cfg)[0]
+                results[row] = evaluate_sequence(seq, [row], parts.matcher, parts.refiner, parts.estimator, depth, cfg)[
+                    0
+                ]
             except Exception as e:  # noqa: BLE001 - recorded per row
                 errors[row] = f"{type(e).__name__}: {e}"
         if not errors:
@@ -47,8 +51,21 @@ def evaluate_rows(data: dict, ckpts: dict[str, str], device: str, s05: dict) -> 
             out[row] = {"seconds_per_pair": None, "pairs": n_pairs, "failures": n_pairs, "error": errors.get(row)}
             continue
         m = r.row
-        out[row] = {"seconds_per_pair": r.seconds / max(len(r.pairs), 1), "pairs": len(r.pairs),
-                    "failures": int(m["failures"]), "error": None,
-                    **{k: m[k] for k in ("RRE_deg", "RTE_m", "ATE_m")}}
-    return {"sequence": EVAL_SEQ, "frames": len(seq), "pairs": n_pairs, "scale": cfg.scale, "stride": cfg.stride,
-            "wall_s": wall, "rows": out, "not_implemented": missing, "errors": errors}
+        out[row] = {
+            "seconds_per_pair": r.seconds / max(len(r.pairs), 1),
+            "pairs": len(r.pairs),
+            "failures": int(m["failures"]),
+            "error": None,
+            **{k: m[k] for k in ("RRE_deg", "RTE_m", "ATE_m")},
+        }
+    return {
+        "sequence": EVAL_SEQ,
+        "frames": len(seq),
+        "pairs": n_pairs,
+        "scale": cfg.scale,
+        "stride": cfg.stride,
+        "wall_s": wall,
+        "rows": out,
+        "not_implemented": missing,
+        "errors": errors,
+    }

@@ -19,9 +19,21 @@ from .stages import train_stage
 __all__ = ["run_check"]
 
 
-def run_check(out: Path, device: str, steps: int, frames: int, image_hw: Sequence[int], train_seqs: int,
-              train_frames: int, pairs: int, val_pairs: int, num_workers: int | None = None,
-              render_workers: int = 1, min_corr: int | None = None, command: str = "") -> dict[str, Any]:
+def run_check(
+    out: Path,
+    device: str,
+    steps: int,
+    frames: int,
+    image_hw: Sequence[int],
+    train_seqs: int,
+    train_frames: int,
+    pairs: int,
+    val_pairs: int,
+    num_workers: int | None = None,
+    render_workers: int = 1,
+    min_corr: int | None = None,
+    command: str = "",
+) -> dict[str, Any]:
     """Render, train the five stages, evaluate, project (package docstring); returns results.json.
 
     ``min_corr`` (None: the tasks' own) replaces the matched-pair tasks' ``min_corr`` (``--quick``:
@@ -41,11 +53,24 @@ def run_check(out: Path, device: str, steps: int, frames: int, image_hw: Sequenc
     settings = {n: stage_settings(n) for n in ("02", "03", "04", "05")}
     seed_everything(int(settings["02"]["seed"]))
     res: dict[str, Any] = {
-        "command": command, "machine": machine_info(device),
-        "settings": {"steps": steps, "frames": frames, "image_hw": list(image_hw), "train_seqs": train_seqs,
-                     "train_frames": train_frames, "pairs": pairs, "val_pairs": val_pairs, "num_workers": num_workers,
-                     "min_corr": min_corr, "warmup_steps": WARMUP_STEPS, "profile": "paper"},
-        "stages": {}, "projection": {}, "overrides": {},
+        "command": command,
+        "machine": machine_info(device),
+        "settings": {
+            "steps": steps,
+            "frames": frames,
+            "image_hw": list(image_hw),
+            "train_seqs": train_seqs,
+            "train_frames": train_frames,
+            "pairs": pairs,
+            "val_pairs": val_pairs,
+            "num_workers": num_workers,
+            "min_corr": min_corr,
+            "warmup_steps": WARMUP_STEPS,
+            "profile": "paper",
+        },
+        "stages": {},
+        "projection": {},
+        "overrides": {},
     }
     data = render_data(out, image_hw, [f"{k:02d}" for k in range(train_seqs)], train_frames, frames, render_workers)
     res["data"] = data
@@ -78,12 +103,21 @@ def run_check(out: Path, device: str, steps: int, frames: int, image_hw: Sequenc
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
 
-    ckpts = {"matcher_ckpt": res["stages"]["matcher"]["checkpoint"], "ddpm_ckpt": res["stages"]["ddpm"]["checkpoint"],
-             "graph_ckpt": res["stages"]["graph"]["checkpoint"], "dsac_ckpt": res["stages"]["dsac"]["checkpoint"],
-             "dfm_ckpt": res["stages"]["dfm"]["checkpoint"]}
+    ckpts = {
+        "matcher_ckpt": res["stages"]["matcher"]["checkpoint"],
+        "ddpm_ckpt": res["stages"]["ddpm"]["checkpoint"],
+        "graph_ckpt": res["stages"]["graph"]["checkpoint"],
+        "dsac_ckpt": res["stages"]["dsac"]["checkpoint"],
+        "dfm_ckpt": res["stages"]["dfm"]["checkpoint"],
+    }
     res["eval"] = evaluate_rows(data, ckpts, device, settings["05"])
-    res["overrides"]["eval"] = {"kitti_root": data["root"], "repeats": 1, "n_frames": frames, "depth": "dataset",
-                                "device": device}
+    res["overrides"]["eval"] = {
+        "kitti_root": data["root"],
+        "repeats": 1,
+        "n_frames": frames,
+        "depth": "dataset",
+        "device": device,
+    }
     res["wall_s"] = time.perf_counter() - t_start
     atomic_save_json(out / "results.json", portable(res))  # repository-relative paths
     (out / "REPORT.md").write_text(report_markdown(res))

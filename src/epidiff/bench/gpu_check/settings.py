@@ -19,9 +19,13 @@ __all__ = ["STAGES", "EVAL_SEQ", "WARMUP_STEPS", "notebook_parameters", "setting
 
 
 #: stage -> (notebook / profile number, dotted path of the paper-epochs value in that profile file).
-STAGES: dict[str, tuple[str, str]] = {"matcher": ("02", "train.epochs"), "ddpm": ("03", "train.epochs"),
-                                      "graph": ("04", "train.epochs"), "dsac": ("04", "epochs_baselines"),
-                                      "dfm": ("04", "epochs_baselines")}
+STAGES: dict[str, tuple[str, str]] = {
+    "matcher": ("02", "train.epochs"),
+    "ddpm": ("03", "train.epochs"),
+    "graph": ("04", "train.epochs"),
+    "dsac": ("04", "epochs_baselines"),
+    "dfm": ("04", "epochs_baselines"),
+}
 EVAL_SEQ = "09"
 #: Training steps of each stage's first epoch left out of the steady rate.
 WARMUP_STEPS = 5

@@ -74,22 +74,29 @@ class StepLog:
         return torch.stack(self.losses).cpu().tolist() if self.losses else []
 
 
-def train_cfg(s: dict, device: str, ckpt: Path, epochs: int, per_epoch: int,
-              num_workers: int | None) -> tuple[Any, dict[str, Any]]:
+def train_cfg(
+    s: dict, device: str, ckpt: Path, epochs: int, per_epoch: int, num_workers: int | None
+) -> tuple[Any, dict[str, Any]]:
     """The stage's TrainConfig as its notebook builds it from the profile's ``train`` (``seed``
     and ``device`` filled in), and the check's overrides of that mapping."""
     from ...config import from_dict
     from ...train import TrainConfig
 
-    over: dict[str, Any] = {"epochs": int(epochs), "max_steps_per_epoch": int(per_epoch), "ckpt_out": str(ckpt),
-                            "resume": False, "amp": device.startswith("cuda")}
+    over: dict[str, Any] = {
+        "epochs": int(epochs),
+        "max_steps_per_epoch": int(per_epoch),
+        "ckpt_out": str(ckpt),
+        "resume": False,
+        "amp": device.startswith("cuda"),
+    }
     if num_workers is not None:
         over["num_workers"] = int(num_workers)
     return from_dict(TrainConfig, {**s["train"], "seed": int(s["seed"]), "device": device, **over}), over
 
 
-def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: int, num_workers: int | None,
-                plots: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+def train_stage(
+    stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: int, num_workers: int | None, plots: Path
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """Build the stage's data, train it for ``steps`` steps, measure it, plot its loss; returns the
     measurements and the check's overrides of the profile's ``train`` (:func:`train_cfg`)."""
     import torch
@@ -116,7 +123,9 @@ def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: 
     wall = time.perf_counter() - t1
     hist = res.history
     batches = np.array(log.batches, float)
-    per_ep_n = [sum(log.batches[sum(len(x) for x in log.segments[:k]):][:len(seg)]) for k, seg in enumerate(log.segments)]
+    per_ep_n = [
+        sum(log.batches[sum(len(x) for x in log.segments[:k]) :][: len(seg)]) for k, seg in enumerate(log.segments)
+    ]
     t_train = [n / h["samples_per_s"] for n, h in zip(per_ep_n, hist)]
     over_s = [h["seconds"] - t for h, t in zip(hist, t_train)]  # validation + end-of-epoch work
     val_pair_s = log.val_seconds_per_pair()
@@ -129,19 +138,34 @@ def train_stage(stage: str, task: Any, s: dict, device: str, ckpt: Path, steps: 
     losses = log.loss_values()
     plot = plot_loss(stage, losses, hist, per_epoch, plots / f"loss_{stage}")
     rec = {
-        "task": stage, "profile": f"params/paper/{STAGES[stage][0]}.yaml", "batch_size": batch,
+        "task": stage,
+        "profile": f"params/paper/{STAGES[stage][0]}.yaml",
+        "batch_size": batch,
         "image_hw": list(getattr(getattr(task, "cfg", None), "image_hw", ())) or None,
-        "steps": len(log.batches), "epochs": epochs, "steps_per_epoch": per_epoch, "train_pairs": n_train,
-        "val_pairs": n_val, "amp": cfg.amp, "num_workers": cfg.num_workers,
+        "steps": len(log.batches),
+        "epochs": epochs,
+        "steps_per_epoch": per_epoch,
+        "train_pairs": n_train,
+        "val_pairs": n_val,
+        "amp": cfg.amp,
+        "num_workers": cfg.num_workers,
         "pairs_per_s": float(batches.sum() / sum(t_train)),
         "s_per_step": float(sum(t_train) / len(log.batches)),
-        "steady_s_per_step": steady_s, "steady_pairs_per_s": float(batch / steady_s),
-        "val_s_per_pair": val_pair_s, "epoch_fixed_s": fixed_s, "val_s_per_epoch": float(np.mean(over_s)),
+        "steady_s_per_step": steady_s,
+        "steady_pairs_per_s": float(batch / steady_s),
+        "val_s_per_pair": val_pair_s,
+        "epoch_fixed_s": fixed_s,
+        "val_s_per_epoch": float(np.mean(over_s)),
         "peak_gpu_mem_mb": torch.cuda.max_memory_allocated(dev) / 2**20 if cuda else None,
         "peak_gpu_reserved_mb": torch.cuda.max_memory_reserved(dev) / 2**20 if cuda else None,
-        "peak_rss_mb": peak_rss_mb(), "data_s": data_s, "data_s_per_pair": data_s / (n_train + n_val),
+        "peak_rss_mb": peak_rss_mb(),
+        "data_s": data_s,
+        "data_s_per_pair": data_s / (n_train + n_val),
         "train_wall_s": wall,
-        "loss_per_step": losses, "history": hist, "checkpoint": str(res.best_path), "plot": str(plot),
+        "loss_per_step": losses,
+        "history": hist,
+        "checkpoint": str(res.best_path),
+        "plot": str(plot),
     }
     return rec, over
 

@@ -37,7 +37,15 @@ from .layouts import (
 )
 
 __all__ = [
-    "RenderConfig", "StereoFrame", "SequencePlan", "plan_sequence", "render_stereo_frames",
-    "render_kitti_layout", "render_tartanair_layout", "camera_to_ned_lines", "CAM_TO_NED_COLUMNS",
-    "DEFAULT_KITTI_SEQS", "RENDERER_VERSION",
+    "RenderConfig",
+    "StereoFrame",
+    "SequencePlan",
+    "plan_sequence",
+    "render_stereo_frames",
+    "render_kitti_layout",
+    "render_tartanair_layout",
+    "camera_to_ned_lines",
+    "CAM_TO_NED_COLUMNS",
+    "DEFAULT_KITTI_SEQS",
+    "RENDERER_VERSION",
 ]

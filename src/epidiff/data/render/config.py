@@ -83,10 +83,24 @@ class RenderConfig:
             raise ConfigError(f"texture_size: expected a power of two, got {self.texture_size}")
         if not is_int(self.seed) or self.seed < 0:
             raise ConfigError(f"seed: expected a non-negative int, got {self.seed!r}")
-        require_floats(self, ("noise_sigma", "blur_px", "exposure_jitter", "road_kappa_max", "car_vibration_deg"), "",
-                       strict=False)
-        require_floats(self, ("fps", "texel_m", "near_m", "kitti_fx_1241", "kitti_baseline_m", "camera_height_m",
-                              "car_step_m", "tartanair_fx_640", "tartanair_baseline_m"), "")
+        require_floats(
+            self, ("noise_sigma", "blur_px", "exposure_jitter", "road_kappa_max", "car_vibration_deg"), "", strict=False
+        )
+        require_floats(
+            self,
+            (
+                "fps",
+                "texel_m",
+                "near_m",
+                "kitti_fx_1241",
+                "kitti_baseline_m",
+                "camera_height_m",
+                "car_step_m",
+                "tartanair_fx_640",
+                "tartanair_baseline_m",
+            ),
+            "",
+        )
         if not 0 <= self.exposure_reversion <= 1:
             raise ConfigError(f"exposure_reversion: expected a number in [0, 1], got {self.exposure_reversion!r}")
         if not self.near_m < self.far_m <= self.sky_depth_m:

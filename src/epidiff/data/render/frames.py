@@ -28,6 +28,7 @@ _LAYOUT_IDS = {"kitti": 1, "tartanair": 2}
 _S0_M = 30.0  # arc length of the first frame (scenery also lies behind the start)
 _LOOKAHEAD_M = 250.0  # road and scenery beyond the last frame
 
+
 @dataclasses.dataclass(frozen=True)
 class SequencePlan:
     """Everything a rendered sequence is made of: the scene, the textures (RGB when
@@ -95,8 +96,7 @@ def plan_sequence(cfg: RenderConfig, layout: str, key: str, color: bool) -> Sequ
     else:
         T = drone_trajectory(rng, road, n, cfg.drone_step_m, cfg.drone_ypr_deg, cfg.drone_period_frames, _S0_M)
     atlas, ids = build_atlas(np.random.default_rng(tex_ss), cfg.texture_size, 3 if color else 1)
-    scene = build_street_scene(np.random.default_rng(scene_ss), road, (0.0, length), ids,
-                                  cfg.texture_size, cfg.texel_m)
+    scene = build_street_scene(np.random.default_rng(scene_ss), road, (0.0, length), ids, cfg.texture_size, cfg.texel_m)
     K, b = _intrinsics(cfg, layout)
     return SequencePlan(layout, key, scene, atlas, K, b, T, photo_ss)
 
@@ -127,8 +127,9 @@ def _motion_blur(img: np.ndarray, flow: np.ndarray, blur_px: float) -> np.ndarra
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     acc = np.zeros_like(img)
     for tau in np.linspace(-0.5, 0.5, taps, dtype=np.float32):
-        acc += cv2.remap(img, u + tau * streak[..., 0], v + tau * streak[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REFLECT).reshape(img.shape)
+        acc += cv2.remap(
+            img, u + tau * streak[..., 0], v + tau * streak[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        ).reshape(img.shape)
     return acc / taps
 
 

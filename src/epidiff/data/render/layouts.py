@@ -22,8 +22,12 @@ from .files import fmt, write_npy, write_png, write_text
 from .frames import plan_sequence, render_stereo_frames
 
 __all__ = [
-    "render_kitti_layout", "render_tartanair_layout", "camera_to_ned_lines", "CAM_TO_NED_COLUMNS",
-    "DEFAULT_KITTI_SEQS", "RENDERER_VERSION",
+    "render_kitti_layout",
+    "render_tartanair_layout",
+    "camera_to_ned_lines",
+    "CAM_TO_NED_COLUMNS",
+    "DEFAULT_KITTI_SEQS",
+    "RENDERER_VERSION",
 ]
 
 DEFAULT_KITTI_SEQS = tuple(f"{i:02d}" for i in range(11))
@@ -45,8 +49,17 @@ def camera_to_ned_lines(T_w_c: np.ndarray) -> np.ndarray:
 
 
 def _meta(cfg: RenderConfig, layout: str, key: str) -> dict[str, Any]:
-    return json.loads(json.dumps({"renderer": "epidiff.data.render", "version": RENDERER_VERSION,
-                                  "layout": layout, "key": key, "config": to_dict(cfg)}))
+    return json.loads(
+        json.dumps(
+            {
+                "renderer": "epidiff.data.render",
+                "version": RENDERER_VERSION,
+                "layout": layout,
+                "key": key,
+                "config": to_dict(cfg),
+            }
+        )
+    )
 
 
 def _is_complete(folder: Path, meta: dict[str, Any], files: Sequence[Path]) -> bool:
@@ -71,7 +84,9 @@ def _clear(dirs: Sequence[Path], files: Sequence[Path]) -> None:
 
 
 def render_kitti_layout(
-    out_root: str | Path, seqs: Sequence[str | int] = DEFAULT_KITTI_SEQS, cfg: RenderConfig | None = None,
+    out_root: str | Path,
+    seqs: Sequence[str | int] = DEFAULT_KITTI_SEQS,
+    cfg: RenderConfig | None = None,
     progress: bool = True,
 ) -> list[Path]:
     """Render KITTI-odometry-layout sequences (car-like motion, grey stereo pair).
@@ -108,13 +123,20 @@ def render_kitti_layout(
         out.append(seq_dir)
         if _is_complete(seq_dir, meta, files + fixed):
             continue
-        _clear([seq_dir / c for c in ("image_0", "image_1", "image_2", "image_3", "depth_0")],
-               fixed + [seq_dir / "render_config.json"])
+        _clear(
+            [seq_dir / c for c in ("image_0", "image_1", "image_2", "image_3", "depth_0")],
+            fixed + [seq_dir / "render_config.json"],
+        )
         for d in dirs + [pose_path.parent]:
             d.mkdir(parents=True, exist_ok=True)
         plan = plan_sequence(cfg, "kitti", sid, color=cfg.write_color)
-        for fr in tqdm(render_stereo_frames(plan, cfg), total=cfg.n_frames, desc=f"render kitti {sid}",
-                       disable=not progress, leave=False):
+        for fr in tqdm(
+            render_stereo_frames(plan, cfg),
+            total=cfg.n_frames,
+            desc=f"render kitti {sid}",
+            disable=not progress,
+            leave=False,
+        ):
             nm = names[fr.index]
             write_png(seq_dir / "image_0" / f"{nm}.png", fr.left if fr.left_grey is None else fr.left_grey)
             write_png(seq_dir / "image_1" / f"{nm}.png", fr.right if fr.right_grey is None else fr.right_grey)
@@ -140,8 +162,12 @@ def render_kitti_layout(
 
 
 def render_tartanair_layout(
-    out_root: str | Path, cfg: RenderConfig | None = None, env: str = "neighborhood",
-    difficulty: str = "Easy", traj: str = "P000", progress: bool = True,
+    out_root: str | Path,
+    cfg: RenderConfig | None = None,
+    env: str = "neighborhood",
+    difficulty: str = "Easy",
+    traj: str = "P000",
+    progress: bool = True,
 ) -> Path:
     """Render one TartanAir-v1-layout trajectory (6-DoF drone-like motion, RGB stereo).
 
@@ -162,9 +188,11 @@ def render_tartanair_layout(
     folder = Path(out_root) / env / difficulty / traj
     key = f"{env}/{difficulty}/{traj}"
     names = [f"{k:06d}" for k in range(cfg.n_frames)]
-    files = ([folder / "image_left" / f"{n}_left.png" for n in names]
-             + [folder / "image_right" / f"{n}_right.png" for n in names]
-             + [folder / "depth_left" / f"{n}_left_depth.npy" for n in names])
+    files = (
+        [folder / "image_left" / f"{n}_left.png" for n in names]
+        + [folder / "image_right" / f"{n}_right.png" for n in names]
+        + [folder / "depth_left" / f"{n}_left_depth.npy" for n in names]
+    )
     fixed = [folder / "pose_left.txt", folder / "pose_right.txt"]
     meta = _meta(cfg, "tartanair", key)
     if _is_complete(folder, meta, files + fixed):
@@ -174,8 +202,13 @@ def render_tartanair_layout(
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
     plan = plan_sequence(cfg, "tartanair", key, color=True)
-    for fr in tqdm(render_stereo_frames(plan, cfg), total=cfg.n_frames, desc=f"render tartanair {key}",
-                   disable=not progress, leave=False):
+    for fr in tqdm(
+        render_stereo_frames(plan, cfg),
+        total=cfg.n_frames,
+        desc=f"render tartanair {key}",
+        disable=not progress,
+        leave=False,
+    ):
         n = names[fr.index]
         write_png(folder / "image_left" / f"{n}_left.png", fr.left)
         write_png(folder / "image_right" / f"{n}_right.png", fr.right)

@@ -38,8 +38,12 @@ def _screen_boxes(corners: np.ndarray, K: np.ndarray, H: int, W: int, near: floa
             pts = np.array(clipped)
         u = fx * pts[:, 0] / pts[:, 2] + cx
         v = fy * pts[:, 1] / pts[:, 2] + cy
-        out[q] = (max(0, int(np.floor(v.min()))), min(H, int(np.ceil(v.max())) + 1),
-                  max(0, int(np.floor(u.min()))), min(W, int(np.ceil(u.max())) + 1))
+        out[q] = (
+            max(0, int(np.floor(v.min()))),
+            min(H, int(np.ceil(v.max())) + 1),
+            max(0, int(np.floor(u.min()))),
+            min(W, int(np.ceil(u.max())) + 1),
+        )
     return out
 
 
@@ -51,8 +55,14 @@ def _hash_tiles(ix: np.ndarray, iz: np.ndarray, salt: int) -> np.ndarray:
 
 
 def raycast(
-    scene: Scene, atlas: TextureAtlas, T_w_c: np.ndarray, K: np.ndarray, hw: tuple[int, int],
-    near_m: float, far_m: float, sky_depth_m: float,
+    scene: Scene,
+    atlas: TextureAtlas,
+    T_w_c: np.ndarray,
+    K: np.ndarray,
+    hw: tuple[int, int],
+    near_m: float,
+    far_m: float,
+    sky_depth_m: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render one pinhole view of ``scene`` by casting one ray per pixel centre.
 
@@ -98,18 +108,28 @@ def raycast(
     tile = scene.ground_tile_m
     o_ix, o_iz = int(np.floor(c[0] / tile)), int(np.floor(c[2] / tile))
     if c[1] < -near_m:
-        hit(R.T @ UP, R.T @ (np.zeros(3) - c), slice(None), slice(None),
-            e1_c=R.T[:, 0], e2_c=R.T[:, 2], origin=(o_ix * tile, o_iz * tile))
+        hit(
+            R.T @ UP,
+            R.T @ (np.zeros(3) - c),
+            slice(None),
+            slice(None),
+            e1_c=R.T[:, 0],
+            e2_c=R.T[:, 2],
+            origin=(o_ix * tile, o_iz * tile),
+        )
     # quads: cull by distance and facing, then test the pixels of each screen box
     rel = scene.centre - c
-    cand = np.flatnonzero((np.einsum("qi,qi->q", scene.n, c - scene.p0) > 1e-9)
-                          & (np.linalg.norm(rel, axis=1) < far_m + scene.radius)
-                          & (rel @ R[:, 2] > near_m - scene.radius))
+    cand = np.flatnonzero(
+        (np.einsum("qi,qi->q", scene.n, c - scene.p0) > 1e-9)
+        & (np.linalg.norm(rel, axis=1) < far_m + scene.radius)
+        & (rel @ R[:, 2] > near_m - scene.radius)
+    )
     p0_c = (scene.p0[cand] - c) @ R
     e1_c, e2_c, n_c = scene.e1[cand] @ R, scene.e2[cand] @ R, scene.n[cand] @ R
     sz = scene.size[cand]
-    corners = np.stack([p0_c, p0_c + sz[:, :1] * e1_c, p0_c + sz[:, :1] * e1_c + sz[:, 1:] * e2_c,
-                        p0_c + sz[:, 1:] * e2_c], 1)
+    corners = np.stack(
+        [p0_c, p0_c + sz[:, :1] * e1_c, p0_c + sz[:, :1] * e1_c + sz[:, 1:] * e2_c, p0_c + sz[:, 1:] * e2_c], 1
+    )
     boxes = _screen_boxes(corners, K, H, W, near_m)
     for j in np.flatnonzero((boxes[:, 0] < boxes[:, 1]) & (boxes[:, 2] < boxes[:, 3])):
         r0, r1, c0, c1 = boxes[j]

@@ -20,6 +20,7 @@ __all__ = ["UP", "Scene", "build_street_scene"]
 
 UP = np.array([0.0, -1.0, 0.0])
 
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
     """Planar quads ``p0 + a e1 + b e2``, ``0 <= a < size[0]``, ``0 <= b < size[1]`` (metres),
@@ -92,8 +93,12 @@ def build_street_scene(
 
     def faces(r: np.random.Generator) -> tuple[np.ndarray, ...]:
         """Texture choice, texel offset, texel-size and shade jitter of a box's 5 faces."""
-        return (r.integers(0, 1 << 30, 5), r.uniform(0, texture_size, (5, 2)), r.uniform(0.85, 1.15, 5),
-                r.uniform(0.8, 1.1, 5))
+        return (
+            r.integers(0, 1 << 30, 5),
+            r.uniform(0, texture_size, (5, 2)),
+            r.uniform(0.85, 1.15, 5),
+            r.uniform(0.8, 1.1, 5),
+        )
 
     s_lo, s_hi = s_range
     for side, r_b, r_c in ((-1.0, streams[0], streams[1]), (1.0, streams[2], streams[3])):
@@ -122,14 +127,26 @@ def build_street_scene(
         ids = tex_ids["facade"] if building else tex_ids["clutter"]
         u = np.linspace(-1, 1, max(3, int(4 * max(hx, hz)) + 1))
         ca, sa = np.cos(yaw), np.sin(yaw)
-        edge = np.concatenate([np.stack([u, np.full_like(u, e)], -1) for e in (-1, 1)]
-                              + [np.stack([np.full_like(u, e), u], -1) for e in (-1, 1)])
+        edge = np.concatenate(
+            [np.stack([u, np.full_like(u, e)], -1) for e in (-1, 1)]
+            + [np.stack([np.full_like(u, e), u], -1) for e in (-1, 1)]
+        )
         lx, lz = edge[:, 0] * hx, edge[:, 1] * hz
         if tree.query(np.stack([cx + lx * ca + lz * sa, cz - lx * sa + lz * ca], -1))[0].min() < clear:
             continue
         for i, (p0, e1, e2, _, sz) in enumerate(_box_quads(cx, cz, yaw, hx, hz, h)):
-            rows.append((p0, e1, e2, sz, ids[attrs[0][i] % len(ids)], attrs[1][i],
-                         (1.0 if building else 0.6) * texel_m * attrs[2][i], attrs[3][i]))
+            rows.append(
+                (
+                    p0,
+                    e1,
+                    e2,
+                    sz,
+                    ids[attrs[0][i] % len(ids)],
+                    attrs[1][i],
+                    (1.0 if building else 0.6) * texel_m * attrs[2][i],
+                    attrs[3][i],
+                )
+            )
     Q = len(rows)
     p0, e1, e2 = (np.array([r[k] for r in rows], dtype=np.float64).reshape(Q, 3) for k in range(3))
     size = np.array([r[3] for r in rows], dtype=np.float64).reshape(Q, 2)
@@ -137,12 +154,22 @@ def build_street_scene(
     shade = (0.55 + 0.45 * np.clip(n @ sun, 0, None)) * np.array([r[7] for r in rows])
     centre = p0 + 0.5 * (size[:, :1] * e1 + size[:, 1:] * e2)
     return Scene(
-        p0=p0, e1=e1, e2=e2, n=n, size=size, tex=np.array([r[4] for r in rows], dtype=np.int64),
+        p0=p0,
+        e1=e1,
+        e2=e2,
+        n=n,
+        size=size,
+        tex=np.array([r[4] for r in rows], dtype=np.int64),
         off=np.array([r[5] for r in rows], dtype=np.float64).reshape(Q, 2),
-        texel_m=np.array([r[6] for r in rows], dtype=np.float64), shade=shade, centre=centre,
+        texel_m=np.array([r[6] for r in rows], dtype=np.float64),
+        shade=shade,
+        centre=centre,
         radius=0.5 * np.linalg.norm(size, axis=1),
-        ground_tex=np.asarray(tex_ids["ground"], dtype=np.int64), ground_tile_m=12.0,
-        ground_texel_m=texel_m, ground_salt=int(r_salt.integers(1, 2**31 - 1)),
+        ground_tex=np.asarray(tex_ids["ground"], dtype=np.int64),
+        ground_tile_m=12.0,
+        ground_texel_m=texel_m,
+        ground_salt=int(r_salt.integers(1, 2**31 - 1)),
         ground_shade=0.55 + 0.45 * float(UP @ sun),
-        sky_horizon=np.array([0.80, 0.84, 0.88]), sky_zenith=np.array([0.45, 0.60, 0.85]),
+        sky_horizon=np.array([0.80, 0.84, 0.88]),
+        sky_zenith=np.array([0.45, 0.60, 0.85]),
     )

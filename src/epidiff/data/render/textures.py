@@ -96,8 +96,9 @@ def _periodic_component(u: np.ndarray) -> np.ndarray:
     v[:, -1] += uc[:, 0] - uc[:, -1]
     v[:, :, 0] += uc[:, :, -1] - uc[:, :, 0]
     v[:, :, -1] += uc[:, :, 0] - uc[:, :, -1]
-    den = (2 * np.cos(2 * np.pi * np.arange(M) / M)[:, None]
-           + 2 * np.cos(2 * np.pi * np.arange(N // 2 + 1) / N)[None] - 4)
+    den = (
+        2 * np.cos(2 * np.pi * np.arange(M) / M)[:, None] + 2 * np.cos(2 * np.pi * np.arange(N // 2 + 1) / N)[None] - 4
+    )
     den[0, 0] = 1.0
     s_hat = sfft.rfft2(v) / den
     s_hat[:, 0, 0] = 0.0

@@ -19,8 +19,7 @@ from ...errors import ConfigError
 from ...models.registry import load_model
 from ..base import CheckedEstimator, EstimatorResult, recover_pose_cv2
 
-__all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "load_baseline_model", "to_batch",
-           "finish"]
+__all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "load_baseline_model", "to_batch", "finish"]
 
 #: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
 MIN_POINTS = 8
@@ -39,8 +38,10 @@ def load_baseline_model(path: str | None, name: str, device: str, overrides: dic
     from epidiff.paths import resolve
 
     if not path:
-        raise ConfigError(f"{name.upper()} estimator: 'checkpoint' is required (train it with "
-                          f"`python -m epidiff.train {name}` or notebooks/04_train_graph_svd.ipynb)")
+        raise ConfigError(
+            f"{name.upper()} estimator: 'checkpoint' is required (train it with "
+            f"`python -m epidiff.train {name}` or notebooks/04_train_graph_svd.ipynb)"
+        )
     return load_model(resolve(path), device, expect=name, overrides=overrides).model
 
 
@@ -50,8 +51,9 @@ def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device
     return t(x0), t(x1), t(K), torch.ones(1, len(x0), dtype=torch.bool, device=device)
 
 
-def finish(name: str, E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, inliers: np.ndarray,
-           threshold_px: float) -> EstimatorResult:
+def finish(
+    name: str, E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, inliers: np.ndarray, threshold_px: float
+) -> EstimatorResult:
     """Checks on the model's E and inliers, then the shared pose recovery."""
     n = len(x0)
     if not np.isfinite(E).all():
@@ -98,8 +100,7 @@ class BaselineEstimator(CheckedEstimator):
 
     def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
-        self.model = load_baseline_model(self.cfg.checkpoint, self.model_name, self.cfg.device,
-                                         self.model_overrides())
+        self.model = load_baseline_model(self.cfg.checkpoint, self.model_name, self.cfg.device, self.model_overrides())
         self.device = torch.device(self.cfg.device)
 
     def model_overrides(self) -> dict:

@@ -57,8 +57,9 @@ class DFMEstimator(BaselineEstimator):
         """The Sampson inlier threshold, when ``cfg.inlier_px`` is set."""
         return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
-    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
-              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
+    ) -> EstimatorResult:
         """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
         ``image_size_hw`` is unused."""
         try:
@@ -69,7 +70,8 @@ class DFMEstimator(BaselineEstimator):
         c = self.model.cfg
         n_w = int(weighted_count(out["w"][-1], c.weight_floor)[0])
         if n_w < 8:
-            return EstimatorResult.failure(len(a), f"DFM: degenerate weighting: {n_w} correspondences with weight "
-                                                   f">= {c.weight_floor:g} (< 8)")
+            return EstimatorResult.failure(
+                len(a), f"DFM: degenerate weighting: {n_w} correspondences with weight >= {c.weight_floor:g} (< 8)"
+            )
         inl = (out["residual"][-1, 0] < c.inlier_px**2).cpu().numpy()
         return finish("DFM", out["E"][-1, 0].cpu().numpy(), a, b, Km, inl, c.inlier_px)

@@ -47,7 +47,9 @@ class DSACEstimatorConfig(BaselineEstimatorConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.hypotheses is not None and (not is_int(self.hypotheses) or self.hypotheses < 1):
-            raise ConfigError(f"DSACEstimatorConfig.hypotheses: expected None or an integer >= 1, got {self.hypotheses!r}")
+            raise ConfigError(
+                f"DSACEstimatorConfig.hypotheses: expected None or an integer >= 1, got {self.hypotheses!r}"
+            )
 
 
 @register_estimator("DSAC")
@@ -68,8 +70,9 @@ class DSACEstimator(BaselineEstimator):
         """The checkpoint the model came from."""
         return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
 
-    def solve(self, a: np.ndarray, b: np.ndarray, Km: np.ndarray,
-              image_size_hw: tuple[int, int] | None) -> EstimatorResult:
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
+    ) -> EstimatorResult:
         """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
         ``image_size_hw`` is unused."""
         try:
@@ -83,7 +86,9 @@ class DSACEstimator(BaselineEstimator):
             return EstimatorResult.failure(len(a), f"DSAC: degenerate: all learned weights ~0 (max {w_max:.3g})")
         soft = out["soft_inliers"][0].cpu().numpy()
         if not np.isfinite(soft).all() or soft.sum() < self.model.cfg.min_soft_inliers:
-            return EstimatorResult.failure(len(a), f"DSAC: degenerate: {float(np.nansum(soft)):.3g} soft inliers "
-                                                   f"(< {self.model.cfg.min_soft_inliers:g})")
+            return EstimatorResult.failure(
+                len(a),
+                f"DSAC: degenerate: {float(np.nansum(soft)):.3g} soft inliers (< {self.model.cfg.min_soft_inliers:g})",
+            )
         E = out["E"][0].cpu().numpy()
         return finish("DSAC", E, a, b, Km, soft > 0.5, self.model.cfg.inlier_px)

@@ -29,19 +29,23 @@ from ..base import EstimatorResult, checked_input, register_estimator
 
 __all__ = ["GraphDiffSVDEstimatorConfig", "GraphDiffSVDEstimator"]
 
-_FAIL = {1: "too few weighted correspondences", 2: "degenerate: zero motion", 3: "non-finite solve",
-         4: "chirality: too few weighted inliers in front of both cameras"}
+_FAIL = {
+    1: "too few weighted correspondences",
+    2: "degenerate: zero motion",
+    3: "non-finite solve",
+    4: "chirality: too few weighted inliers in front of both cameras",
+}
 
 
 @dataclass(frozen=True)
 class GraphDiffSVDEstimatorConfig:
     """Attributes:
-        checkpoint: a checkpoint holding a ``"graph_diff_svd"`` model (a ``"graph"`` task
-            checkpoint, notebook 04); required (the empty default raises ConfigError).
-        device: torch device of the network (``"cpu"``, ``"cuda"``).
-        inlier_weight: override of the model's inlier weight threshold (``None``: the model's).
-        max_corr: at most this many correspondences go to the network (evenly spaced subset;
-            the rest are reported as outliers).
+    checkpoint: a checkpoint holding a ``"graph_diff_svd"`` model (a ``"graph"`` task
+        checkpoint, notebook 04); required (the empty default raises ConfigError).
+    device: torch device of the network (``"cpu"``, ``"cuda"``).
+    inlier_weight: override of the model's inlier weight threshold (``None``: the model's).
+    max_corr: at most this many correspondences go to the network (evenly spaced subset;
+        the rest are reported as outliers).
     """
 
     checkpoint: str = ""
@@ -51,8 +55,10 @@ class GraphDiffSVDEstimatorConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.checkpoint, str) or not self.checkpoint:
-            raise ConfigError(f"GraphDiffSVD.checkpoint: required, a 'graph' task checkpoint (written by "
-                              f"notebooks/04_train_graph_svd.ipynb), got {self.checkpoint!r}")
+            raise ConfigError(
+                f"GraphDiffSVD.checkpoint: required, a 'graph' task checkpoint (written by "
+                f"notebooks/04_train_graph_svd.ipynb), got {self.checkpoint!r}"
+            )
         if self.inlier_weight is not None and not 0 < self.inlier_weight < 1:
             raise ConfigError(f"GraphDiffSVD.inlier_weight: expected in (0, 1), got {self.inlier_weight!r}")
         if not is_int(self.max_corr) or self.max_corr < 8:
@@ -70,14 +76,23 @@ class GraphDiffSVDEstimator:
 
     def __init__(self, cfg: GraphDiffSVDEstimatorConfig) -> None:
         if not isinstance(cfg, GraphDiffSVDEstimatorConfig):
-            raise ConfigError(f"GraphDiffSVDEstimator: expected a GraphDiffSVDEstimatorConfig, got {type(cfg).__name__}")
+            raise ConfigError(
+                f"GraphDiffSVDEstimator: expected a GraphDiffSVDEstimatorConfig, got {type(cfg).__name__}"
+            )
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         self.model: GraphDiffSVD = load_model(cfg.checkpoint, self.device, expect="graph_diff_svd").model  # type: ignore[assignment]
         self.mcfg = self.model.cfg
 
-    def estimate(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None,
-                 depth0: np.ndarray | None = None, scores: np.ndarray | None = None) -> EstimatorResult:
+    def estimate(
+        self,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        K: np.ndarray,
+        image_size_hw: tuple[int, int] | None = None,
+        depth0: np.ndarray | None = None,
+        scores: np.ndarray | None = None,
+    ) -> EstimatorResult:
         """Relative pose of image j w.r.t. image i (docs/CONVENTIONS.md: ``x1_n^T E x0_n = 0``, ``X_j = R X_i + t``).
 
         Args:
@@ -99,8 +114,15 @@ class GraphDiffSVDEstimator:
         return self.estimate_lifted(a, b, Km, P, valid, scores)
 
     @torch.no_grad()
-    def estimate_lifted(self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, P: np.ndarray, valid: np.ndarray,
-                        scores: np.ndarray | None = None) -> EstimatorResult:
+    def estimate_lifted(
+        self,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        K: np.ndarray,
+        P: np.ndarray,
+        valid: np.ndarray,
+        scores: np.ndarray | None = None,
+    ) -> EstimatorResult:
         """As :meth:`estimate` with the lifted points given: ``P (N, 3)`` metres, ``valid (N,)``."""
         n = len(x0)
         use = np.arange(n) if n <= self.cfg.max_corr else np.linspace(0, n - 1, self.cfg.max_corr).round().astype(int)
@@ -111,9 +133,18 @@ class GraphDiffSVDEstimator:
             dev = self.device
             t = lambda v, dt=torch.float64: torch.as_tensor(np.ascontiguousarray(v), dtype=dt, device=dev)[None]  # noqa: E731
             sc = t(scores[use]) if scores is not None else None
-            out = self.model(t(x0[use]), t(x1[use]), t(K), t(P[use]), t(valid[use], torch.bool),
-                             torch.ones(1, len(use), dtype=torch.bool, device=dev), t(m3, torch.bool),
-                             t(m2, torch.bool), scores=sc, with_pose=True)
+            out = self.model(
+                t(x0[use]),
+                t(x1[use]),
+                t(K),
+                t(P[use]),
+                t(valid[use], torch.bool),
+                torch.ones(1, len(use), dtype=torch.bool, device=dev),
+                t(m3, torch.bool),
+                t(m2, torch.bool),
+                scores=sc,
+                with_pose=True,
+            )
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
             return EstimatorResult.failure(n, f"GraphDiffSVD: solver failed: {exc}")
         thr = self.cfg.inlier_weight if self.cfg.inlier_weight is not None else self.mcfg.inlier_weight
@@ -122,12 +153,19 @@ class GraphDiffSVDEstimator:
         inl[use] = w > thr
         fail = int(out["fail"][0])
         if fail:
-            extra = (f" ({int(out['n_active'][0])} active < {self.mcfg.min_active})" if fail == 1 else
-                     f" (median flow {float(out['median_flow_px'][0]):.3g} px < {self.mcfg.min_flow_px:g})"
-                     if fail == 2 else f" ({int(out['n_front'][0])} in front)" if fail == 4 else "")
+            extra = (
+                f" ({int(out['n_active'][0])} active < {self.mcfg.min_active})"
+                if fail == 1
+                else f" (median flow {float(out['median_flow_px'][0]):.3g} px < {self.mcfg.min_flow_px:g})"
+                if fail == 2
+                else f" ({int(out['n_front'][0])} in front)"
+                if fail == 4
+                else ""
+            )
             return EstimatorResult.failure(n, f"GraphDiffSVD: {_FAIL.get(fail, 'failed')}{extra}", inl)
         E = out["E"][0].cpu().numpy()
         R = out["R"][0].cpu().numpy()
         tv = out["t"][0].cpu().numpy()
-        return EstimatorResult(E=E, R=R, t=tv / np.linalg.norm(tv), inliers=inl, ok=True, status="ok",
-                               n_in_front=int(out["n_front"][0]))
+        return EstimatorResult(
+            E=E, R=R, t=tv / np.linalg.norm(tv), inliers=inl, ok=True, status="ok", n_in_front=int(out["n_front"][0])
+        )

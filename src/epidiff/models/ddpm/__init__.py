@@ -22,6 +22,21 @@ from .diffusion import KeypointDiffusion, beta_schedule
 from .network import KeypointDenoiser
 from .targets import offset_targets
 
-__all__ = ["DDPMConfig", "KeypointDiffusion", "beta_schedule", "offset_targets", "consensus_offsets",
-           "consensus_fundamental", "consensus_features", "patch_descriptors", "pair_condition", "TARGETS", "PRIORS",
-           "CONSENSUS_MODELS", "KeypointDenoiser", "SCHEDULES", "POSITIONS", "GEO_OFFSETS"]
+__all__ = [
+    "DDPMConfig",
+    "KeypointDiffusion",
+    "beta_schedule",
+    "offset_targets",
+    "consensus_offsets",
+    "consensus_fundamental",
+    "consensus_features",
+    "patch_descriptors",
+    "pair_condition",
+    "TARGETS",
+    "PRIORS",
+    "CONSENSUS_MODELS",
+    "KeypointDenoiser",
+    "SCHEDULES",
+    "POSITIONS",
+    "GEO_OFFSETS",
+]

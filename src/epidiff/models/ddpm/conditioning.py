@@ -25,8 +25,9 @@ POSITIONS = slice(0, 4)
 GEO_OFFSETS = slice(4, 8)
 
 
-def consensus_features(x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig, K0: np.ndarray | None = None,
-                       K1: np.ndarray | None = None) -> np.ndarray:
+def consensus_features(
+    x0: np.ndarray, x1: np.ndarray, cfg: DDPMConfig, K0: np.ndarray | None = None, K1: np.ndarray | None = None
+) -> np.ndarray:
     """Per-match geometry w.r.t. a robust F estimated from the matches (no ground truth used).
 
     :func:`consensus_offsets` (threshold ``geo_threshold_px``, ``cfg.target``,
@@ -67,14 +68,26 @@ def patch_descriptors(img: np.ndarray | None, x: np.ndarray, size: int) -> np.nd
     o = np.arange(size, dtype=np.float32) - size // 2
     mx = (x[:, 0, None, None] + o[None, None, :]).astype(np.float32) * np.ones((1, size, 1), np.float32)
     my = (x[:, 1, None, None] + o[None, :, None]).astype(np.float32) * np.ones((1, 1, size), np.float32)
-    p = cv2.remap(g.astype(np.float32), mx.reshape(-1, size), my.reshape(-1, size), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_REPLICATE).reshape(len(x), size * size)
+    p = cv2.remap(
+        g.astype(np.float32),
+        mx.reshape(-1, size),
+        my.reshape(-1, size),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(len(x), size * size)
     p = p - p.mean(1, keepdims=True)
     return (p / (p.std(1, keepdims=True) + 1.0)).astype(np.float32)
 
 
-def pair_condition(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarray, cfg: DDPMConfig,
-                   img0: np.ndarray | None = None, img1: np.ndarray | None = None) -> np.ndarray:
+def pair_condition(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    cfg: DDPMConfig,
+    img0: np.ndarray | None = None,
+    img1: np.ndarray | None = None,
+) -> np.ndarray:
     """The denoiser's per-correspondence condition: ``[K0^-1 x0, K1^-1 x1, geo, desc0, desc1]``.
 
     Returns:
@@ -87,4 +100,3 @@ def pair_condition(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarra
     if cfg.descriptor == "patch":
         parts += [patch_descriptors(img0, x0, cfg.desc_patch), patch_descriptors(img1, x1, cfg.desc_patch)]
     return np.concatenate([np.asarray(p, np.float32) for p in parts], 1)
-

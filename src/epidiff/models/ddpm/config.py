@@ -98,11 +98,18 @@ class DDPMConfig:
     prior: str = "consensus"
 
     def __post_init__(self) -> None:
-        require_ints(self, ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"),
-                     "DDPMConfig.")
+        require_ints(
+            self,
+            ("num_steps", "d_model", "n_layers", "n_heads", "desc_patch", "ddim_steps", "refine_samples"),
+            "DDPMConfig.",
+        )
         _req(self.schedule in SCHEDULES, "schedule", f"one of {SCHEDULES}", self.schedule)
-        _req(0 < self.beta_start < self.beta_end < 1, "beta_start/beta_end", "0 < beta_start < beta_end < 1",
-             (self.beta_start, self.beta_end))
+        _req(
+            0 < self.beta_start < self.beta_end < 1,
+            "beta_start/beta_end",
+            "0 < beta_start < beta_end < 1",
+            (self.beta_start, self.beta_end),
+        )
         _req(self.d_model % self.n_heads == 0, "d_model", f"a multiple of n_heads={self.n_heads}", self.d_model)
         _req(0 <= self.dropout < 1, "dropout", "a number in [0, 1)", self.dropout)
         require_floats(self, ("patch_size", "geo_threshold_px", "clip_sample"), "DDPMConfig.")
@@ -110,23 +117,30 @@ class DDPMConfig:
         _req(self.desc_patch % 2 == 1, "desc_patch", "an odd integer", self.desc_patch)
         _req(isinstance(self.geo_features, bool), "geo_features", "true or false", self.geo_features)
         _req(self.target in TARGETS, "target", f"one of {TARGETS}", self.target)
-        _req(self.consensus_model in CONSENSUS_MODELS, "consensus_model", f"one of {CONSENSUS_MODELS}",
-             self.consensus_model)
+        _req(
+            self.consensus_model in CONSENSUS_MODELS,
+            "consensus_model",
+            f"one of {CONSENSUS_MODELS}",
+            self.consensus_model,
+        )
         require_floats(self, ("w1", "w2", "w3"), "DDPMConfig.", strict=False, expected="a weight >= 0")
         _req(self.samp_robust in ("log1p", "none"), "samp_robust", "'log1p' or 'none'", self.samp_robust)
         _req(0 <= float(self.ddim_eta) <= 1, "ddim_eta", "a number in [0, 1]", self.ddim_eta)
         _req(self.prior in PRIORS, "prior", f"one of {PRIORS}", self.prior)
-        _req(self.prior != "consensus" or self.geo_features, "prior",
-             "'zero' when geo_features is false (the consensus prior is read from those features)", self.prior)
+        _req(
+            self.prior != "consensus" or self.geo_features,
+            "prior",
+            "'zero' when geo_features is false (the consensus prior is read from those features)",
+            self.prior,
+        )
         _req(self.ddim_steps <= self.num_steps, "ddim_steps", f"<= num_steps={self.num_steps}", self.ddim_steps)
 
     @property
     def desc_dim(self) -> int:
         """Descriptor length per correspondence (both images): ``2 desc_patch^2`` or 0."""
-        return 2 * self.desc_patch ** 2 if self.descriptor == "patch" else 0
+        return 2 * self.desc_patch**2 if self.descriptor == "patch" else 0
 
     @property
     def cond_dim(self) -> int:
         """Length of the per-correspondence condition vector of :func:`epidiff.models.ddpm.pair_condition`."""
         return 4 + (5 if self.geo_features else 0) + self.desc_dim
-

@@ -20,8 +20,14 @@ from .targets import check_points, offset_targets
 __all__ = ["consensus_fundamental", "consensus_offsets"]
 
 
-def consensus_fundamental(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray | None = None, K1: np.ndarray | None = None,
-                          threshold_px: float = 2.0, model: str = "E") -> np.ndarray | None:
+def consensus_fundamental(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    K0: np.ndarray | None = None,
+    K1: np.ndarray | None = None,
+    threshold_px: float = 2.0,
+    model: str = "E",
+) -> np.ndarray | None:
     """A robust fundamental matrix of the matches themselves (OpenCV USAC_MAGSAC; no ground truth).
 
     ``model="E"``: ``findEssentialMat`` on ``K^-1 x`` (threshold ``threshold_px`` over the mean
@@ -38,16 +44,23 @@ def consensus_fundamental(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray | None 
         return None
     try:  # OpenCV's USAC asserts on degenerate sets (e.g. near-zero motion): no estimate
         if model == "F":
-            F_est, _ = cv2.findFundamentalMat(np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC,
-                                              float(threshold_px), 0.999, 1000)
+            F_est, _ = cv2.findFundamentalMat(
+                np.ascontiguousarray(x0), np.ascontiguousarray(x1), cv2.USAC_MAGSAC, float(threshold_px), 0.999, 1000
+            )
         else:
             if K0 is None or K1 is None:
                 raise ConfigError("consensus_model 'E' needs the intrinsics K0 and K1")
             K0, K1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
             f = 0.25 * (K0[0, 0] + K0[1, 1] + K1[0, 0] + K1[1, 1])
             n0, n1 = normalize_with_K(x0, K0), normalize_with_K(x1, K1)
-            E, _ = cv2.findEssentialMat(np.ascontiguousarray(n0), np.ascontiguousarray(n1), np.eye(3),
-                                        cv2.USAC_MAGSAC, 0.999, float(threshold_px) / f)
+            E, _ = cv2.findEssentialMat(
+                np.ascontiguousarray(n0),
+                np.ascontiguousarray(n1),
+                np.eye(3),
+                cv2.USAC_MAGSAC,
+                0.999,
+                float(threshold_px) / f,
+            )
             if E is None or E.ndim != 2 or E.shape[1] != 3 or E.shape[0] % 3 or not len(E):
                 return None
             cands = [fundamental_from_essential(e, K0, K1) for e in E.reshape(-1, 3, 3)]
@@ -59,9 +72,15 @@ def consensus_fundamental(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray | None 
     return F_est
 
 
-def consensus_offsets(x0: np.ndarray, x1: np.ndarray, threshold_px: float = 2.0, target: str = "half",
-                      K0: np.ndarray | None = None, K1: np.ndarray | None = None,
-                      model: str = "E") -> tuple[np.ndarray, np.ndarray] | None:
+def consensus_offsets(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    threshold_px: float = 2.0,
+    target: str = "half",
+    K0: np.ndarray | None = None,
+    K1: np.ndarray | None = None,
+    model: str = "E",
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The pseudo-ground-truth step towards :func:`consensus_fundamental` of the matches.
 
     Returns:

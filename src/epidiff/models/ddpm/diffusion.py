@@ -81,8 +81,9 @@ class KeypointDiffusion(KeypointDenoiser):
         c = float(self.cfg.clip_sample)
         return c * torch.tanh(k / c)
 
-    def loss(self, batch: dict[str, torch.Tensor], net: nn.Module | None = None,
-             generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def loss(
+        self, batch: dict[str, torch.Tensor], net: nn.Module | None = None, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """Per-pair losses ``(B,)``: ``total = w1 L_samp + w2 L_ddpm + w3 L_rec`` (the paper's Sec. III).
 
         Args:
@@ -121,19 +122,27 @@ class KeypointDiffusion(KeypointDenoiser):
             w = a.view(B)  # abar_t: k0_hat is only informative at low noise (its error is eps's / sqrt(abar))
             l_rec = w * ((k0_hat - k0) ** 2).sum(-1).mul(m).sum(1) / n
             mv = k0_hat.double() * cfg.patch_size
-            d = sampson_distance(batch["x0"].double() + mv[..., :2], batch["x1"].double() + mv[..., 2:],
-                                 batch["F"].double())
+            d = sampson_distance(
+                batch["x0"].double() + mv[..., :2], batch["x1"].double() + mv[..., 2:], batch["F"].double()
+            )
             rob = torch.log1p(d) if cfg.samp_robust == "log1p" else d
             l_samp = w * (rob * m.double()).sum(1).float() / n
             total = cfg.w1 * l_samp + cfg.w2 * l_ddpm + cfg.w3 * l_rec
-        return {"total": total, "samp": l_samp, "ddpm": l_ddpm, "rec": l_rec,
-                "sampson_px2": ((d * m.double()).sum(1).float() / n).detach()}
+        return {
+            "total": total,
+            "samp": l_samp,
+            "ddpm": l_ddpm,
+            "rec": l_rec,
+            "sampson_px2": ((d * m.double()).sum(1).float() / n).detach(),
+        }
 
     def _noise(self, shape: tuple[int, ...], like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         dev = generator.device if generator is not None else like.device
         return torch.randn(shape, generator=generator, device=dev, dtype=like.dtype).to(like.device)
 
-    def _x0_eps(self, x: torch.Tensor, t: int, cond: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _x0_eps(
+        self, x: torch.Tensor, t: int, cond: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         a = self.abar[t]
         tt = torch.full((x.shape[0],), t, device=x.device, dtype=torch.long)
         eps = self(x, tt, cond, mask)
@@ -141,8 +150,15 @@ class KeypointDiffusion(KeypointDenoiser):
         return x0, (x - a.sqrt() * x0) / (1 - a).sqrt()
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, mask: torch.Tensor, sampler: str = "ddim", steps: int | None = None,
-               eta: float | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        cond: torch.Tensor,
+        mask: torch.Tensor,
+        sampler: str = "ddim",
+        steps: int | None = None,
+        eta: float | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Reverse process: sampled normalised offsets ``k0``.
 
         ``"ddpm"``: ancestral sampling over all T steps with the posterior
@@ -181,13 +197,24 @@ class KeypointDiffusion(KeypointDenoiser):
             a = self.abar[t]
             ap = self.abar[ts[i + 1]] if i + 1 < len(ts) else self.abar.new_tensor(1.0)
             sigma = eta * ((1 - ap) / (1 - a)).sqrt() * (1 - a / ap).clamp_min(0).sqrt()
-            x = ap.sqrt() * x0 + (1 - ap - sigma ** 2).clamp_min(0).sqrt() * eps + sigma * self._noise((B, N, 4), cond, generator)
+            x = (
+                ap.sqrt() * x0
+                + (1 - ap - sigma**2).clamp_min(0).sqrt() * eps
+                + sigma * self._noise((B, N, 4), cond, generator)
+            )
         return (x + self.prior_mean(cond)) * mask[..., None]
 
     @torch.no_grad()
-    def sample_mean(self, cond: torch.Tensor, mask: torch.Tensor, n_samples: int | None = None,
-                    sampler: str = "ddim", steps: int | None = None, eta: float | None = None,
-                    generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample_mean(
+        self,
+        cond: torch.Tensor,
+        mask: torch.Tensor,
+        n_samples: int | None = None,
+        sampler: str = "ddim",
+        steps: int | None = None,
+        eta: float | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Mean of ``n_samples`` (default ``cfg.refine_samples``) draws of :meth:`sample`, run as
         one batch of ``n_samples * B`` sets (the same noise stream as one :meth:`sample` call on
         that batch, so a seeded generator gives the same result).
@@ -199,7 +226,7 @@ class KeypointDiffusion(KeypointDenoiser):
         if S < 1:
             raise ConfigError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
         B, N = mask.shape
-        rep = self.sample(cond.repeat(S, 1, 1), mask.repeat(S, 1), sampler=sampler, steps=steps, eta=eta,
-                          generator=generator)
+        rep = self.sample(
+            cond.repeat(S, 1, 1), mask.repeat(S, 1), sampler=sampler, steps=steps, eta=eta, generator=generator
+        )
         return rep.view(S, B, N, 4).mean(0)
-

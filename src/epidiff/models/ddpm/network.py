@@ -42,8 +42,9 @@ class KeypointDenoiser(nn.Module):
         d = cfg.d_model
         self.inp = nn.Sequential(nn.Linear(cfg.cond_dim + 4, d), nn.GELU(), nn.Linear(d, d))
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, activation="gelu",
-                                           batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.n_heads, 4 * d, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(layer, cfg.n_layers, enable_nested_tensor=False)
         self.out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 4))
         nn.init.zeros_(self.out[1].weight)
@@ -52,9 +53,11 @@ class KeypointDenoiser(nn.Module):
     def _check(self, k: torch.Tensor, cond: torch.Tensor, mask: torch.Tensor) -> None:
         B, N = mask.shape if mask.ndim == 2 else (None, None)
         if k.shape != (B, N, 4) or cond.shape != (B, N, self.cfg.cond_dim) or mask.dtype != torch.bool:
-            raise ValueError(f"{type(self).__name__}: expected k (B, N, 4), cond (B, N, {self.cfg.cond_dim}), "
-                             f"mask (B, N) bool; got {tuple(k.shape)}, {tuple(cond.shape)}, "
-                             f"{tuple(mask.shape)} {mask.dtype}")
+            raise ValueError(
+                f"{type(self).__name__}: expected k (B, N, 4), cond (B, N, {self.cfg.cond_dim}), "
+                f"mask (B, N) bool; got {tuple(k.shape)}, {tuple(cond.shape)}, "
+                f"{tuple(mask.shape)} {mask.dtype}"
+            )
 
     def forward(self, k_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Predict the noise.

@@ -62,7 +62,7 @@ def offset_targets(x0: np.ndarray, x1: np.ndarray, Fm: np.ndarray, target: str =
         l1, l0 = h0 @ Fn.T, h1 @ Fn  # F x0, F^T x1
         r = (h1 * l1).sum(1)
         J = np.concatenate([l0[:, :2], l1[:, :2]], 1)
-        return -r[:, None] * J / ((J ** 2).sum(1, keepdims=True) + 1e-15)
+        return -r[:, None] * J / ((J**2).sum(1, keepdims=True) + 1e-15)
     x0_gt, x1_gt = epipolar_line_projection(x0, x1, Fm)
     d = np.concatenate([x0_gt - x0, x1_gt - x1], 1)
     if target == "half":
@@ -70,4 +70,3 @@ def offset_targets(x0: np.ndarray, x1: np.ndarray, Fm: np.ndarray, target: str =
     if target == "x1":
         d[:, :2] = 0.0
     return d
-

@@ -18,5 +18,11 @@ from .losses import graph_svd_losses
 from .network import N_FEATURES, GraphDiffSVD
 from .solver import metric_scale_torch, weighted_svd_hypotheses
 
-__all__ = ["GraphSVDConfig", "GraphDiffSVD", "weighted_svd_hypotheses", "metric_scale_torch",
-           "graph_svd_losses", "N_FEATURES"]
+__all__ = [
+    "GraphSVDConfig",
+    "GraphDiffSVD",
+    "weighted_svd_hypotheses",
+    "metric_scale_torch",
+    "graph_svd_losses",
+    "N_FEATURES",
+]

@@ -44,19 +44,25 @@ class GraphSVDConfig:
     pose_irls_sigma_px: float = 1.0  #: width of the Cauchy kernel of those steps (px)
 
     def __post_init__(self) -> None:
-        require_ints(self, ("d_model", "n_layers", "n_heads", "ffn_mult", "n_hyp", "n_iters", "min_active"),
-                     "GraphSVDConfig.")
+        require_ints(
+            self, ("d_model", "n_layers", "n_heads", "ffn_mult", "n_hyp", "n_iters", "min_active"), "GraphSVDConfig."
+        )
         require_ints(self, ("k_knn", "k_knn_2d", "pose_irls_steps"), "GraphSVDConfig.", minimum=0)
         if self.d_model % self.n_heads:
             raise ConfigError(f"GraphSVDConfig: n_heads={self.n_heads} must divide d_model={self.d_model}")
         if self.epi_mode not in EPI_MODES:
             raise ConfigError(f"GraphSVDConfig.epi_mode: expected one of {EPI_MODES}, got {self.epi_mode!r}")
-        require_floats(self, ("sampson_clamp_px2", "label_threshold_px2", "select_temperature", "weight_floor",
-                              "pose_irls_sigma_px"), "GraphSVDConfig.", expected="> 0")
+        require_floats(
+            self,
+            ("sampson_clamp_px2", "label_threshold_px2", "select_temperature", "weight_floor", "pose_irls_sigma_px"),
+            "GraphSVDConfig.",
+            expected="> 0",
+        )
         for f in ("w_align", "w_epi", "w_svd", "min_flow_px", "dropout"):
             if float(getattr(self, f)) < 0:
                 raise ConfigError(f"GraphSVDConfig.{f}: expected >= 0, got {getattr(self, f)!r}")
         if not 0 < self.min_weight < 1 or not 0 < self.inlier_weight < 1:
-            raise ConfigError(f"GraphSVDConfig: min_weight and inlier_weight must lie in (0, 1), got "
-                              f"{self.min_weight}, {self.inlier_weight}")
-
+            raise ConfigError(
+                f"GraphSVDConfig: min_weight and inlier_weight must lie in (0, 1), got "
+                f"{self.min_weight}, {self.inlier_weight}"
+            )

@@ -14,8 +14,15 @@ __all__ = ["graph_svd_losses"]
 
 
 @exact_geometry()
-def graph_svd_losses(out: dict[str, Any], x0: torch.Tensor, x1: torch.Tensor, mask: torch.Tensor,
-                     F_gt: torch.Tensor, E_gt: torch.Tensor, cfg: GraphSVDConfig) -> dict[str, torch.Tensor]:
+def graph_svd_losses(
+    out: dict[str, Any],
+    x0: torch.Tensor,
+    x1: torch.Tensor,
+    mask: torch.Tensor,
+    F_gt: torch.Tensor,
+    E_gt: torch.Tensor,
+    cfg: GraphSVDConfig,
+) -> dict[str, torch.Tensor]:
     """Per-sample losses ``F3 = w1 L_align + w2 L_epi + w3 L_svd`` (paper Sec. IV), averaged over passes.
 
     With ``s_i`` the ground-truth Sampson distance (px^2, ``F_gt``) of correspondence i,

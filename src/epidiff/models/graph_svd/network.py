@@ -53,16 +53,18 @@ class _Attention(nn.Module):
         B, N, D = x.shape
         q = self.q(self.nq(x)).view(B, N, self.h, -1).transpose(1, 2)
         k, v = self.kv(self.nk(ctx)).view(B, ctx.shape[1], 2, self.h, -1).permute(2, 0, 3, 1, 4)
-        y = F_.scaled_dot_product_attention(q, k, v, attn_mask=allow[:, None],
-                                            dropout_p=self.p if self.training else 0.0)
+        y = F_.scaled_dot_product_attention(
+            q, k, v, attn_mask=allow[:, None], dropout_p=self.p if self.training else 0.0
+        )
         return x + self.o(y.transpose(1, 2).reshape(B, N, D))
 
 
 class _FFN(nn.Module):
     def __init__(self, d: int, mult: int, dropout: float) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, mult * d), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(mult * d, d))
+        self.net = nn.Sequential(
+            nn.LayerNorm(d), nn.Linear(d, mult * d), nn.GELU(), nn.Dropout(dropout), nn.Linear(mult * d, d)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.net(x)
@@ -84,8 +86,16 @@ class _Block(nn.Module):
         return self.ffn3(h3), self.ffn2(h2)
 
 
-def _features(x0n: Tensor, x1n: Tensor, P: Tensor, valid: Tensor, mask: Tensor, scores: Tensor | None,
-              res: Tensor | None, c: GraphSVDConfig) -> torch.Tensor:
+def _features(
+    x0n: Tensor,
+    x1n: Tensor,
+    P: Tensor,
+    valid: Tensor,
+    mask: Tensor,
+    scores: Tensor | None,
+    res: Tensor | None,
+    c: GraphSVDConfig,
+) -> torch.Tensor:
     """``(B, N, 13)`` float32: x0n, x1n, flow / median |flow|, P / median z, valid, score,
     log1p(residual / clamp), has-residual flag; zero on padding."""
     flow = x1n - x0n
@@ -98,8 +108,19 @@ def _features(x0n: Tensor, x1n: Tensor, P: Tensor, valid: Tensor, mask: Tensor, 
         r, has = torch.zeros_like(sc), torch.zeros_like(sc)
     else:
         r, has = torch.log1p(res / c.sampson_clamp_px2), torch.ones_like(sc)
-    f = torch.cat([x0n, x1n, flow / fs[:, None, None], Pn, v[..., None].to(flow.dtype), sc[..., None],
-                   r[..., None], has[..., None]], -1)
+    f = torch.cat(
+        [
+            x0n,
+            x1n,
+            flow / fs[:, None, None],
+            Pn,
+            v[..., None].to(flow.dtype),
+            sc[..., None],
+            r[..., None],
+            has[..., None],
+        ],
+        -1,
+    )
     return (f * mask[..., None]).float()
 
 
@@ -121,9 +142,19 @@ class GraphDiffSVD(nn.Module):
             h3, h2 = blk(h3, h2, m3, m2, mc)
         return self.head(torch.cat([h3, h2], -1)).transpose(1, 2)  # (B, M, N)
 
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, P: torch.Tensor,
-                valid: torch.Tensor, mask: torch.Tensor, mask3d: torch.Tensor, mask2d: torch.Tensor,
-                scores: torch.Tensor | None = None, with_pose: bool | None = None) -> dict[str, Any]:
+    def forward(
+        self,
+        x0: torch.Tensor,
+        x1: torch.Tensor,
+        K: torch.Tensor,
+        P: torch.Tensor,
+        valid: torch.Tensor,
+        mask: torch.Tensor,
+        mask3d: torch.Tensor,
+        mask2d: torch.Tensor,
+        scores: torch.Tensor | None = None,
+        with_pose: bool | None = None,
+    ) -> dict[str, Any]:
         """Weights, hypotheses, selection and (optionally) pose of a padded batch.
 
         Args:
@@ -147,11 +178,18 @@ class GraphDiffSVD(nn.Module):
         """
         c = self.cfg
         if x0.ndim != 3 or x0.shape[-1] != 2 or x1.shape != x0.shape:
-            raise ConfigError(f"GraphDiffSVD: x0, x1 must be (B, N, 2) of one shape, got {tuple(x0.shape)}, "
-                              f"{tuple(x1.shape)}")
+            raise ConfigError(
+                f"GraphDiffSVD: x0, x1 must be (B, N, 2) of one shape, got {tuple(x0.shape)}, {tuple(x1.shape)}"
+            )
         B, N = x0.shape[:2]
-        for name, t_, shp in (("K", K, (B, 3, 3)), ("P", P, (B, N, 3)), ("valid", valid, (B, N)),
-                              ("mask", mask, (B, N)), ("mask3d", mask3d, (B, N, N)), ("mask2d", mask2d, (B, N, N))):
+        for name, t_, shp in (
+            ("K", K, (B, 3, 3)),
+            ("P", P, (B, N, 3)),
+            ("valid", valid, (B, N)),
+            ("mask", mask, (B, N)),
+            ("mask3d", mask3d, (B, N, N)),
+            ("mask2d", mask2d, (B, N, N)),
+        ):
             if tuple(t_.shape) != shp:
                 raise ConfigError(f"GraphDiffSVD: {name} must have shape {shp}, got {tuple(t_.shape)}")
         mask, valid = mask.bool(), valid.bool()
@@ -168,22 +206,28 @@ class GraphDiffSVD(nn.Module):
         for _ in range(c.n_iters):
             logits = self._pass(_features(x0n, x1n, P, valid, mask, scores, res, c), m3, m2, mc)
             w = torch.sigmoid(logits.double()) * mask[:, None]
-            hyp = weighted_svd_hypotheses(x0, x1, K, w, mask, c.sampson_clamp_px2, c.select_temperature,
-                                          c.weight_floor)
+            hyp = weighted_svd_hypotheses(x0, x1, K, w, mask, c.sampson_clamp_px2, c.select_temperature, c.weight_floor)
             hyp.update(logits=logits, weights=w)
             passes.append(hyp)
             ar = torch.arange(B, device=x0.device)
             res = hyp["sampson"][ar, hyp["best"]].detach().nan_to_num(c.sampson_clamp_px2)
         last = passes[-1]
         ar = torch.arange(B, device=x0.device)
-        out: dict[str, Any] = {"passes": passes, "weights": last["weights"], "E_hyp": last["E"],
-                               "score": last["score"], "prob": last["prob"], "best": last["best"],
-                               "E": last["E"][ar, last["best"]], "w_sel": last["weights"][ar, last["best"]]}
+        out: dict[str, Any] = {
+            "passes": passes,
+            "weights": last["weights"],
+            "E_hyp": last["E"],
+            "score": last["score"],
+            "prob": last["prob"],
+            "best": last["best"],
+            "E": last["E"][ar, last["best"]],
+            "w_sel": last["weights"][ar, last["best"]],
+        }
         if with_pose is None:
             with_pose = not self.training
         if with_pose:
-            out["E"] = reweighted_essential(out["E"], x0, x1, K, out["w_sel"], mask, c.pose_irls_steps,
-                                            c.pose_irls_sigma_px, c.sampson_clamp_px2)
+            out["E"] = reweighted_essential(
+                out["E"], x0, x1, K, out["w_sel"], mask, c.pose_irls_steps, c.pose_irls_sigma_px, c.sampson_clamp_px2
+            )
             out.update(selected_pose(c, out, x0, x1, x0n, x1n, P, valid, mask))
         return out
-

@@ -26,14 +26,19 @@ from ...geometry.precision import exact_geometry
 from ...geometry.solvers import decompose_essential, triangulate, weighted_eight_point_torch
 from .config import GraphSVDConfig
 
-__all__ = ["weighted_svd_hypotheses", "reweighted_essential", "metric_scale_torch", "masked_median",
-           "selected_pose"]
+__all__ = ["weighted_svd_hypotheses", "reweighted_essential", "metric_scale_torch", "masked_median", "selected_pose"]
 
 
 @exact_geometry()
 def weighted_svd_hypotheses(
-    x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, w: torch.Tensor, mask: torch.Tensor,
-    clamp_px2: float, temperature: float, weight_floor: float = 1e-6,
+    x0: torch.Tensor,
+    x1: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor,
+    mask: torch.Tensor,
+    clamp_px2: float,
+    temperature: float,
+    weight_floor: float = 1e-6,
 ) -> dict[str, torch.Tensor]:
     """M weighted 8-point essential matrices, their scores and the soft-min selection (float64).
 
@@ -56,8 +61,9 @@ def weighted_svd_hypotheses(
         ``score (B, M)`` px^2, ``prob (B, M)``, ``best (B,)`` argmin index.
     """
     if w.ndim != 3 or x0.ndim != 3 or w.shape[0] != x0.shape[0] or w.shape[2] != x0.shape[1]:
-        raise ConfigError(f"weighted_svd_hypotheses: expected x0 (B, N, 2) and w (B, M, N), got "
-                          f"{tuple(x0.shape)}, {tuple(w.shape)}")
+        raise ConfigError(
+            f"weighted_svd_hypotheses: expected x0 (B, N, 2) and w (B, M, N), got {tuple(x0.shape)}, {tuple(w.shape)}"
+        )
     B, M, N = w.shape
     dt = torch.float64
     x0, x1, K, w = x0.to(dt), x1.to(dt), K.to(dt), w.to(dt)
@@ -76,8 +82,9 @@ def weighted_svd_hypotheses(
 
 
 @exact_geometry()
-def reweighted_essential(E: Tensor, x0: Tensor, x1: Tensor, K: Tensor, w: Tensor, mask: Tensor, steps: int,
-                         sigma_px: float, clamp_px2: float) -> Tensor:
+def reweighted_essential(
+    E: Tensor, x0: Tensor, x1: Tensor, K: Tensor, w: Tensor, mask: Tensor, steps: int, sigma_px: float, clamp_px2: float
+) -> Tensor:
     """The selected hypothesis polished by iteratively reweighted 8-point solves (float64).
 
     Step k solves the weighted 8-point with ``w_i / ((1 + s_i / sigma^2) g_i)`` under the previous
@@ -129,8 +136,9 @@ def reweighted_essential(E: Tensor, x0: Tensor, x1: Tensor, K: Tensor, w: Tensor
 
 
 @exact_geometry()
-def metric_scale_torch(P: torch.Tensor, x1n: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                       w: torch.Tensor) -> torch.Tensor:
+def metric_scale_torch(
+    P: torch.Tensor, x1n: torch.Tensor, R: torch.Tensor, t: torch.Tensor, w: torch.Tensor
+) -> torch.Tensor:
     """Weighted least-squares metric scale of a unit translation from lifted points (differentiable).
 
     With ``u = [x1n, 1]``, ``a = u x (R P)``, ``b = u x t`` and ``n = |u| |P|``, the point
@@ -158,8 +166,9 @@ def metric_scale_torch(P: torch.Tensor, x1n: torch.Tensor, R: torch.Tensor, t: t
 
 
 @exact_geometry()
-def _chirality(E: torch.Tensor, x0n: torch.Tensor, x1n: torch.Tensor, use: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _chirality(
+    E: torch.Tensor, x0n: torch.Tensor, x1n: torch.Tensor, use: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(R, t, n_front)`` of the decomposition with most ``use`` points in front of both cameras."""
     Rs, ts = decompose_essential(E)  # (B, 4, 3, 3), (B, 4, 3)
     eye = torch.eye(3, 4, dtype=E.dtype, device=E.device).expand(Rs.shape[:2] + (3, 4))
@@ -180,8 +189,17 @@ def masked_median(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 
 
 @exact_geometry()
-def selected_pose(cfg: GraphSVDConfig, out: dict[str, Any], x0: Tensor, x1: Tensor, x0n: Tensor, x1n: Tensor,
-                  P: Tensor, valid: Tensor, mask: Tensor) -> dict[str, Tensor]:
+def selected_pose(
+    cfg: GraphSVDConfig,
+    out: dict[str, Any],
+    x0: Tensor,
+    x1: Tensor,
+    x0n: Tensor,
+    x1n: Tensor,
+    P: Tensor,
+    valid: Tensor,
+    mask: Tensor,
+) -> dict[str, Tensor]:
     """R, t (chirality on the weighted inliers), metric scale and the failure flags of the selected hypothesis.
 
     ``out`` holds ``E (B, 3, 3)`` and its weights ``w_sel (B, N)``; the entries returned are those
@@ -200,5 +218,14 @@ def selected_pose(cfg: GraphSVDConfig, out: dict[str, Any], x0: Tensor, x1: Tens
     fail = torch.where(~finite, torch.full_like(fail, 3), fail)
     fail = torch.where(flow < cfg.min_flow_px, torch.full_like(fail, 2), fail)
     fail = torch.where(n_active < cfg.min_active, torch.full_like(fail, 1), fail)
-    return {"R": R, "t": t, "scale": scale, "t_metric": scale[:, None] * t, "n_active": n_active,
-            "n_front": n_front, "median_flow_px": flow, "ok": fail == 0, "fail": fail}
+    return {
+        "R": R,
+        "t": t,
+        "scale": scale,
+        "t_metric": scale[:, None] * t,
+        "n_active": n_active,
+        "n_front": n_front,
+        "median_flow_px": flow,
+        "ok": fail == 0,
+        "fail": fail,
+    }

@@ -80,19 +80,25 @@ class SparseEpiMatcherConfig:
             if self.resnet_weights is not None:
                 raise ConfigError("SparseEpiMatcherConfig.resnet_weights: the xfeat trunk takes no ResNet weights")
             if not float(self.xfeat_temperature) > 0:
-                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_temperature: expected > 0, got {self.xfeat_temperature}")
+                raise ConfigError(
+                    f"SparseEpiMatcherConfig.xfeat_temperature: expected > 0, got {self.xfeat_temperature}"
+                )
             if not 1 <= int(self.xfeat_keypoints_per_cell) <= ch * cw:
-                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_keypoints_per_cell: expected in [1, {ch * cw}], "
-                                  f"got {self.xfeat_keypoints_per_cell}")
+                raise ConfigError(
+                    f"SparseEpiMatcherConfig.xfeat_keypoints_per_cell: expected in [1, {ch * cw}], "
+                    f"got {self.xfeat_keypoints_per_cell}"
+                )
             if not 0.0 <= float(self.xfeat_detection_threshold) < 1.0:
-                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_detection_threshold: expected in [0, 1), "
-                                  f"got {self.xfeat_detection_threshold}")
+                raise ConfigError(
+                    f"SparseEpiMatcherConfig.xfeat_detection_threshold: expected in [0, 1), "
+                    f"got {self.xfeat_detection_threshold}"
+                )
             if int(self.xfeat_search_radius) < 0:
-                raise ConfigError(f"SparseEpiMatcherConfig.xfeat_search_radius: expected >= 0, "
-                                  f"got {self.xfeat_search_radius}")
+                raise ConfigError(
+                    f"SparseEpiMatcherConfig.xfeat_search_radius: expected >= 0, got {self.xfeat_search_radius}"
+                )
 
     @property
     def grid_hw(self) -> tuple[int, int]:
         """Token grid ``(H / cell_h, W / cell_w)``: (20, 20) for the defaults."""
         return self.image_hw[0] // self.token_cell_hw[0], self.image_hw[1] // self.token_cell_hw[1]
-

@@ -29,8 +29,9 @@ def patch_offsets(cfg: SparseEpiMatcherConfig, like: torch.Tensor) -> torch.Tens
     return torch.stack([ox, oy], -1).reshape(-1, 2)
 
 
-def patch_projection(cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, c: torch.Tensor, partner: torch.Tensor,
-                     matches0: torch.Tensor) -> dict[str, torch.Tensor]:
+def patch_projection(
+    cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, c: torch.Tensor, partner: torch.Tensor, matches0: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Fine keypoints and the top-K matches of the ResNet trunk.
 
     Args:
@@ -82,8 +83,9 @@ def patch_projection(cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, c: torch
     }
 
 
-def keypoint_matches(cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, partner: torch.Tensor, matches0: torch.Tensor,
-                     c: torch.Tensor) -> dict[str, torch.Tensor]:
+def keypoint_matches(
+    cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, partner: torch.Tensor, matches0: torch.Tensor, c: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Keypoint matches inside the matched token cells (trunk ``"xfeat"``, package docstring 7').
 
     Args: as :func:`patch_projection` (``keypoints``, ``keypoint_scores`` and ``keypoint_descriptors``
@@ -94,9 +96,15 @@ def keypoint_matches(cfg: SparseEpiMatcherConfig, f0: Feats, f1: Feats, partner:
     """
     kp0, kp1 = f0["keypoints"], f1["keypoints"]
     B, M, n, _ = kp0.shape
-    target, sim, matched = match_in_cells(partner, cfg.grid_hw, f0["keypoint_descriptors"],
-                                          f0["keypoint_scores"] > 0, f1["keypoint_descriptors"],
-                                          f1["keypoint_scores"] > 0, int(cfg.xfeat_search_radius))
+    target, sim, matched = match_in_cells(
+        partner,
+        cfg.grid_hw,
+        f0["keypoint_descriptors"],
+        f0["keypoint_scores"] > 0,
+        f1["keypoint_descriptors"],
+        f1["keypoint_scores"] > 0,
+        int(cfg.xfeat_search_radius),
+    )
     matched = matched & (matches0 >= 0)[..., None]
     C = f0["keypoint_descriptors"].shape[-1]
     flat1 = kp1.reshape(B, M * n, 2)

@@ -44,9 +44,7 @@ def sinusoidal_pe_2d(grid_hw: tuple[int, int], dim: int, like: torch.Tensor) -> 
     return pe.reshape(h * w, dim).to(like.dtype)
 
 
-def token_centers(
-    grid_hw: tuple[int, int], cell_hw: tuple[int, int], like: torch.Tensor
-) -> torch.Tensor:
+def token_centers(grid_hw: tuple[int, int], cell_hw: tuple[int, int], like: torch.Tensor) -> torch.Tensor:
     """Pixel centres of the coarse tokens, ``((c + 0.5) cell_w - 0.5, (r + 0.5) cell_h - 0.5)``.
 
     Returns:
@@ -81,4 +79,3 @@ def sample_points(fmap: torch.Tensor, xy: torch.Tensor, image_hw: tuple[int, int
     lead = xy.shape[1:-1]
     out = F.grid_sample(fmap, grid.reshape(B, -1, 1, 2), mode="bilinear", align_corners=False)
     return out[..., 0].transpose(1, 2).reshape(B, *lead, fmap.shape[1])
-

@@ -48,8 +48,11 @@ class SparseEpiMatcher(nn.Module):
             self.bin_score = nn.Parameter(torch.tensor(float(cfg.dustbin_init)))
         if cfg.trunk == "xfeat":
             self.trunk = XFeatTrunk()
-            self.adapter = nn.Sequential(nn.Conv2d(XFEAT_DIM, 2 * XFEAT_DIM, 3, padding=1), nn.ReLU(inplace=True),
-                                         nn.Conv2d(2 * XFEAT_DIM, XFEAT_DIM, 1))
+            self.adapter = nn.Sequential(
+                nn.Conv2d(XFEAT_DIM, 2 * XFEAT_DIM, 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(2 * XFEAT_DIM, XFEAT_DIM, 1),
+            )
             nn.init.zeros_(self.adapter[2].weight)
             nn.init.zeros_(self.adapter[2].bias)
             return
@@ -119,10 +122,19 @@ class SparseEpiMatcher(nn.Module):
         k = (cfg.token_cell_hw[0] // COARSE_STRIDE, cfg.token_cell_hw[1] // COARSE_STRIDE)
         pooled = F.avg_pool2d(t["dense"], kernel_size=k, stride=k)
         tokens = pooled + self.adapter(pooled)
-        kp, score = cell_keypoints(t["heatmap"], t["reliability"], cfg.token_cell_hw,
-                                   int(cfg.xfeat_keypoints_per_cell), float(cfg.xfeat_detection_threshold))
-        return {"coarse": F.normalize(tokens.flatten(2).transpose(1, 2), dim=-1), "keypoints": kp,
-                "keypoint_scores": score, "keypoint_descriptors": sample_descriptors(t["dense"], kp, cfg.image_hw)}
+        kp, score = cell_keypoints(
+            t["heatmap"],
+            t["reliability"],
+            cfg.token_cell_hw,
+            int(cfg.xfeat_keypoints_per_cell),
+            float(cfg.xfeat_detection_threshold),
+        )
+        return {
+            "coarse": F.normalize(tokens.flatten(2).transpose(1, 2), dim=-1),
+            "keypoints": kp,
+            "keypoint_scores": score,
+            "keypoint_descriptors": sample_descriptors(t["dense"], kp, cfg.image_hw),
+        }
 
     # ---------------------------------------------------------------------------- matching
     def match_features(self, f0: dict[str, torch.Tensor], f1: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -175,10 +187,20 @@ class SparseEpiMatcher(nn.Module):
         with exact_geometry():  # keypoint coordinates: a float32 product, also under autocast
             soft1 = (P @ c) / mass.clamp_min(1e-12)[..., None]
         prob, partner = P.max(dim=2)
-        common = {"scores_matrix": S, "log_assignment": log_assign, "assignment": P, "matches0": matches0,
-                  "matches1": matches1, "matching_scores0": mscores0, "coarse_keypoints0": c0,
-                  "coarse_keypoints1": c.expand(B, N, 2), "soft_keypoints1": soft1, "soft_mass0": mass,
-                  "partner0": partner, "partner_prob0": prob}
+        common = {
+            "scores_matrix": S,
+            "log_assignment": log_assign,
+            "assignment": P,
+            "matches0": matches0,
+            "matches1": matches1,
+            "matching_scores0": mscores0,
+            "coarse_keypoints0": c0,
+            "coarse_keypoints1": c.expand(B, N, 2),
+            "soft_keypoints1": soft1,
+            "soft_mass0": mass,
+            "partner0": partner,
+            "partner_prob0": prob,
+        }
         if cfg.trunk == "xfeat":
             return {**common, **keypoint_matches(cfg, f0, f1, partner, matches0, c)}
         return {**common, **patch_projection(cfg, f0, f1, c, partner, matches0)}

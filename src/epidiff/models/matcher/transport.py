@@ -9,9 +9,7 @@ import torch
 __all__ = ["log_sinkhorn", "mutual_matches"]
 
 
-def log_sinkhorn(
-    scores: torch.Tensor, iters: int, bin_score: torch.Tensor | None = None
-) -> torch.Tensor:
+def log_sinkhorn(scores: torch.Tensor, iters: int, bin_score: torch.Tensor | None = None) -> torch.Tensor:
     """Log-domain Sinkhorn normalisation (Cuturi 2013; SuperGlue's optimal transport).
 
     Without a dustbin the result is ``log P`` with ``P 1 = 1`` and ``P^T 1 = M / N`` (doubly
@@ -58,9 +56,7 @@ def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
     return (m + torch.log(torch.exp((x - m).clamp_min(-80.0)).sum(dim=dim, keepdim=True))).squeeze(dim)
 
 
-def mutual_matches(
-    P: torch.Tensor, tau: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def mutual_matches(P: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Mutual nearest neighbours of an assignment matrix above a threshold.
 
     ``(i, j)`` is a match when ``j = argmax_j' P[i, j']``, ``i = argmax_i' P[i', j]`` and
@@ -87,4 +83,3 @@ def mutual_matches(
     matches0 = torch.where(valid0, idx0, idx0.new_full((), -1))
     matches1 = torch.where(valid1, idx1, idx1.new_full((), -1))
     return matches0, matches1, torch.where(valid0, max0, max0.new_zeros(()))
-

@@ -38,8 +38,17 @@ from .matched_pairs import MatchedPairsConfig, build_matched_pairs
 from .pair_task import MatchedPairsTask
 from .synthetic import BoxScene, two_view_set
 
-__all__ = ["BaselineTaskConfig", "BaselinePair", "BaselinePairDataset", "synthetic_pairs", "corrupt",
-           "DSACTask", "DFMTask", "make_dsac_task", "make_dfm_task"]
+__all__ = [
+    "BaselineTaskConfig",
+    "BaselinePair",
+    "BaselinePairDataset",
+    "synthetic_pairs",
+    "corrupt",
+    "DSACTask",
+    "DFMTask",
+    "make_dsac_task",
+    "make_dfm_task",
+]
 
 
 @dataclass(frozen=True)
@@ -63,10 +72,13 @@ class BaselineTaskConfig(MatchedPairsConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.min_corr > self.max_corr:
-            raise ConfigError(f"baseline task min_corr: expected an integer in [8, max_corr={self.max_corr}], "
-                              f"got {self.min_corr!r}")
+            raise ConfigError(
+                f"baseline task min_corr: expected an integer in [8, max_corr={self.max_corr}], got {self.min_corr!r}"
+            )
         if not isinstance(self.outlier_fraction, (int, float)) or not 0 <= self.outlier_fraction < 1:
-            raise ConfigError(f"baseline task outlier_fraction: expected a number in [0, 1), got {self.outlier_fraction!r}")
+            raise ConfigError(
+                f"baseline task outlier_fraction: expected a number in [0, 1), got {self.outlier_fraction!r}"
+            )
 
 
 @dataclass
@@ -88,8 +100,10 @@ def synthetic_pairs(n_pairs: int, n_points: int, seed: int) -> list[BaselinePair
     :class:`~epidiff.train.tasks.synthetic.BoxScene`): 640x480, f = 500 px, points 4-40 m ahead of
     camera i, ``|y| < 6`` m, camera j ~1 m forward with a few degrees of rotation (``R = exp(w)``,
     ``w ~ N(0, 0.05^2)``, ``t_sigma = 0.3``)."""
-    return [BaselinePair(v.x0, v.x1, v.K, v.R, v.t, v.image_hw, v.name)
-            for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=6.0), rot_sigma=0.05, t_sigma=0.3)]
+    return [
+        BaselinePair(v.x0, v.x1, v.K, v.R, v.t, v.image_hw, v.name)
+        for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=6.0), rot_sigma=0.05, t_sigma=0.3)
+    ]
 
 
 class BaselinePairDataset(Dataset):
@@ -106,8 +120,9 @@ class BaselinePairDataset(Dataset):
         seed: seed of the fixed validation corruption.
     """
 
-    def __init__(self, pairs: list[BaselinePair], max_corr: int, sigma_px: float, outlier_fraction: float,
-                 train: bool, seed: int) -> None:
+    def __init__(
+        self, pairs: list[BaselinePair], max_corr: int, sigma_px: float, outlier_fraction: float, train: bool, seed: int
+    ) -> None:
         self.pairs, self.M = pairs, int(max_corr)
         self.sigma, self.outl, self.train, self.seed = float(sigma_px), float(outlier_fraction), train, int(seed)
         self._E = []
@@ -127,10 +142,16 @@ class BaselinePairDataset(Dataset):
         a[:n], b[:n] = x0[:n], x1[:n]
         mask, is_out = np.zeros(self.M, bool), np.zeros(self.M, bool)
         mask[:n], is_out[:n] = True, out[:n]
-        return {"x0": torch.from_numpy(a), "x1": torch.from_numpy(b), "mask": torch.from_numpy(mask),
-                "is_outlier": torch.from_numpy(is_out), "K": torch.from_numpy(p.K.copy()),
-                "E_gt": torch.from_numpy(self._E[idx].copy()), "R_gt": torch.from_numpy(p.R.copy()),
-                "t_gt": torch.from_numpy(p.t / np.linalg.norm(p.t))}
+        return {
+            "x0": torch.from_numpy(a),
+            "x1": torch.from_numpy(b),
+            "mask": torch.from_numpy(mask),
+            "is_outlier": torch.from_numpy(is_out),
+            "K": torch.from_numpy(p.K.copy()),
+            "E_gt": torch.from_numpy(self._E[idx].copy()),
+            "R_gt": torch.from_numpy(p.R.copy()),
+            "t_gt": torch.from_numpy(p.t / np.linalg.norm(p.t)),
+        }
 
 
 class _BaselineTask(MatchedPairsTask):
@@ -154,8 +175,9 @@ class _BaselineTask(MatchedPairsTask):
 
     def _dataset(self, train: bool) -> BaselinePairDataset:
         c = self.cfg
-        return BaselinePairDataset(self.split()[0 if train else 1], c.max_corr, c.sigma_px, c.outlier_fraction,
-                                   train, c.data_seed)
+        return BaselinePairDataset(
+            self.split()[0 if train else 1], c.max_corr, c.sigma_px, c.outlier_fraction, train, c.data_seed
+        )
 
     def loss(self, model: torch.nn.Module, batch: Any) -> dict[str, torch.Tensor]:
         """The model's per-pair losses; the forward pass runs as ``model(...)``."""

@@ -30,8 +30,14 @@ from torch.utils.data import Dataset
 from epidiff.config import to_dict
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import normalize_with_K, sampson_distance
-from epidiff.models.ddpm import (POSITIONS, DDPMConfig, KeypointDiffusion, consensus_features, offset_targets,
-                                 pair_condition)
+from epidiff.models.ddpm import (
+    POSITIONS,
+    DDPMConfig,
+    KeypointDiffusion,
+    consensus_features,
+    offset_targets,
+    pair_condition,
+)
 
 from ..trainer import register_task
 from .corruption import add_noise, item_rng
@@ -39,8 +45,17 @@ from .matched_pairs import MatchedPairsConfig, build_matched_pairs
 from .pair_task import MatchedPairsTask, length_mask, pad_stack
 from .synthetic import BoxScene, two_view_set
 
-__all__ = ["DDPMTaskConfig", "DDPMTask", "PairRecord", "DDPMPairDataset", "collate_pairs",
-           "synthetic_records", "evaluate_refinement", "make_ddpm_task", "checkpoint_ddpm_task"]
+__all__ = [
+    "DDPMTaskConfig",
+    "DDPMTask",
+    "PairRecord",
+    "DDPMPairDataset",
+    "collate_pairs",
+    "synthetic_records",
+    "evaluate_refinement",
+    "make_ddpm_task",
+    "checkpoint_ddpm_task",
+]
 
 
 @dataclass(frozen=True)
@@ -102,9 +117,10 @@ def synthetic_records(n_pairs: int, n_points: int, seed: int, desc_dim: int) -> 
     :class:`~epidiff.train.tasks.synthetic.BoxScene`: 640x480, f = 500 px, points 4-40 m ahead,
     ``|y| < 4`` m, camera j ~1 m forward with a few degrees of rotation, ``rot_sigma = 0.03``,
     ``t_sigma = 0.2``). ``desc`` is zero."""
-    return [PairRecord(v.x0, v.x1, np.ones(n_points), np.zeros((n_points, desc_dim), np.float32), v.K, v.K, v.F,
-                       v.name)
-            for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=4.0), rot_sigma=0.03, t_sigma=0.2)]
+    return [
+        PairRecord(v.x0, v.x1, np.ones(n_points), np.zeros((n_points, desc_dim), np.float32), v.K, v.K, v.F, v.name)
+        for v in two_view_set(seed, n_pairs, n_points, BoxScene(y_half=4.0), rot_sigma=0.03, t_sigma=0.2)
+    ]
 
 
 #: Columns of the consensus features in :func:`pair_condition` (after the four positions).
@@ -118,8 +134,15 @@ class DDPMPairDataset(Dataset):
     ``sigma_px = 0``) are computed once, here (module docstring); items are identical either way.
     """
 
-    def __init__(self, records: list[PairRecord], mcfg: DDPMConfig, sigma_px: float, train: bool, seed: int,
-                 pos_shift: float = 0.0) -> None:
+    def __init__(
+        self,
+        records: list[PairRecord],
+        mcfg: DDPMConfig,
+        sigma_px: float,
+        train: bool,
+        seed: int,
+        pos_shift: float = 0.0,
+    ) -> None:
         self.records, self.mcfg, self.sigma, self.train, self.seed = records, mcfg, float(sigma_px), train, seed
         self.pos_shift = float(pos_shift) if train else 0.0
         self._geo = self._fixed_consensus()
@@ -161,13 +184,18 @@ class DDPMPairDataset(Dataset):
         x0, x1 = self._noisy(r, rng)
         cond = self._condition(r, x0, x1, idx)  # positions and geometry ...
         if c.desc_dim:
-            cond[:, -c.desc_dim:] = r.desc  # ... descriptors sampled once at the matched positions
+            cond[:, -c.desc_dim :] = r.desc  # ... descriptors sampled once at the matched positions
         if self.pos_shift > 0:  # one shift of K0^-1 x0 and K1^-1 x1 alike
             cond[:, POSITIONS] += np.tile(rng.uniform(-self.pos_shift, self.pos_shift, 2), 2).astype(np.float32)
         # clamped to the sampler's range: no refined keypoint moves more than clip_sample * patch_size
         k0 = np.clip(offset_targets(x0, x1, r.F, c.target) / c.patch_size, -c.clip_sample, c.clip_sample)
-        return {"cond": torch.from_numpy(cond), "k0": torch.from_numpy(k0.astype(np.float32)),
-                "x0": torch.from_numpy(x0), "x1": torch.from_numpy(x1), "F": torch.from_numpy(r.F.copy())}
+        return {
+            "cond": torch.from_numpy(cond),
+            "k0": torch.from_numpy(k0.astype(np.float32)),
+            "x0": torch.from_numpy(x0),
+            "x1": torch.from_numpy(x1),
+            "F": torch.from_numpy(r.F.copy()),
+        }
 
 
 def collate_pairs(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -204,13 +232,25 @@ class DDPMTask(MatchedPairsTask):
             return np.concatenate([patch_descriptors(img0, x0, p), patch_descriptors(img1, x1, p)], 1)
 
         pairs, self._desc = build_matched_pairs(c, need_depth=False, desc_fn=desc_fn if m.desc_dim else None)
-        return [PairRecord(r.x0, r.x1, r.scores, r.desc if r.desc is not None else np.zeros((len(r.x0), 0), np.float32),
-                           r.K, r.K, r.F_gt, r.name) for r in pairs]
+        return [
+            PairRecord(
+                r.x0,
+                r.x1,
+                r.scores,
+                r.desc if r.desc is not None else np.zeros((len(r.x0), 0), np.float32),
+                r.K,
+                r.K,
+                r.F_gt,
+                r.name,
+            )
+            for r in pairs
+        ]
 
     def _dataset(self, train: bool) -> DDPMPairDataset:
         c = self.cfg
-        return DDPMPairDataset(self.split()[0 if train else 1], self.mcfg, c.sigma_px, train, c.data_seed,
-                               float(c.pos_shift))
+        return DDPMPairDataset(
+            self.split()[0 if train else 1], self.mcfg, c.sigma_px, train, c.data_seed, float(c.pos_shift)
+        )
 
     def collate(self, items: list) -> Any:
         """:func:`collate_pairs`."""
@@ -232,9 +272,14 @@ class DDPMTask(MatchedPairsTask):
 
 
 @torch.no_grad()
-def evaluate_refinement(model: KeypointDiffusion, dataset: DDPMPairDataset, sampler: str = "ddim",
-                        steps: int | None = None, seed: int = 0,
-                        n_samples: int | None = None) -> list[dict[str, float]]:
+def evaluate_refinement(
+    model: KeypointDiffusion,
+    dataset: DDPMPairDataset,
+    sampler: str = "ddim",
+    steps: int | None = None,
+    seed: int = 0,
+    n_samples: int | None = None,
+) -> list[dict[str, float]]:
     """Mean ground-truth-F Sampson distance (px^2) per pair before and after refinement (offset =
     mean of ``n_samples`` draws, default ``refine_samples``, as the refiner does).
 
@@ -247,11 +292,15 @@ def evaluate_refinement(model: KeypointDiffusion, dataset: DDPMPairDataset, samp
         it = dataset[k]
         cond, mask = it["cond"][None].to(dev), torch.ones(1, it["cond"].shape[0], dtype=torch.bool, device=dev)
         g = torch.Generator().manual_seed(seed)
-        k0 = model.sample_mean(cond, mask, n_samples, sampler=sampler, steps=steps,
-                               generator=g)[0].double().cpu() * model.cfg.patch_size
+        k0 = (
+            model.sample_mean(cond, mask, n_samples, sampler=sampler, steps=steps, generator=g)[0].double().cpu()
+            * model.cfg.patch_size
+        )
         d0 = sampson_distance(it["x0"], it["x1"], it["F"]).mean()
         d1 = sampson_distance(it["x0"] + k0[:, :2], it["x1"] + k0[:, 2:], it["F"]).mean()
-        rows.append({"pair": dataset.records[k].name, "initial_sampson_px2": float(d0), "refined_sampson_px2": float(d1)})
+        rows.append(
+            {"pair": dataset.records[k].name, "initial_sampson_px2": float(d0), "refined_sampson_px2": float(d1)}
+        )
     return rows
 
 

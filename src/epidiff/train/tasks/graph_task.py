@@ -50,8 +50,18 @@ from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequen
 from .pair_task import MatchedPairsTask, length_mask, pad_stack
 from .synthetic import DepthMapScene, two_view, two_view_set
 
-__all__ = ["GraphTaskConfig", "GraphTask", "GraphRecord", "PackedMask", "GraphPairDataset", "collate_graph",
-           "synthetic_pair", "corrupt", "make_record", "make_graph_task"]
+__all__ = [
+    "GraphTaskConfig",
+    "GraphTask",
+    "GraphRecord",
+    "PackedMask",
+    "GraphPairDataset",
+    "collate_graph",
+    "synthetic_pair",
+    "corrupt",
+    "make_record",
+    "make_graph_task",
+]
 
 
 @dataclass(frozen=True)
@@ -165,20 +175,44 @@ class GraphRecord:
         return self.packed2d.dense()
 
 
-def make_record(x0: np.ndarray, x1: np.ndarray, scores: np.ndarray, P: np.ndarray, valid: np.ndarray, K: np.ndarray,
-                R: np.ndarray, t: np.ndarray, image_hw: tuple[int, int], name: str, k3d: int, k2d: int) -> GraphRecord:
+def make_record(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    scores: np.ndarray,
+    P: np.ndarray,
+    valid: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    image_hw: tuple[int, int],
+    name: str,
+    k3d: int,
+    k2d: int,
+) -> GraphRecord:
     """A :class:`GraphRecord` with ``E = [t]x R``, ``F = K^-T E K^-1`` and the graph masks (packed)."""
     valid = np.asarray(valid, bool) & np.isfinite(P).all(1)
     P = np.where(valid[:, None], P, 0.0)
     E = essential_from_Rt(R, t)
     m3, m2, _ = sample_graph_masks(x0, P, valid, k3d, k2d)
-    return GraphRecord(np.asarray(x0, np.float64), np.asarray(x1, np.float64), np.asarray(scores, np.float64),
-                       P, valid, K, fundamental_from_essential(E, K), E, PackedMask.pack(m3), PackedMask.pack(m2),
-                       tuple(image_hw), name)
+    return GraphRecord(
+        np.asarray(x0, np.float64),
+        np.asarray(x1, np.float64),
+        np.asarray(scores, np.float64),
+        P,
+        valid,
+        K,
+        fundamental_from_essential(E, K),
+        E,
+        PackedMask.pack(m3),
+        PackedMask.pack(m2),
+        tuple(image_hw),
+        name,
+    )
 
 
-def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int, int] = (480, 640),
-                   f: float = 500.0) -> dict[str, np.ndarray]:
+def synthetic_pair(
+    rng: np.random.Generator, n_points: int, image_hw: tuple[int, int] = (480, 640), f: float = 500.0
+) -> dict[str, np.ndarray]:
     """Exact two-view correspondences from a smooth random depth map (KITTI-like forward motion):
     :func:`~epidiff.train.tasks.synthetic.two_view` of a
     :class:`~epidiff.train.tasks.synthetic.DepthMapScene`.
@@ -195,8 +229,14 @@ def synthetic_pair(rng: np.random.Generator, n_points: int, image_hw: tuple[int,
     return {"x0": v.x0, "x1": v.x1, "P": v.P, "K": v.K, "R": v.R, "t": v.t, "depth": v.depth}
 
 
-def corrupt(x0: np.ndarray, x1: np.ndarray, image_hw: tuple[int, int], sigma_px: float, outlier_ratio: float,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def corrupt(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    image_hw: tuple[int, int],
+    sigma_px: float,
+    outlier_ratio: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise on both keypoints and ``round(ratio N)`` outliers (``x1`` uniform in ``[0, W-1) x [0, H-1)``);
     :func:`epidiff.train.tasks.corruption.corrupt` with ``border_px=1``.
 
@@ -210,8 +250,9 @@ class GraphPairDataset(Dataset):
     """Items: ``x0, x1 (N, 2)`` f64 px (corrupted), ``P (N, 3)``, ``valid``, ``scores``, ``K``,
     ``F``, ``E`` f64, ``mask3d, mask2d (N, N)`` bool (densified from the records' packed masks)."""
 
-    def __init__(self, records: list[GraphRecord], sigma_px: float, outlier_ratio: float, train: bool,
-                 seed: int) -> None:
+    def __init__(
+        self, records: list[GraphRecord], sigma_px: float, outlier_ratio: float, train: bool, seed: int
+    ) -> None:
         self.records, self.sigma, self.ratio, self.train, self.seed = records, sigma_px, outlier_ratio, train, seed
 
     def __len__(self) -> int:
@@ -221,8 +262,18 @@ class GraphPairDataset(Dataset):
         r = self.records[idx]
         x0, x1, _ = corrupt(r.x0, r.x1, r.image_hw, self.sigma, self.ratio, item_rng(self.train, self.seed, idx))
         t = torch.from_numpy
-        return {"x0": t(x0), "x1": t(x1), "P": t(r.P), "valid": t(r.valid), "scores": t(r.scores),
-                "K": t(r.K), "F": t(r.F), "E": t(r.E), "mask3d": t(r.mask3d), "mask2d": t(r.mask2d)}
+        return {
+            "x0": t(x0),
+            "x1": t(x1),
+            "P": t(r.P),
+            "valid": t(r.valid),
+            "scores": t(r.scores),
+            "K": t(r.K),
+            "F": t(r.F),
+            "E": t(r.E),
+            "mask3d": t(r.mask3d),
+            "mask2d": t(r.mask2d),
+        }
 
 
 def collate_graph(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -252,14 +303,30 @@ class GraphTask(MatchedPairsTask):
             recs = []  # the validity draws of a scene follow it in the one stream
             for v in two_view_set(rng, c.synthetic_pairs, c.synthetic_points, **_SYNTHETIC):
                 valid = rng.random(len(v.x0)) >= c.synthetic_invalid_depth
-                recs.append(make_record(v.x0, v.x1, np.ones(len(v.x0)), v.P, valid, v.K, v.R, v.t, v.image_hw,
-                                        v.name, m.k_knn, m.k_knn_2d))
+                recs.append(
+                    make_record(
+                        v.x0,
+                        v.x1,
+                        np.ones(len(v.x0)),
+                        v.P,
+                        valid,
+                        v.K,
+                        v.R,
+                        v.t,
+                        v.image_hw,
+                        v.name,
+                        m.k_knn,
+                        m.k_knn_2d,
+                    )
+                )
             self._desc = {"data": "synthetic", "pairs": len(recs)}
             return recs
         seqs = depth_sequences(c, c.seqs, c.depth_cache)
         pairs, desc = build_matched_pairs(c, need_depth=True, sequences=seqs)
-        recs = [make_record(r.x0, r.x1, r.scores, r.P, r.valid, r.K, *r.Rt, r.image_hw, r.name, m.k_knn, m.k_knn_2d)
-                for r in pairs]
+        recs = [
+            make_record(r.x0, r.x1, r.scores, r.P, r.valid, r.K, *r.Rt, r.image_hw, r.name, m.k_knn, m.k_knn_2d)
+            for r in pairs
+        ]
         self._desc = {"data": c.data, "matcher": c.matcher, "pairs": len(recs), **desc}
         return recs
 
@@ -274,15 +341,29 @@ class GraphTask(MatchedPairsTask):
     def loss(self, model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Per-sample ``F3`` terms (:func:`epidiff.models.graph_svd.graph_svd_losses`)."""
         b = batch
-        out = model(b["x0"], b["x1"], b["K"], b["P"], b["valid"], b["mask"], b["mask3d"], b["mask2d"],
-                    scores=b["scores"], with_pose=False)
+        out = model(
+            b["x0"],
+            b["x1"],
+            b["K"],
+            b["P"],
+            b["valid"],
+            b["mask"],
+            b["mask3d"],
+            b["mask2d"],
+            scores=b["scores"],
+            with_pose=False,
+        )
         return graph_svd_losses(out, b["x0"], b["x1"], b["mask"], b["F"], b["E"], self.mcfg)
 
     def describe_data(self) -> dict:
         """Sequences / pairs used, and a hash of the training pair names."""
         names = "\n".join(r.name for r in self.split()[0])
-        return dict(self._desc, train_pairs=len(self.split()[0]), val_pairs=len(self.split()[1]),
-                    train_names_sha1=hashlib.sha1(names.encode()).hexdigest())
+        return dict(
+            self._desc,
+            train_pairs=len(self.split()[0]),
+            val_pairs=len(self.split()[1]),
+            train_names_sha1=hashlib.sha1(names.encode()).hexdigest(),
+        )
 
 
 @register_task("graph")

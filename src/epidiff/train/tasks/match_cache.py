@@ -48,9 +48,14 @@ def _sequence_identity(s: Any) -> dict[str, Any]:
         h.update(np.ascontiguousarray(s.T_w_c, np.float64).tobytes())
     first = Path(s.left_paths[0])
     st = first.stat()
-    return {"root": str(Path(s.root).resolve()), "name": s.name, "frames": len(s),
-            "image_size": list(s.image_size), "geometry_sha256": h.hexdigest(),
-            "first_image": [first.name, st.st_size, st.st_mtime_ns]}
+    return {
+        "root": str(Path(s.root).resolve()),
+        "name": s.name,
+        "frames": len(s),
+        "image_size": list(s.image_size),
+        "geometry_sha256": h.hexdigest(),
+        "first_image": [first.name, st.st_size, st.st_mtime_ns],
+    }
 
 
 def _sha256_json(obj: Any) -> str:
@@ -67,18 +72,28 @@ def _keyed_matcher_params(params: dict) -> dict:
 def match_cache_key(cfg: Any, sequences: Sequence[tuple[Any, Any]], index: np.ndarray) -> str:
     """SHA-256 (hex) naming the cache entry of the raw matches of ``cfg`` (a ``MatchedPairsConfig``;
     module docstring; device-independent)."""
-    return _sha256_json({
-        "version": _CACHE_VERSION, "matcher": cfg.matcher, "matcher_params": _keyed_matcher_params(cfg.matcher_params),
-        "matcher_ckpt": _file_sha256(cfg.matcher_ckpt) if cfg.matcher_ckpt else None,
-        "sequences": [_sequence_identity(s) for s, _ in sequences],
-        "index_sha256": hashlib.sha256(np.ascontiguousarray(index, np.int64).tobytes()).hexdigest(),
-    })
+    return _sha256_json(
+        {
+            "version": _CACHE_VERSION,
+            "matcher": cfg.matcher,
+            "matcher_params": _keyed_matcher_params(cfg.matcher_params),
+            "matcher_ckpt": _file_sha256(cfg.matcher_ckpt) if cfg.matcher_ckpt else None,
+            "sequences": [_sequence_identity(s) for s, _ in sequences],
+            "index_sha256": hashlib.sha256(np.ascontiguousarray(index, np.int64).tobytes()).hexdigest(),
+        }
+    )
 
 
 def refined_cache_key(cfg: Any, raw_key: str) -> str:
     """SHA-256 (hex) naming the refined entry: the raw key plus the refiner's bytes and the cut."""
-    return _sha256_json({"raw": raw_key, "refiner_ckpt": _file_sha256(cfg.refiner_ckpt),
-                         "max_corr": cfg.max_corr, "min_corr": cfg.min_corr})
+    return _sha256_json(
+        {
+            "raw": raw_key,
+            "refiner_ckpt": _file_sha256(cfg.refiner_ckpt),
+            "max_corr": cfg.max_corr,
+            "min_corr": cfg.min_corr,
+        }
+    )
 
 
 def load_entry(path: Path) -> Kept:
@@ -88,10 +103,13 @@ def load_entry(path: Path) -> Kept:
             pairs, off = z["pairs"], z["offsets"]
             x0, x1, sc = z["x0"], z["x1"], z["scores"]
     except (OSError, ValueError, KeyError, EOFError) as e:
-        raise DatasetError(f"{path}: unreadable match-cache entry ({type(e).__name__}: {e}); "
-                           "delete the file to recompute it") from e
-    return [(int(p[0]), int(p[1]), int(p[2]), x0[a:b].copy(), x1[a:b].copy(), sc[a:b].copy())
-            for p, a, b in zip(pairs, off[:-1], off[1:])]
+        raise DatasetError(
+            f"{path}: unreadable match-cache entry ({type(e).__name__}: {e}); delete the file to recompute it"
+        ) from e
+    return [
+        (int(p[0]), int(p[1]), int(p[2]), x0[a:b].copy(), x1[a:b].copy(), sc[a:b].copy())
+        for p, a, b in zip(pairs, off[:-1], off[1:])
+    ]
 
 
 def save_entry(path: Path, kept: Kept) -> None:
@@ -105,10 +123,14 @@ def save_entry(path: Path, kept: Kept) -> None:
         return np.concatenate(a) if a else np.zeros((0, w))
 
     with atomic_write(path, "wb") as fh:
-        np.savez(fh, pairs=np.array([k[:3] for k in kept], np.int64).reshape(-1, 3),
-                 offsets=np.concatenate([[0], np.cumsum(n)]),
-                 x0=cat([k[3] for k in kept], 2), x1=cat([k[4] for k in kept], 2),
-                 scores=np.concatenate([k[5] for k in kept]) if kept else np.zeros(0))
+        np.savez(
+            fh,
+            pairs=np.array([k[:3] for k in kept], np.int64).reshape(-1, 3),
+            offsets=np.concatenate([[0], np.cumsum(n)]),
+            x0=cat([k[3] for k in kept], 2),
+            x1=cat([k[4] for k in kept], 2),
+            scores=np.concatenate([k[5] for k in kept]) if kept else np.zeros(0),
+        )
 
 
 def cached(folder: str | None, key: str | None, compute: Callable[[], Kept]) -> Kept:

@@ -41,9 +41,23 @@ from .match_cache import cached, match_cache_key, refined_cache_key
 from .pair_matching import frame_loader, match_pairs, refine_pairs
 from .synthetic import synthetic_two_view
 
-__all__ = ["DATA", "KITTI_TRAIN_SEQS", "MatchedPairsConfig", "MatchedPair", "build_matched_pairs",
-           "depth_sequences", "gt_fundamental", "split_records", "item_rng", "corrupt", "synthetic_two_view",
-           "matches_sha256", "match_cache_key", "refined_cache_key", "check_eval_held_out"]
+__all__ = [
+    "DATA",
+    "KITTI_TRAIN_SEQS",
+    "MatchedPairsConfig",
+    "MatchedPair",
+    "build_matched_pairs",
+    "depth_sequences",
+    "gt_fundamental",
+    "split_records",
+    "item_rng",
+    "corrupt",
+    "synthetic_two_view",
+    "matches_sha256",
+    "match_cache_key",
+    "refined_cache_key",
+    "check_eval_held_out",
+]
 
 DATA = ("synthetic", "render", "kitti", "tartanair")
 
@@ -126,8 +140,11 @@ class MatchedPairsConfig:
         check_device_name(self.device, f"{lab} device")
         r = parse_frame_range(self.frames, f"{lab} frames")
         object.__setattr__(self, "frames", None if r is None else [r[0], r[1]])
-        require_ints(self, ("max_baseline", "stride", "max_corr", "min_corr", "match_batch", "synthetic_pairs",
-                            "synthetic_points"), f"{lab} ")
+        require_ints(
+            self,
+            ("max_baseline", "stride", "max_corr", "min_corr", "match_batch", "synthetic_pairs", "synthetic_points"),
+            f"{lab} ",
+        )
         if self.min_corr < self.min_corr_floor:
             raise ConfigError(f"{lab} min_corr: expected >= {self.min_corr_floor}, got {self.min_corr}")
         if not 0 < self.val_fraction < 1:
@@ -185,8 +202,9 @@ def gt_fundamental(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndar
     return fundamental_from_essential(essential_from_Rt(R, t), K0, K1)
 
 
-def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
-                    depth_cache: str | None = None) -> list[tuple[Any, Any]]:
+def depth_sequences(
+    cfg: MatchedPairsConfig, seqs: Sequence | None = None, depth_cache: str | None = None
+) -> list[tuple[Any, Any]]:
     """``[(StereoSequence, depth_fn)]`` of the configured training data, ``depth_fn(k) -> (H, W)`` m.
 
     ``"render"``: KITTI-layout sequences with their exact depth (``root`` or ``root/kitti``);
@@ -222,9 +240,14 @@ def depth_sequences(cfg: MatchedPairsConfig, seqs: Sequence | None = None,
     return out
 
 
-def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: DescFn | None = None, *,
-                        sequences: list[tuple[Any, Any]] | None = None,
-                        label: str | None = None) -> tuple[list[MatchedPair], dict]:
+def build_matched_pairs(
+    cfg: MatchedPairsConfig,
+    need_depth: bool,
+    desc_fn: DescFn | None = None,
+    *,
+    sequences: list[tuple[Any, Any]] | None = None,
+    label: str | None = None,
+) -> tuple[list[MatchedPair], dict]:
     """Match every pair of the configured (non-synthetic) data once (module docstring).
 
     Args:
@@ -249,23 +272,33 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         else:
             from epidiff.data.prep import training_sequences
 
-            sequences = [(apply_frame_range(s, cfg.frames, f"{cfg.label} frames"), None)
-                         for s in training_sequences(cfg.data, cfg.root, env=cfg.env,
-                                                     difficulty=cfg.difficulty, traj=cfg.traj)]
+            sequences = [
+                (apply_frame_range(s, cfg.frames, f"{cfg.label} frames"), None)
+                for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)
+            ]
     index = build_pair_index([len(s) for s, _ in sequences], cfg.max_baseline, cfg.stride)
     if cfg.max_pairs is not None and len(index) > cfg.max_pairs:
         rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
         index = index[rows]
     prefix = label or cfg.label.split()[0]
     raw_key = match_cache_key(cfg, sequences, index) if cfg.match_cache is not None else None
-    every = cached(cfg.match_cache, raw_key,
-                   lambda: match_pairs(cfg, sequences, index, f"{prefix}: matching pairs ({cfg.matcher})"))
-    kept = [(si, i, j, x0[: cfg.max_corr], x1[: cfg.max_corr], sc[: cfg.max_corr])
-            for si, i, j, x0, x1, sc in every if len(x0) >= cfg.min_corr]
+    every = cached(
+        cfg.match_cache,
+        raw_key,
+        lambda: match_pairs(cfg, sequences, index, f"{prefix}: matching pairs ({cfg.matcher})"),
+    )
+    kept = [
+        (si, i, j, x0[: cfg.max_corr], x1[: cfg.max_corr], sc[: cfg.max_corr])
+        for si, i, j, x0, x1, sc in every
+        if len(x0) >= cfg.min_corr
+    ]
     if cfg.refiner_ckpt:
         raw = kept
-        kept = cached(cfg.match_cache, None if raw_key is None else refined_cache_key(cfg, raw_key),
-                      lambda: refine_pairs(cfg, sequences, raw, f"{prefix}: DDPM refinement"))
+        kept = cached(
+            cfg.match_cache,
+            None if raw_key is None else refined_cache_key(cfg, raw_key),
+            lambda: refine_pairs(cfg, sequences, raw, f"{prefix}: DDPM refinement"),
+        )
     recs: list[MatchedPair] = []
     load = frame_loader(sequences, cfg.max_baseline + 2)
     depth_of: tuple[tuple[int, int], np.ndarray] | None = None  # the anchor frame's depth, read once
@@ -273,8 +306,9 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         s, depth = sequences[si]
         K = np.asarray(s.K, np.float64)
         T = np.asarray(s.T_i_j(i, j), np.float64)
-        rec = MatchedPair(x0, x1, scores, K, T, gt_fundamental(T, K, K),
-                          tuple(int(v) for v in s.image_size), s.name, int(i), int(j))
+        rec = MatchedPair(
+            x0, x1, scores, K, T, gt_fundamental(T, K, K), tuple(int(v) for v in s.image_size), s.name, int(i), int(j)
+        )
         if need_depth:
             if depth_of is None or depth_of[0] != (si, i):
                 depth_of = ((si, i), depth(i))
@@ -282,8 +316,9 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
         if desc_fn is not None:
             rec.desc = desc_fn(load(si, i), load(si, j), x0, x1)
         recs.append(rec)
-    description: dict[str, Any] = {"sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)}
-                                                 for s, _ in sequences]}
+    description: dict[str, Any] = {
+        "sequences": [{"name": s.name, "root": str(s.root), "frames": len(s)} for s, _ in sequences]
+    }
     if cfg.refiner_ckpt:
         description["refiner_ckpt"] = cfg.refiner_ckpt
     if cfg.match_cache:
@@ -291,8 +326,7 @@ def build_matched_pairs(cfg: MatchedPairsConfig, need_depth: bool, desc_fn: Desc
     return recs, description
 
 
-def split_records(records: list[R_], val_fraction: float, data_seed: int,
-                  context: str) -> tuple[list[R_], list[R_]]:
+def split_records(records: list[R_], val_fraction: float, data_seed: int, context: str) -> tuple[list[R_], list[R_]]:
     """``(train, val)``: ``max(1, round(val_fraction n))`` records held out by a permutation seeded
     with ``data_seed + 1``; both lists keep the input order.
 
@@ -323,6 +357,8 @@ def check_eval_held_out(cfg: MatchedPairsConfig, eval_seq: Any, what: str = "eva
 
     if cfg.data == "synthetic":
         return
-    seqs = [apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
-            for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)]
+    seqs = [
+        apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
+        for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)
+    ]
     check_held_out(seqs, eval_seq, what)

@@ -134,7 +134,9 @@ class MatcherTaskConfig:
                 raise ConfigError(f"MatcherTaskConfig.{name}: expected a mapping, got {getattr(self, name)!r}")
         mhw = self.model.get("image_hw")
         if mhw is not None and tuple(int(v) for v in mhw) != hw:
-            raise ConfigError(f"MatcherTaskConfig.model.image_hw {tuple(mhw)} differs from image_hw {hw}; set image_hw only")
+            raise ConfigError(
+                f"MatcherTaskConfig.model.image_hw {tuple(mhw)} differs from image_hw {hw}; set image_hw only"
+            )
         if "resnet_weights" in self.model:
             raise ConfigError("MatcherTaskConfig.model.resnet_weights: use the task's resnet_weights parameter")
         if self.resnet_weights == "":
@@ -163,8 +165,9 @@ class MatcherTask(TaskBase):
         self.cfg = from_dict(MatcherTaskConfig, params)
         self.params = self.cfg.to_params()
         weights = None if self.cfg.resnet_weights is None else str(resolve(self.cfg.resnet_weights))
-        self.model_cfg = from_dict(SparseEpiMatcherConfig, {**dict(self.cfg.model), "image_hw": self.cfg.image_hw,
-                                                             "resnet_weights": weights})
+        self.model_cfg = from_dict(
+            SparseEpiMatcherConfig, {**dict(self.cfg.model), "image_hw": self.cfg.image_hw, "resnet_weights": weights}
+        )
         self.loss_fn = SparseEpiMatcherLoss(dict(self.cfg.loss), self.model_cfg)
         self._data: tuple[PairDataset, PairDataset] | None = None
         self._bn_stale = False  # set by training-mode loss calls, cleared by recalibrate_bn
@@ -189,14 +192,18 @@ class MatcherTask(TaskBase):
         if lc.mask_mode == "radius" or lc.supervised_weight > 0:
             missing = [s.name for s, d in zip(seqs, depth) if d is None]
             if missing:
-                raise DatasetError(f"matcher loss mask_mode={lc.mask_mode!r}, supervised_weight={lc.supervised_weight} "
-                                   f"needs depth, and {missing} have none (RootSpec.depth 'sgbm' or a depth-free loss)")
+                raise DatasetError(
+                    f"matcher loss mask_mode={lc.mask_mode!r}, supervised_weight={lc.supervised_weight} "
+                    f"needs depth, and {missing} have none (RootSpec.depth 'sgbm' or a depth-free loss)"
+                )
         index = build_pair_index([len(s) for s in seqs], c.max_baseline, c.stride)
         train_idx, val_idx = split_pairs(index, c.val_fraction, c.split_seed)
         train_idx = subsample_pairs(train_idx, c.max_pairs, c.split_seed)
         val_idx = subsample_pairs(val_idx, c.max_val_pairs, c.split_seed + 1)
-        self._data = (PairDataset(seqs, train_idx, c.image_hw, depth, c.channels),
-                      PairDataset(seqs, val_idx, c.image_hw, depth, c.channels))
+        self._data = (
+            PairDataset(seqs, train_idx, c.image_hw, depth, c.channels),
+            PairDataset(seqs, val_idx, c.image_hw, depth, c.channels),
+        )
         return self._data
 
     def train_dataset(self) -> Dataset:
@@ -246,8 +253,9 @@ class MatcherTask(TaskBase):
             The number of pairs used (0 when ``precise_bn_pairs`` is 0 or the model has no BatchNorm).
         """
         frozen = {id(m) for f in model.modules() if getattr(f, "frozen_trunk", False) for m in f.modules()}
-        bns = [m for m in model.modules()
-               if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
+        bns = [
+            m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and id(m) not in frozen
+        ]
         ds = self._build_data()[0]
         n = min(self.cfg.precise_bn_pairs, len(ds))
         self._bn_stale = False
@@ -262,7 +270,7 @@ class MatcherTask(TaskBase):
         model.train()
         try:
             for k in range(0, n, self.cfg.precise_bn_batch):
-                b = self.collate([ds[i] for i in idx[k:k + self.cfg.precise_bn_batch]])
+                b = self.collate([ds[i] for i in idx[k : k + self.cfg.precise_bn_batch]])
                 model({"image0": b["image0"].to(dev), "image1": b["image1"].to(dev)})
         finally:
             for m, mom in zip(bns, moms):
@@ -275,10 +283,16 @@ class MatcherTask(TaskBase):
         if self._desc is None:  # the data never change: describe (hash) them once
             tr, va = self._build_data()
             c = self.cfg
-            self._desc = {"kind": "frame pairs for the Sparse Epi Matcher",
-                          "roots": [dict(r) for r in self.params["roots"]], "max_baseline": c.max_baseline,
-                          "stride": c.stride, "val_fraction": c.val_fraction, "split_seed": c.split_seed,
-                          "train": tr.describe(), "val": va.describe()}
+            self._desc = {
+                "kind": "frame pairs for the Sparse Epi Matcher",
+                "roots": [dict(r) for r in self.params["roots"]],
+                "max_baseline": c.max_baseline,
+                "stride": c.stride,
+                "val_fraction": c.val_fraction,
+                "split_seed": c.split_seed,
+                "train": tr.describe(),
+                "val": va.describe(),
+            }
         return json.loads(json.dumps(self._desc))
 
 

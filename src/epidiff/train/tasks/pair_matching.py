@@ -42,8 +42,11 @@ def build_matcher(cfg: Any) -> Any:
     if cfg.matcher_ckpt:
         kw["checkpoint"] = cfg.matcher_ckpt
     config_cls = getattr(MATCHERS.get(cfg.matcher), "config_cls", None)
-    if (config_cls is not None and dataclasses.is_dataclass(config_cls)
-            and "device" in {f.name for f in dataclasses.fields(config_cls)}):
+    if (
+        config_cls is not None
+        and dataclasses.is_dataclass(config_cls)
+        and "device" in {f.name for f in dataclasses.fields(config_cls)}
+    ):
         kw.setdefault("device", cfg.device)
     return make_matcher(cfg.matcher, **kw)
 
@@ -84,7 +87,7 @@ def match_pairs(cfg: Any, sequences: Sequence[tuple[Any, Any]], index: np.ndarra
             corr = matcher.match(s.load_left(i), s.load_left(j))
         else:
             while (si, i) not in feats or (si, j) not in feats:
-                chunk = order[described: described + cfg.match_batch]
+                chunk = order[described : described + cfg.match_batch]
                 described += len(chunk)
                 feats.update(zip(chunk, describe([sequences[a][0].load_left(k) for a, k in chunk])))
             corr = matcher.match_features(feats[(si, i)], feats[(si, j)])

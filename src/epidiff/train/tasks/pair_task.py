@@ -63,9 +63,12 @@ class MatchedPairsTask(TaskBase):
         """``(train, val)`` records (built once, seeded permutation)."""
         if self._split is None:
             c = self.cfg
-            self._split = split_records(self._records(), c.val_fraction, c.data_seed,
-                                        f"{self.name} task: {{n}} usable pair(s) (>= {c.min_corr} matches"
-                                        f"{self.usable})")
+            self._split = split_records(
+                self._records(),
+                c.val_fraction,
+                c.data_seed,
+                f"{self.name} task: {{n}} usable pair(s) (>= {c.min_corr} matches{self.usable})",
+            )
         return self._split
 
     def train_dataset(self) -> Dataset:
@@ -86,6 +89,15 @@ class MatchedPairsTask(TaskBase):
         both splits and a SHA-256 of the matches."""
         tr, va = self.split()
         c = self.cfg
-        return {"kind": kind, "root": c.root, "matcher": c.matcher, "max_baseline": c.max_baseline,
-                "sigma_px": c.sigma_px, **fields, **self._desc, "train_pairs": [r.name for r in tr],
-                "val_pairs": [r.name for r in va], "sha256": matches_sha256(tr + va)}
+        return {
+            "kind": kind,
+            "root": c.root,
+            "matcher": c.matcher,
+            "max_baseline": c.max_baseline,
+            "sigma_px": c.sigma_px,
+            **fields,
+            **self._desc,
+            "train_pairs": [r.name for r in tr],
+            "val_pairs": [r.name for r in va],
+            "sha256": matches_sha256(tr + va),
+        }

@@ -23,8 +23,16 @@ from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essent
 from epidiff.geometry.se3 import so3_exp
 from epidiff.geometry.stereo import lift_keypoints
 
-__all__ = ["TwoView", "BoxScene", "DepthMapScene", "pinhole_K", "random_motion", "two_view", "two_view_set",
-           "synthetic_two_view"]
+__all__ = [
+    "TwoView",
+    "BoxScene",
+    "DepthMapScene",
+    "pinhole_K",
+    "random_motion",
+    "two_view",
+    "two_view_set",
+    "synthetic_two_view",
+]
 
 
 @dataclass
@@ -87,12 +95,19 @@ class BoxScene:
         """Nothing to draw before the motion."""
         return None
 
-    def draw(self, rng: np.random.Generator, K: np.ndarray, image_hw: tuple[int, int],
-             state: None, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    def draw(
+        self, rng: np.random.Generator, K: np.ndarray, image_hw: tuple[int, int], state: None, n_points: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One round: ``(x0 (m, 2), X (m, 3))``."""
         b = self.batch
-        X = np.stack([rng.uniform(-self.x_half, self.x_half, b), rng.uniform(-self.y_half, self.y_half, b),
-                      rng.uniform(*self.z_range, b)], 1)
+        X = np.stack(
+            [
+                rng.uniform(-self.x_half, self.x_half, b),
+                rng.uniform(-self.y_half, self.y_half, b),
+                rng.uniform(*self.z_range, b),
+            ],
+            1,
+        )
         return _project(X, K), X
 
 
@@ -113,8 +128,9 @@ class DepthMapScene:
         coarse = np.exp(rng.uniform(np.log(lo), np.log(hi), self.grid)).astype(np.float32)
         return np.clip(cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC), self.min_depth, None)
 
-    def draw(self, rng: np.random.Generator, K: np.ndarray, image_hw: tuple[int, int],
-             depth: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    def draw(
+        self, rng: np.random.Generator, K: np.ndarray, image_hw: tuple[int, int], depth: np.ndarray, n_points: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One round: ``(x0 (m, 2), P (m, 3))``."""
         H, W = image_hw
         x0 = rng.uniform([1, 1], [W - 2, H - 2], (4 * n_points, 2))
@@ -122,9 +138,17 @@ class DepthMapScene:
         return x0, P
 
 
-def two_view(rng: np.random.Generator, n_points: int, scene: BoxScene | DepthMapScene, rot_sigma: float,
-             t_sigma: float, image_hw: tuple[int, int] = (480, 640), f: float = 500.0, border_px: float = 0.0,
-             name: str = "synthetic") -> TwoView:
+def two_view(
+    rng: np.random.Generator,
+    n_points: int,
+    scene: BoxScene | DepthMapScene,
+    rot_sigma: float,
+    t_sigma: float,
+    image_hw: tuple[int, int] = (480, 640),
+    f: float = 500.0,
+    border_px: float = 0.0,
+    name: str = "synthetic",
+) -> TwoView:
     """A two-view scene with exact projections (module docstring).
 
     Draw order (what a seed gives): ``scene.prepare`` (the depth map), the motion
@@ -151,8 +175,15 @@ def two_view(rng: np.random.Generator, n_points: int, scene: BoxScene | DepthMap
     return TwoView(a[:, :2].copy(), a[:, 2:4].copy(), a[:, 4:].copy(), K, R, t, (H, W), state, name)
 
 
-def two_view_set(seed: int | np.random.Generator, n_pairs: int, n_points: int, scene: BoxScene | DepthMapScene,
-                 rot_sigma: float, t_sigma: float, **kw) -> Iterator[TwoView]:
+def two_view_set(
+    seed: int | np.random.Generator,
+    n_pairs: int,
+    n_points: int,
+    scene: BoxScene | DepthMapScene,
+    rot_sigma: float,
+    t_sigma: float,
+    **kw,
+) -> Iterator[TwoView]:
     """``n_pairs`` scenes of :func:`two_view` named ``"synthetic/<k>"``, drawn one after the other
     from ``np.random.default_rng(seed)`` (or from the generator ``seed`` itself, lazily: a caller
     may draw its own per-pair extras from it between two scenes). ``kw``: of :func:`two_view`."""
@@ -161,8 +192,9 @@ def two_view_set(seed: int | np.random.Generator, n_pairs: int, n_points: int, s
         yield two_view(rng, n_points, scene, rot_sigma, t_sigma, name=f"synthetic/{k}", **kw)
 
 
-def synthetic_two_view(rng: np.random.Generator, n_points: int, rot_sigma: float, t_sigma: float,
-                       y_half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def synthetic_two_view(
+    rng: np.random.Generator, n_points: int, rot_sigma: float, t_sigma: float, y_half: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`two_view` of a :class:`BoxScene` (640x480, f = 500 px, points ``|x| < 15``,
     ``|y| < y_half``, ``4 < z < 40`` m ahead of camera i) as ``(x0, x1 (n_points, 2), K, R, t)``."""
     v = two_view(rng, n_points, BoxScene(y_half), rot_sigma, t_sigma)
