@@ -76,11 +76,7 @@ class Estimator(Protocol):
     name: str
 
     def estimate(
-        self,
-        x0: np.ndarray,
-        x1: np.ndarray,
-        K: np.ndarray,
-        image_size_hw: tuple[int, int] | None = None,
+        self, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, image_size_hw: tuple[int, int] | None = None
     ) -> EstimatorResult:
         """Estimate the pose of image j relative to image i from pixel correspondences.
 
@@ -150,12 +146,7 @@ def checked_input(
 
 
 def recover_pose_cv2(
-    E_stack: np.ndarray,
-    x0: np.ndarray,
-    x1: np.ndarray,
-    K: np.ndarray,
-    inliers: np.ndarray,
-    threshold_px: float,
+    E_stack: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, inliers: np.ndarray, threshold_px: float
 ) -> EstimatorResult:
     """Pose from the estimator's E by ``cv2.recoverPose`` on its inliers (H&Z Result 9.19).
 

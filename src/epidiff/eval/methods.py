@@ -16,9 +16,7 @@ from ..refiners import REFINERS as _REFINER_REGISTRY
 REFINERS: tuple[str, ...] = tuple(_REFINER_REGISTRY)
 
 #: Rows whose label is not the parts joined by " + " (the paper's Sec. III).
-ALIASES: dict[str, tuple[str, str | None, str]] = {
-    "Deep Fundamental Matrix": ("Sparse Epi Matcher", None, "DFM"),
-}
+ALIASES: dict[str, tuple[str, str | None, str]] = {"Deep Fundamental Matrix": ("Sparse Epi Matcher", None, "DFM")}
 
 _EST = ("RANSAC", "MAGSAC", "MAGSAC++", "DSAC")
 TABLE_I_ROWS: tuple[str, ...] = tuple(

@@ -64,13 +64,7 @@ from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, s
 from ..geometry.precision import exact_float, exact_geometry
 from .matcher import SparseEpiMatcherConfig
 
-__all__ = [
-    "SparseEpiMatcherLossConfig",
-    "SparseEpiMatcherLoss",
-    "gt_geometry",
-    "project_with_depth",
-    "huber_sampson",
-]
+__all__ = ["SparseEpiMatcherLossConfig", "SparseEpiMatcherLoss", "gt_geometry", "project_with_depth", "huber_sampson"]
 
 _MASK_MODES = ("auto", "radius", "sampson", "none")
 

@@ -32,9 +32,7 @@ def sinusoidal_pe_2d(grid_hw: tuple[int, int], dim: int, like: torch.Tensor) -> 
     h, w = grid_hw
     dt = exact_float(like.new_zeros(())).dtype  # angles in float32 at least, cast at the end
     ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=dt, device=like.device),
-        torch.arange(w, dtype=dt, device=like.device),
-        indexing="ij",
+        torch.arange(h, dtype=dt, device=like.device), torch.arange(w, dtype=dt, device=like.device), indexing="ij"
     )
     k = torch.arange(dim // 4, dtype=dt, device=like.device)
     freq = torch.exp(-math.log(10000.0) * 4.0 * k / dim)  # (dim/4,)
