@@ -214,6 +214,23 @@ def _epipolar_inputs(fn: str, x0: Array, x1: Array, Fm: Array) -> tuple[Array, A
 
 
 @exact_geometry()
+def sampson_terms(x0: Array, x1: Array, Fm: Array) -> tuple[Array, Array]:
+    """Numerator and denominator of :func:`sampson_distance`, with ``Fm`` scaled to unit Frobenius norm.
+
+    Returns:
+        ``(r^2, g)``, each ``(*, N)``: the squared algebraic residual ``(x1^T F x0)^2`` and its squared
+        gradient ``(F x0)_1^2 + (F x0)_2^2 + (F^T x1)_1^2 + (F^T x1)_2^2`` (the weight ``1 / g`` turns
+        the algebraic error into the Sampson error, H&Z Sec. 11.4.3).
+    """
+    x0, x1, Fn, x0h, x1h = _epipolar_inputs("sampson_distance", x0, x1, Fm)
+    Fx0 = x0h @ _mT(Fn)  # rows (F x0)^T, (*, N, 3)
+    Ftx1 = x1h @ Fn  # rows (F^T x1)^T
+    num = (x1h * Fx0).sum(-1) ** 2
+    den = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
+    return num, den
+
+
+@exact_geometry()
 def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) -> Array:
     """Squared Sampson distance of correspondences (paper Sec. III, ``d_S``; H&Z eq. 11.9).
 
@@ -234,11 +251,7 @@ def sampson_distance(x0: Array, x1: Array, Fm: Array, eps: float = DEFAULT_EPS) 
     Returns:
         ``(*, N)`` squared distances in the squared units of the points (px^2 for pixels).
     """
-    x0, x1, Fn, x0h, x1h = _epipolar_inputs("sampson_distance", x0, x1, Fm)
-    Fx0 = x0h @ _mT(Fn)  # rows (F x0)^T, (*, N, 3)
-    Ftx1 = x1h @ Fn  # rows (F^T x1)^T
-    num = (x1h * Fx0).sum(-1) ** 2
-    den = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
+    num, den = sampson_terms(x0, x1, Fm)
     return num / (den + eps)
 
 

@@ -21,12 +21,25 @@ import torch
 from torch import Tensor
 
 from ...errors import ConfigError
-from ...geometry.epipolar import fundamental_from_essential, sampson_distance
+from ...geometry.epipolar import DEFAULT_EPS, fundamental_from_essential, sampson_distance, sampson_terms
 from ...geometry.precision import exact_geometry
 from ...geometry.solvers import decompose_essential, triangulate, weighted_eight_point_torch
 from .config import GraphSVDConfig
 
-__all__ = ["weighted_svd_hypotheses", "reweighted_essential", "metric_scale_torch", "masked_median", "selected_pose"]
+__all__ = [
+    "truncated_score",
+    "weighted_svd_hypotheses",
+    "reweighted_essential",
+    "metric_scale_torch",
+    "masked_median",
+    "selected_pose",
+]
+
+
+def truncated_score(w: Tensor, s: Tensor, clamp_px2: float) -> Tensor:
+    """Score of a hypothesis: the ``w``-weighted mean of the Sampson distances ``s`` truncated at ``clamp_px2``
+    (over the last axis; ``w`` broadcasts against ``s``)."""
+    return (w * s.clamp(max=clamp_px2)).sum(-1) / w.sum(-1).clamp_min(1e-30)
 
 
 @exact_geometry()
@@ -76,7 +89,7 @@ def weighted_svd_hypotheses(
     Fm = fundamental_from_essential(E, K[:, None])
     s = sampson_distance(x0[:, None], x1[:, None], Fm)  # (B, M, N)
     wbar = w.mean(1) * m + weight_floor * m
-    score = (wbar[:, None] * s.clamp(max=clamp_px2)).sum(-1) / wbar.sum(-1).clamp_min(1e-30)[:, None]
+    score = truncated_score(wbar[:, None], s, clamp_px2)
     prob = torch.softmax(-torch.log(score + 1e-12) / temperature, dim=1)
     return {"E": E, "sampson": s, "score": score, "prob": prob, "best": score.argmin(1)}
 
@@ -109,26 +122,18 @@ def reweighted_essential(
     x0, x1, K, E = x0.to(dt), x1.to(dt), K.to(dt), E.to(dt)
     wm = w.to(dt) * mask.to(dt)
 
-    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
-    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
-
     def sampson(E_: Tensor) -> tuple[Tensor, Tensor]:
         """Sampson distances (px^2) and the squared gradients of the algebraic residuals."""
-        Fm = fundamental_from_essential(E_, K)
-        Fx0, Ftx1 = h0 @ Fm.transpose(-1, -2), h1 @ Fm
-        g = (Fx0[..., :2] ** 2).sum(-1) + (Ftx1[..., :2] ** 2).sum(-1)
-        return (h1 * Fx0).sum(-1) ** 2 / g.clamp_min(1e-30), g
-
-    def score(s: Tensor) -> Tensor:
-        return (wm * s.clamp(max=clamp_px2)).sum(-1) / wm.sum(-1).clamp_min(1e-30)
+        num, g = sampson_terms(x0, x1, fundamental_from_essential(E_, K))
+        return num / (g + DEFAULT_EPS), g
 
     best, (s, g) = E, sampson(E)
-    best_score = score(s)
+    best_score = truncated_score(wm, s, clamp_px2)
     for _ in range(steps):
         wk = wm / ((1.0 + s / sigma_px**2) * g.clamp_min(1e-30))
         E = weighted_eight_point_torch(x0, x1, wk / wk.amax(-1, keepdim=True).clamp_min(1e-300), K)
         s, g = sampson(E)
-        sc = score(s)
+        sc = truncated_score(wm, s, clamp_px2)
         better = (sc < best_score) & torch.isfinite(E).flatten(1).all(1)
         best = torch.where(better[:, None, None], E, best)
         best_score = torch.where(better, sc, best_score)
