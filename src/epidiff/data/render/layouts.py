@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ from epidiff.geometry.se3 import R_to_quat_xyzw, invert_T
 
 from .config import RenderConfig
 from .files import fmt, write_npy, write_png, write_text
-from .frames import plan_sequence, render_stereo_frames
+from .frames import SequencePlan, StereoFrame, plan_sequence, render_stereo_frames
 
 __all__ = [
     "render_kitti_layout",
@@ -34,6 +34,11 @@ DEFAULT_KITTI_SEQS = tuple(f"{i:02d}" for i in range(11))
 # inverse of the reader's NED -> camera reorder [1, 2, 0, 4, 5, 3, 6] (docs/CONVENTIONS.md)
 CAM_TO_NED_COLUMNS = (2, 0, 1, 5, 3, 4, 6)
 RENDERER_VERSION = 1
+
+
+def _frames(plan: SequencePlan, cfg: RenderConfig, desc: str, progress: bool) -> Iterator[StereoFrame]:
+    """The frames of ``plan`` in order, behind a tqdm bar named ``desc``."""
+    return tqdm(render_stereo_frames(plan, cfg), total=cfg.n_frames, desc=desc, disable=not progress, leave=False)
 
 
 def camera_to_ned_lines(T_w_c: np.ndarray) -> np.ndarray:
@@ -130,13 +135,7 @@ def render_kitti_layout(
         for d in dirs + [pose_path.parent]:
             d.mkdir(parents=True, exist_ok=True)
         plan = plan_sequence(cfg, "kitti", sid, color=cfg.write_color)
-        for fr in tqdm(
-            render_stereo_frames(plan, cfg),
-            total=cfg.n_frames,
-            desc=f"render kitti {sid}",
-            disable=not progress,
-            leave=False,
-        ):
+        for fr in _frames(plan, cfg, f"render kitti {sid}", progress):
             nm = names[fr.index]
             write_png(seq_dir / "image_0" / f"{nm}.png", fr.left if fr.left_grey is None else fr.left_grey)
             write_png(seq_dir / "image_1" / f"{nm}.png", fr.right if fr.right_grey is None else fr.right_grey)
@@ -202,13 +201,7 @@ def render_tartanair_layout(
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
     plan = plan_sequence(cfg, "tartanair", key, color=True)
-    for fr in tqdm(
-        render_stereo_frames(plan, cfg),
-        total=cfg.n_frames,
-        desc=f"render tartanair {key}",
-        disable=not progress,
-        leave=False,
-    ):
+    for fr in _frames(plan, cfg, f"render tartanair {key}", progress):
         n = names[fr.index]
         write_png(folder / "image_left" / f"{n}_left.png", fr.left)
         write_png(folder / "image_right" / f"{n}_right.png", fr.right)
