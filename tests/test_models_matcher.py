@@ -370,23 +370,13 @@ def test_wrapper_loads_training_checkpoint(tmp_path):
     configuration it stores; its task name is never looked up."""
     from epidiff.matchers.epi import load_sparse_epi_matcher
     from epidiff.train import save_checkpoint
+    from helpers import checkpoint_state
 
     m = _model(seed=3)
-    state = dict(
-        task="test-sparse-epi-matcher",
-        task_params={"model": to_dict(m.cfg)},
-        train_config={},
-        model=m.state_dict(),
-        optimizer={},
-        epoch=1,
-        global_step=1,
-        rng={},
-        history=[],
-        best_val=0.0,
-        best_epoch=1,
-        git_commit="unknown",
-        data={},
-        world_size=1,
+    state = checkpoint_state(
+        m,
+        "test-sparse-epi-matcher",
+        {"model": to_dict(m.cfg)},
         model_name="sparse_epi_matcher",
         model_config=to_dict(m.cfg),
     )

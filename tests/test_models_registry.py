@@ -17,6 +17,7 @@ from epidiff.models.dsac import DSAC, DSACConfig
 from epidiff.models.graph_svd import GraphDiffSVD, GraphSVDConfig
 from epidiff.models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 from epidiff.train import TrainConfig, load_checkpoint, load_model_from_checkpoint, make_task, save_checkpoint, train
+from helpers import checkpoint_state
 
 MATCHER = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20)
 DDPM = dict(d_model=32, n_layers=1, n_heads=4, num_steps=20, ddim_steps=5, descriptor="none")
@@ -43,27 +44,6 @@ TASKS = {
 }
 
 
-def _state(model: torch.nn.Module, task: str, task_params: dict, **extra) -> dict:
-    """A complete training-checkpoint state as ``save_checkpoint`` wants it."""
-    return dict(
-        task=task,
-        task_params=task_params,
-        train_config={},
-        model=model.state_dict(),
-        optimizer={},
-        epoch=1,
-        global_step=1,
-        rng={},
-        history=[],
-        best_val=0.0,
-        best_epoch=1,
-        git_commit="unknown",
-        data={},
-        world_size=1,
-        **extra,
-    )
-
-
 def _tiny(name: str, seed: int = 0) -> torch.nn.Module:
     model_cls, cfg_cls, fields = TINY[name]
     torch.manual_seed(seed)
@@ -75,7 +55,7 @@ def _save_new(tmp_path, name: str, seed: int = 0) -> tuple:
     model_name, cfg = describe_model(model)
     assert model_name == name
     path = save_checkpoint(
-        tmp_path / f"{name}.pt", _state(model, "some-task", {}, model_name=model_name, model_config=cfg)
+        tmp_path / f"{name}.pt", checkpoint_state(model, "some-task", {}, model_name=model_name, model_config=cfg)
     )
     return model, path
 
@@ -108,9 +88,9 @@ def evil(tmp_path, monkeypatch):
     monkeypatch.delitem(sys.modules, "evilmod", raising=False)
     model = _tiny("dsac")
     paths = [
-        save_checkpoint(tmp_path / "old.pt", _state(model, EVIL, {"model": DSAC_})),
+        save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, EVIL, {"model": DSAC_})),
         save_checkpoint(
-            tmp_path / "new.pt", _state(model, EVIL, {"model": DSAC_}, model_name=EVIL, model_config=DSAC_)
+            tmp_path / "new.pt", checkpoint_state(model, EVIL, {"model": DSAC_}, model_name=EVIL, model_config=DSAC_)
         ),
     ]
     yield paths, marker
@@ -156,7 +136,7 @@ def test_a_checkpoint_naming_a_module_never_imports_it(evil):
 
 def test_unknown_model_name_lists_the_known_ones(tmp_path):
     model = _tiny("dfm")
-    path = save_checkpoint(tmp_path / "x.pt", _state(model, "dfm", {}, model_name="nope", model_config={}))
+    path = save_checkpoint(tmp_path / "x.pt", checkpoint_state(model, "dfm", {}, model_name="nope", model_config={}))
     with pytest.raises(CheckpointError) as info:
         load_model(path)
     assert str(path) in str(info.value) and str(known_models()) in str(info.value)
@@ -210,7 +190,7 @@ def test_old_format_checkpoint_loads(tmp_path, task_name):
     task = make_task(task_name, params)
     torch.manual_seed(0)
     model = task.build_model().eval()
-    path = save_checkpoint(tmp_path / "old.pt", _state(model, task_name, task.params))
+    path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, task_name, task.params))
     assert "model_name" not in load_checkpoint(path)
     got = load_model(path, expect=model_name)
     assert got.name == model_name and type(got.model) is type(model) and _same_weights(got.model, model)
@@ -225,7 +205,7 @@ def test_old_ddpm_checkpoint_without_newer_fields_keeps_its_behaviour(tmp_path):
 
     model = _tiny("ddpm")
     stored = {k: v for k, v in to_dict(model.cfg).items() if k not in ("prior", "consensus_model")}
-    path = save_checkpoint(tmp_path / "old.pt", _state(model, "ddpm", {"data": "synthetic", "model": stored}))
+    path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "ddpm", {"data": "synthetic", "model": stored}))
     cfg = load_model(path).config
     assert cfg.prior == "zero" and cfg.consensus_model == "F"
     assert REFINERS["DDPM"](checkpoint=str(path)).model.cfg == cfg
@@ -236,7 +216,7 @@ def test_old_format_through_the_estimators(tmp_path):
     import epidiff.estimators_learned  # noqa: F401
 
     model = _tiny("dsac", seed=4)
-    path = save_checkpoint(tmp_path / "old.pt", _state(model, "dsac", {"data": "synthetic", "model": DSAC_}))
+    path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "dsac", {"data": "synthetic", "model": DSAC_}))
     est = make_estimator("DSAC", checkpoint=str(path), seed=7)
     assert _same_weights(est.model, model) and est.model.cfg.seed == 7
 
@@ -248,7 +228,7 @@ def test_wrong_kind_names_the_path_and_what_it_holds(tmp_path):
 
     _, new = _save_new(tmp_path, "ddpm")
     model = _tiny("ddpm")
-    old = save_checkpoint(tmp_path / "old.pt", _state(model, "ddpm", {"data": "synthetic", "model": DDPM}))
+    old = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "ddpm", {"data": "synthetic", "model": DDPM}))
     for path, holds in ((new, "'ddpm' model"), (old, "task 'ddpm'")):
         for load in (
             lambda p: load_sparse_epi_matcher(p),
@@ -268,7 +248,7 @@ def test_wrong_kind_names_the_path_and_what_it_holds(tmp_path):
 def test_weights_that_do_not_fit_name_the_path(tmp_path):
     model = _tiny("dsac")
     path = save_checkpoint(
-        tmp_path / "x.pt", _state(model, "dsac", {}, model_name="dsac", model_config={**DSAC_, "hidden": 8})
+        tmp_path / "x.pt", checkpoint_state(model, "dsac", {}, model_name="dsac", model_config={**DSAC_, "hidden": 8})
     )
     with pytest.raises(CheckpointError, match="do not fit") as info:
         load_model(path)

@@ -3,28 +3,18 @@ process on the combined batch, and as a hand-written AdamW step on it."""
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-
 import pytest
 import torch
 import yaml
 
 from epidiff.config import from_dict
 from epidiff.train import TrainConfig, load_checkpoint, make_task, seed_everything, train
+from helpers import run_torchrun
 
 # 8 training samples and a global batch of 8: exactly one step (4 samples per process);
 # 5 validation samples split 3 / 2 over the two ranks (no padding, exact global mean).
 TASK = {"n_train": 8, "n_val": 5, "hidden": 8, "dropout": 0.0, "data_seed": 2}
 TRAIN = {"epochs": 1, "batch_size": 8, "lr": 0.05, "weight_decay": 0.01, "seed": 11}
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -33,25 +23,7 @@ def ddp_ckpt(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ddp")
     params = tmp / "p.yaml"
     params.write_text(yaml.safe_dump({"train": dict(TRAIN, ckpt_out=str(tmp / "toy.pt")), "task": TASK}))
-    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--nnodes=1",
-        "--nproc_per_node=2",
-        "--master_addr=127.0.0.1",
-        f"--master_port={_free_port()}",
-        "-m",
-        "epidiff.train",
-        "toy",
-        "--params",
-        str(params),
-        "--no-progress",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = run_torchrun("toy", params, timeout=180)
     assert proc.stdout.count('"best_path"') == 1  # only rank 0 prints the summary
     assert sorted(p.name for p in tmp.iterdir()) == ["p.yaml", "toy.last.pt", "toy.pt"]
     return load_checkpoint(tmp / "toy.last.pt")

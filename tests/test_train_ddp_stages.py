@@ -1,12 +1,7 @@
 """Every training stage (matcher, ddpm, graph, dsac, dfm) runs under torchrun with 2 gloo
-processes on CPU (issue 7) and writes a loadable checkpoint; one test per stage, tiny data."""
+processes on CPU and writes a loadable checkpoint; one test per stage, tiny data."""
 
 from __future__ import annotations
-
-import os
-import socket
-import subprocess
-import sys
 
 import pytest
 import yaml
@@ -14,12 +9,7 @@ import yaml
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout
 from epidiff.train import load_checkpoint
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from helpers import run_torchrun
 
 
 @pytest.fixture(scope="module")
@@ -51,25 +41,7 @@ def _torchrun(task: str, task_params: dict, tmp) -> dict:
         "max_steps_per_epoch": 1,
     }
     params.write_text(yaml.safe_dump({"train": train, "task": task_params}))
-    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--nnodes=1",
-        "--nproc_per_node=2",
-        "--master_addr=127.0.0.1",
-        f"--master_port={_free_port()}",
-        "-m",
-        "epidiff.train",
-        task,
-        "--params",
-        str(params),
-        "--no-progress",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    run_torchrun(task, params, timeout=300)
     return load_checkpoint(tmp / f"{task}.pt")
 
 

@@ -1,0 +1,52 @@
+"""Pieces shared by several test modules (pytest puts ``tests/`` on the import path)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+
+def checkpoint_state(model: torch.nn.Module, task: str, task_params: dict, **extra) -> dict:
+    """A complete training-checkpoint state as ``save_checkpoint`` wants it."""
+    return dict(
+        task=task,
+        task_params=task_params,
+        train_config={},
+        model=model.state_dict(),
+        optimizer={},
+        epoch=1,
+        global_step=1,
+        rng={},
+        history=[],
+        best_val=0.0,
+        best_epoch=1,
+        git_commit="unknown",
+        data={},
+        world_size=1,
+        **extra,
+    )
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_torchrun(task: str, params: Path, timeout: float) -> subprocess.CompletedProcess:
+    """``python -m epidiff.train TASK --params PARAMS`` under torchrun: 2 gloo processes on this node, one
+    thread each; fails the test (with the tail of both streams) unless it exits 0."""
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2"]
+    cmd += ["--master_addr=127.0.0.1", f"--master_port={free_port()}"]
+    cmd += ["-m", "epidiff.train", task, "--params", str(params), "--no-progress"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
