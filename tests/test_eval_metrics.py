@@ -156,6 +156,19 @@ class TestScale:
         s, inl = stereo_scale(P_i, x_j, K, R, t_unit)
         assert abs(s - 1.7) < 1e-9 and inl.all()
 
+    def test_stereo_scale_ignores_static_matches_and_near_depth_errors(self):
+        # 150 true matches; 90 that do not move (x_j = x_i: epipolar inliers of a forward motion,
+        # all agreeing on s = 0) and 30 near points whose depth is 3x too small. A weighted median
+        # of the per-point solutions follows the near and static points; the consensus does not.
+        P_i, x_j, R, t_unit = stereo_scene(3, scale=1.2, n=270, n_out=0, noise_px=0.2)
+        P_i[:90] *= (6.0 / P_i[:90, 2]).clip(max=1.0)[:, None]  # near, so they weigh most in a median
+        x_i = P_i[:90] @ K.T
+        x_j[:90] = x_i[:, :2] / x_i[:, 2:]
+        P_i[90:120] /= 3.0
+        s, inl = stereo_scale(P_i, x_j, K, R, t_unit)
+        assert abs(s - 1.2) < 0.012
+        assert inl[:120].sum() < 12 and inl[120:].mean() > 0.9
+
     def test_stereo_scale_undetermined(self):
         P_i, x_j, R, t_unit = stereo_scene(2)
         bad = P_i.copy()

@@ -115,6 +115,7 @@ def stereo_scale(
     t_unit: np.ndarray,
     threshold_px: float = 2.0,
     min_points: int = 3,
+    max_candidates: int = 1024,
 ) -> tuple[float, np.ndarray]:
     """Metric scale of a unit translation from stereo-lifted points (the paper's Sec. III).
 
@@ -124,11 +125,18 @@ def stereo_scale(
     ``|u| |P_i|`` makes each residual about the angle (rad) between the ray and the point, i.e.
     about ``px / f``. The scale is:
 
-    1. ``s0`` = weighted median of the per-point solutions ``s_k = -(a.b)/(b.b)``, weights
-       ``|b|^2 / (|u| |P_i|)^2`` (their inverse variances);
-    2. inliers = points whose residual at ``s0`` is below ``threshold_px / f``;
+    1. ``s0`` = the per-point solution ``s_k = -(a.b)/(b.b)`` with the best consensus: the
+       lowest truncated score ``sum min(r^2 / tau^2, 1)`` of all points' normalised residuals
+       ``r = |a + s_k b| / n``, ``n = |u| |P_i|``, ``tau = threshold_px / f`` (a one-point
+       RANSAC over every candidate; above ``max_candidates`` points, that many evenly spaced
+       quantiles of ``s_k`` are the candidates). A consensus, not a median: matches that do not
+       move satisfy the epipolar constraint of a forward motion (``x1 = x0``) and all agree on
+       ``s = 0``, and wrong SGBM depth of a few near points outweighs the rest in a weighted
+       median;
+    2. inliers = points whose residual at ``s0`` is below ``tau``;
     3. ``s`` = least squares of the normalised residuals over the inliers,
-       ``s = -sum(a.b / n^2) / sum(b.b / n^2)``, ``n = |u| |P_i|``.
+       ``s = -sum(a.b / n^2) / sum(b.b / n^2)``; steps 2 and 3 run twice (the second time from
+       the least-squares ``s``).
 
     Args:
         P_i: ``(M, 3)`` metric points in camera i (invalid rows: non-finite or ``z <= 0``).
@@ -138,6 +146,7 @@ def stereo_scale(
         t_unit: ``(3,)`` translation direction (its norm is divided out).
         threshold_px: inlier threshold of step 2, pixels (divided by the mean focal length).
         min_points: fewer inliers give ``nan``.
+        max_candidates: most candidate scales scored in step 1.
 
     Returns:
         ``(scale, inliers)``: the scale in metres (``nan`` when it cannot be determined; negative
@@ -167,19 +176,22 @@ def stereo_scale(
     idx = np.flatnonzero(valid & (bb > 1e-12))
     if len(idx) < min_points:
         return float("nan"), inliers
-    s_k = -ab[idx] / bb[idx]
-    w = bb[idx] / nrm2[idx]
-    order = np.argsort(s_k)
-    cw = np.cumsum(w[order])
-    s0 = s_k[order][np.searchsorted(cw, 0.5 * cw[-1])]
-    res = np.linalg.norm(a[idx] + s0 * b[idx], axis=1) / np.sqrt(nrm2[idx])
-    f = 0.5 * (Km[0, 0] + Km[1, 1])
-    keep = idx[res < threshold_px / f]
-    if len(keep) < min_points:
-        return float("nan"), inliers
-    s = -np.sum(ab[keep] / nrm2[keep]) / np.sum(bb[keep] / nrm2[keep])
-    inliers[keep] = True
-    return float(s), inliers
+    # normalised terms: r(s)^2 = aa + 2 s ab + s^2 bb, each about (angle in rad)^2
+    aa, ab, bb = (np.einsum("ij,ij->i", a, a) / nrm2)[idx], ab[idx] / nrm2[idx], bb[idx] / nrm2[idx]
+    s_k = -ab / bb
+    cand = np.sort(s_k)
+    if len(cand) > max_candidates:
+        cand = cand[np.linspace(0, len(cand) - 1, max_candidates).round().astype(int)]
+    tau2 = (threshold_px / (0.5 * (Km[0, 0] + Km[1, 1]))) ** 2
+    r2 = aa[:, None] + 2 * cand[None, :] * ab[:, None] + cand[None, :] ** 2 * bb[:, None]
+    s = float(cand[np.argmin(np.minimum(r2 / tau2, 1.0).sum(0))])
+    for _ in range(2):
+        keep = aa + 2 * s * ab + s * s * bb < tau2
+        if keep.sum() < min_points:
+            return float("nan"), inliers
+        s = float(-ab[keep].sum() / bb[keep].sum())
+    inliers[idx[keep]] = True
+    return s, inliers
 
 
 def scale_translation(t_unit: np.ndarray, scale: float) -> np.ndarray:
