@@ -25,27 +25,10 @@ Camera models (documented choices, all parameters of :class:`RenderConfig`):
 - Sky pixels (no surface within ``far_m``) get depth ``sky_depth_m``.
 """
 
-from .config import RenderConfig
-from .frames import SequencePlan, StereoFrame, plan_sequence, render_stereo_frames
-from .layouts import (
-    CAM_TO_NED_COLUMNS,
-    DEFAULT_KITTI_SEQS,
-    RENDERER_VERSION,
-    camera_to_ned_lines,
-    render_kitti_layout,
-    render_tartanair_layout,
-)
+from . import config, frames, layouts
+from .config import *  # noqa: F403
+from .frames import *  # noqa: F403
+from .layouts import *  # noqa: F403
 
-__all__ = [
-    "RenderConfig",
-    "StereoFrame",
-    "SequencePlan",
-    "plan_sequence",
-    "render_stereo_frames",
-    "render_kitti_layout",
-    "render_tartanair_layout",
-    "camera_to_ned_lines",
-    "CAM_TO_NED_COLUMNS",
-    "DEFAULT_KITTI_SEQS",
-    "RENDERER_VERSION",
-]
+#: The package's interface: the public names of its configuration, frame and layout modules.
+__all__ = config.__all__ + frames.__all__ + layouts.__all__
