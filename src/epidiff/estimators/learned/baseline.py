@@ -89,8 +89,10 @@ class BaselineEstimator(CheckedEstimator):
     """Shared construction of a trained-baseline estimator: its configuration, network and device.
 
     Subclasses set ``name``, ``config_cls``, ``model_name`` (the checkpoint's model), implement
-    :meth:`~epidiff.estimators.base.CheckedEstimator.solve` and may return inference-only model
-    overrides from :meth:`model_overrides`. Input checks use the 8-point minimum.
+    :meth:`judge` (the estimate from the network's output), may call the network differently in
+    :meth:`run` and may return inference-only model overrides from :meth:`model_overrides`.
+    :meth:`solve` runs the network without gradient and turns its failures into ``ok=False``.
+    Input checks use the 8-point minimum.
     """
 
     name = ""
@@ -106,3 +108,23 @@ class BaselineEstimator(CheckedEstimator):
     def model_overrides(self) -> dict:
         """Inference-only fields of the stored model configuration replaced from ``cfg``."""
         return {}
+
+    def solve(
+        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
+    ) -> EstimatorResult:
+        """The network on the pair (:meth:`run`, no gradient), then :meth:`judge` of its output;
+        a network failure gives ``ok=False``; ``image_size_hw`` is unused."""
+        try:
+            with torch.no_grad():
+                out = self.run(*to_batch(a, b, Km, self.device))
+        except (RuntimeError, ValueError) as exc:  # LinAlgError is a RuntimeError
+            return EstimatorResult.failure(len(a), f"{self.name}: model failed: {type(exc).__name__}: {exc}")
+        return self.judge(out, a, b, Km)
+
+    def run(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> dict:
+        """The network's output on one batch (:func:`to_batch`)."""
+        return self.model(x0, x1, K, mask)
+
+    def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:  # pragma: no cover
+        """The estimate from the network's output ``out`` on the pair ``a, b`` (usually via :func:`finish`)."""
+        raise NotImplementedError

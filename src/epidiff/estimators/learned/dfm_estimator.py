@@ -13,14 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from epidiff.checks import is_number
 from epidiff.errors import ConfigError
 from epidiff.models.dfm import DeepFundamentalMatrix, weighted_count
 
 from ..base import EstimatorResult, register_estimator
-from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish, to_batch
+from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -57,16 +56,8 @@ class DFMEstimator(BaselineEstimator):
         """The Sampson inlier threshold, when ``cfg.inlier_px`` is set."""
         return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
-    def solve(
-        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
-    ) -> EstimatorResult:
-        """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
-        ``image_size_hw`` is unused."""
-        try:
-            with torch.no_grad():
-                out = self.model(*to_batch(a, b, Km, self.device))
-        except (RuntimeError, ValueError) as exc:
-            return EstimatorResult.failure(len(a), f"DFM: model failed: {type(exc).__name__}: {exc}")
+    def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:
+        """The last iteration's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`."""
         c = self.model.cfg
         n_w = int(weighted_count(out["w"][-1], c.weight_floor)[0])
         if n_w < 8:

@@ -7,7 +7,7 @@ correspondences, non-finite points, zero motion, all learned weights ~0, too few
 a solver failure) gives ``ok=False`` with a status, never NaN or an exception; malformed arguments (shapes, K) raise.
 Hypothesis sampling uses a generator seeded with ``seed``: the same input gives the same result.
 
-The checkpoint loading, input checks and pose finishing it shares with ``"DFM"`` are in
+The checkpoint loading, input checks, guarded network call and pose finishing it shares with ``"DFM"`` are in
 :mod:`epidiff.estimators.learned.baseline`.
 """
 
@@ -70,17 +70,13 @@ class DSACEstimator(BaselineEstimator):
         """The checkpoint the model came from."""
         return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
 
-    def solve(
-        self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
-    ) -> EstimatorResult:
-        """The network's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`;
-        ``image_size_hw`` is unused."""
-        try:
-            with torch.no_grad():
-                g = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
-                out = self.model(*to_batch(a, b, Km, self.device), generator=g, hypotheses=self.cfg.hypotheses)
-        except (RuntimeError, ValueError) as exc:  # LinAlgError is a RuntimeError
-            return EstimatorResult.failure(len(a), f"DSAC: model failed: {type(exc).__name__}: {exc}")
+    def run(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> dict:
+        """The network with its hypothesis sampling seeded by ``cfg.seed`` and ``cfg.hypotheses``."""
+        g = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
+        return self.model(x0, x1, K, mask, generator=g, hypotheses=self.cfg.hypotheses)
+
+    def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:
+        """The refined E and its soft inliers, then :func:`~epidiff.estimators.learned.baseline.finish`."""
         w_max = float(out["w"][0].max())
         if not np.isfinite(w_max) or w_max < 1e-6:
             return EstimatorResult.failure(len(a), f"DSAC: degenerate: all learned weights ~0 (max {w_max:.3g})")
