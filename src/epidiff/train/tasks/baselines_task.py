@@ -20,7 +20,7 @@ Run: ``python -m epidiff.train --import epidiff.train.tasks.baselines_task dsac 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -66,7 +66,6 @@ class BaselineTaskConfig(MatchedPairsConfig):
     label = "baseline task"
     min_corr_floor = 8
 
-    model: dict = field(default_factory=dict)
     outlier_fraction: float = 0.0
 
     def __post_init__(self) -> None:

@@ -20,7 +20,7 @@ Run: ``python -m epidiff.train ddpm --set data=render --set root=outputs/data --
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -84,7 +84,6 @@ class DDPMTaskConfig(MatchedPairsConfig):
 
     label = "ddpm task"
 
-    model: dict = field(default_factory=dict)
     sigma_px: float = 1.0
     pos_shift: float = 5.0
     val_draws: int = 8

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -82,7 +82,6 @@ class GraphTaskConfig(MatchedPairsConfig):
     label = "graph task"
     min_corr_floor = 8
 
-    model: dict = field(default_factory=dict)
     seqs: list | None = None
     depth_cache: str | None = None
     max_corr: int = 256

@@ -68,7 +68,8 @@ DescFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass(frozen=True)
 class MatchedPairsConfig:
-    """Data fields shared by the matched-pair tasks (each task config derives from this one).
+    """Fields shared by the matched-pair tasks (each task config derives from this one): the data
+    fields and ``model``.
 
     Attributes:
         data: ``"synthetic"``, ``"render"``, ``"kitti"`` or ``"tartanair"``.
@@ -96,6 +97,8 @@ class MatchedPairsConfig:
         val_fraction: share of pairs held out (seeded permutation).
         data_seed: seed of the pair subset, the split, synthetic scenes and validation corruption.
         synthetic_pairs, synthetic_points: size of the synthetic set.
+        model: fields of the task's model configuration
+            (:attr:`~epidiff.train.tasks.pair_task.MatchedPairsTask.model_config_cls`).
     """
 
     #: Prefix of the error messages (``"<label> <field>: expected ..."``).
@@ -126,6 +129,7 @@ class MatchedPairsConfig:
     data_seed: int = 0
     synthetic_pairs: int = 64
     synthetic_points: int = 128
+    model: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         lab = self.label

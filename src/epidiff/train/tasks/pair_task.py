@@ -44,7 +44,7 @@ class MatchedPairsTask(TaskBase):
 
     def __init__(self, params: dict[str, Any] | None = None) -> None:
         self.cfg = from_dict(self.config_cls, params)
-        self.mcfg = from_dict(self.model_config_cls, self.cfg.model)  # type: ignore[attr-defined]
+        self.mcfg = from_dict(self.model_config_cls, self.cfg.model)
         self.params = to_dict(self.cfg)
         self._split: tuple[list, list] | None = None
         self._desc: dict = {}
