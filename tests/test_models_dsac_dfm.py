@@ -96,6 +96,30 @@ def test_sampling_log_prob_closed_form_and_determinism() -> None:
     assert torch.equal(a["idx"], b["idx"]) and torch.equal(a["E"], b["E"])
 
 
+def test_dsac_refinement_never_scores_below_the_selected_hypothesis() -> None:
+    # an untrained network, short forward motions, 1 px noise and 20 % uniform outliers (where an
+    # unguarded least-squares refinement lost a quarter of the score): the final E's weighted soft
+    # inlier score (step 3) is at least the arg-max hypothesis' one, and is that hypothesis when
+    # refinement is off
+    rng = np.random.default_rng(0)
+    pairs = [p for seed in (0, 4) for p in synthetic_pairs(4, 200, seed)]
+    x0 = torch.from_numpy(np.stack([p.x0 for p in pairs]))
+    x1 = np.stack([p.x1 for p in pairs]) + rng.normal(0.0, 1.0, (8, 200, 2))
+    x1[:, :40] = rng.uniform([0, 0], [640, 480], (8, 40, 2))
+    x1, K = torch.from_numpy(x1), torch.from_numpy(np.stack([p.K for p in pairs]))
+    mask = torch.ones(8, 200, dtype=torch.bool)
+    for steps in (0, 2):
+        torch.manual_seed(0)
+        m = DSAC(DSACConfig(hypotheses=32, hidden=16, blocks=1, refine_steps=steps)).eval()
+        with torch.no_grad():
+            o = m(x0, x1, K, mask)
+        final = (o["soft_inliers"] * o["w"]).sum(-1) / o["w"].sum(-1)
+        selected = o["scores"].gather(1, o["best"][:, None])[:, 0]
+        assert (final >= selected - 1e-12).all()
+        if steps == 0:
+            assert torch.equal(o["E"], o["E_h"][torch.arange(8), o["best"]])
+
+
 def test_essential_distance_sign_and_scale() -> None:
     E = torch.randn(4, 3, 3, dtype=torch.float64)
     assert torch.allclose(essential_distance(-3.0 * E, E), torch.zeros(4, dtype=torch.float64), atol=1e-12)

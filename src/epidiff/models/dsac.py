@@ -17,7 +17,11 @@ Per pair of ``N`` pixel correspondences:
    ``alpha = exp(log_alpha)`` (initial ``alpha_init``).
 5. Refinement of the arg-max hypothesis: ``refine_steps`` weighted 8-point solves on its soft
    inliers (weights ``w_i sigmoid(beta (tau - d_i))``, residuals of the previous step held fixed,
-   IRLS); inference returns the refined E (or the arg-max hypothesis when ``refine_steps = 0``).
+   IRLS). A step is kept only when it raises the score ``s`` of step 3: a least-squares 8-point
+   projected onto the essential manifold fits a short forward motion worse than a good minimal
+   set does (on the rendered KITTI-layout pairs the unguarded refinement left fewer than 8 soft
+   inliers on 7 of 33 pairs); inference returns the kept E (the arg-max hypothesis when no step
+   is kept or ``refine_steps = 0``).
 
 Learned: the weight network (through the soft score, the refinement and the sampling) and
 ``alpha``. Training loss per pair (the expected pose loss of DSAC)::
@@ -222,11 +226,18 @@ class DSAC(PointSetModel):
         scores = torch.where(finite, scores, torch.full_like(scores, -1.0))
         p = torch.softmax(self.log_alpha.double().exp() * scores, -1)
         best = scores.detach().argmax(-1)
-        E = E_h[torch.arange(B, device=x0.device), best]
+        rows = torch.arange(B, device=x0.device)
+        E, kept_score = E_h[rows, best], scores.detach()[rows, best]
         for _ in range(c.refine_steps):
             with torch.no_grad():
                 s = self._soft(pixel_sampson(x0, x1, E, K)) * m
-            E = weighted_eight_point_torch(x0, x1, w * s + 1e-9 * m, K0=K)
+            E_new = weighted_eight_point_torch(x0, x1, w * s + 1e-9 * m, K0=K)
+            with torch.no_grad():  # the score of step 3 under the refined E
+                s_new = self._soft(pixel_sampson(x0, x1, E_new, K)) * m
+                sc = (s_new * w).sum(-1) / w.sum(-1).clamp(min=1e-12)
+                better = (sc > kept_score) & torch.isfinite(E_new).flatten(1).all(1)
+            E = torch.where(better[:, None, None], E_new, E)
+            kept_score = torch.where(better, sc, kept_score)
         with torch.no_grad():
             soft_final = self._soft(pixel_sampson(x0, x1, E, K)) * m
         return {
