@@ -236,16 +236,32 @@ class CheckedEstimator:
         raise NotImplementedError
 
 
-def check_robust_params(name: str, prob: float, threshold_px: float, max_iters: int, min_flow_px: float) -> None:
-    """The parameters every sampling estimator shares (``name``: the configuration class, for messages)."""
-    if not 0.0 < prob < 1.0:
-        raise ConfigError(f"{name}.prob: expected in (0, 1), got {prob}")
-    if not threshold_px > 0:
-        raise ConfigError(f"{name}.threshold_px: expected > 0, got {threshold_px}")
-    if max_iters < 1:
-        raise ConfigError(f"{name}.max_iters: expected >= 1, got {max_iters}")
-    if min_flow_px < 0:
-        raise ConfigError(f"{name}.min_flow_px: expected >= 0, got {min_flow_px}")
+@dataclass(frozen=True)
+class RobustConfig:
+    """The fields every sampling estimator's configuration shares, checked once.
+
+    Attributes:
+        prob: required confidence.
+        threshold_px: inlier threshold, pixels (its exact meaning is the estimator's).
+        max_iters: iteration limit.
+        min_flow_px: below this median flow ``|x1 - x0|`` (px) the pair is degenerate (ok=False).
+    """
+
+    prob: float = 0.999
+    threshold_px: float = 1.0
+    max_iters: int = 1000
+    min_flow_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        if not 0.0 < self.prob < 1.0:
+            raise ConfigError(f"{name}.prob: expected in (0, 1), got {self.prob}")
+        if not self.threshold_px > 0:
+            raise ConfigError(f"{name}.threshold_px: expected > 0, got {self.threshold_px}")
+        if self.max_iters < 1:
+            raise ConfigError(f"{name}.max_iters: expected >= 1, got {self.max_iters}")
+        if self.min_flow_px < 0:
+            raise ConfigError(f"{name}.min_flow_px: expected >= 0, got {self.min_flow_px}")
 
 
 #: Registry of estimator classes by row-name part; each class has ``config_cls``.

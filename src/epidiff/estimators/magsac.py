@@ -13,13 +13,13 @@ import numpy as np
 from ..checks import require_at_least
 from ..config import config_or_default
 from ..errors import ConfigError, EpidiffError
-from .base import CheckedEstimator, EstimatorResult, check_robust_params, recover_pose_cv2, register_estimator
+from .base import CheckedEstimator, EstimatorResult, RobustConfig, recover_pose_cv2, register_estimator
 
 __all__ = ["MagsacConfig", "MagsacEstimator"]
 
 
 @dataclass(frozen=True)
-class MagsacConfig:
+class MagsacConfig(RobustConfig):
     """Original MAGSAC from ``pymagsac`` (``use_magsac_plus_plus=False``).
 
     Attributes:
@@ -34,16 +34,12 @@ class MagsacConfig:
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
     """
 
-    prob: float = 0.999
-    threshold_px: float = 1.0
-    max_iters: int = 1000
     min_iters: int = 50
     partition_num: int = 5
     sampler: int = 0
-    min_flow_px: float = 0.3
 
     def __post_init__(self) -> None:
-        check_robust_params("MagsacConfig", self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
+        super().__post_init__()
         if self.sampler not in (0, 1, 2):
             raise ConfigError(
                 f"MagsacConfig.sampler: expected 0 (uniform), 1 (PROSAC) or 2 (P-NAPSAC), got "

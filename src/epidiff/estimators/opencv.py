@@ -15,26 +15,13 @@ import cv2
 import numpy as np
 
 from ..config import config_or_default
-from .base import CheckedEstimator, EstimatorResult, check_robust_params, recover_pose_cv2, register_estimator
+from .base import CheckedEstimator, EstimatorResult, RobustConfig, recover_pose_cv2, register_estimator
 
 __all__ = ["RansacConfig", "MagsacPPConfig", "RansacEstimator", "MagsacPPEstimator"]
 
 
 @dataclass(frozen=True)
-class _OpenCVEssentialConfig:
-    """Fields shared by the two ``cv2.findEssentialMat`` estimators (see the subclasses)."""
-
-    prob: float = 0.999
-    threshold_px: float = 1.0
-    max_iters: int = 1000
-    min_flow_px: float = 0.3
-
-    def __post_init__(self) -> None:
-        check_robust_params(type(self).__name__, self.prob, self.threshold_px, self.max_iters, self.min_flow_px)
-
-
-@dataclass(frozen=True)
-class RansacConfig(_OpenCVEssentialConfig):
+class RansacConfig(RobustConfig):
     """OpenCV RANSAC on the five-point solver (``cv2.RANSAC``).
 
     Attributes:
@@ -46,7 +33,7 @@ class RansacConfig(_OpenCVEssentialConfig):
 
 
 @dataclass(frozen=True)
-class MagsacPPConfig(_OpenCVEssentialConfig):
+class MagsacPPConfig(RobustConfig):
     """OpenCV USAC MAGSAC++ (``cv2.USAC_MAGSAC``).
 
     Attributes:
