@@ -211,6 +211,25 @@ def test_degenerate_inputs_flagged(trained: dict, name: str) -> None:
     assert not r.ok and "degenerate" in r.status and r.E is None, r.status
 
 
+def test_dfm_estimate_is_the_iteration_with_most_inliers(trained: dict) -> None:
+    est = make_estimator("DFM", checkpoint=str(trained["dfm"][1].best_path))
+    p = synthetic_pairs(1, 64, 6)[0]
+    R_gt, t_gt = p.R, p.t
+    E_gt = torch.from_numpy(essential_from_Rt(R_gt, t_gt))
+    E_bad = torch.from_numpy(essential_from_Rt(R_gt, np.cross(t_gt, [0.0, 1.0, 0.0])))
+    inl_px2 = est.model.cfg.inlier_px**2
+    # iteration 0: the true E, every residual inside; iterations 1, 2: a wrong E, 10 inside
+    residual = torch.full((3, 1, 64), 10.0 * inl_px2, dtype=torch.float64)
+    residual[0, 0] = 0.1 * inl_px2
+    residual[1:, 0, :10] = 0.1 * inl_px2
+    out = {"E": torch.stack([E_gt, E_bad, E_bad])[:, None], "w": torch.full((3, 1, 64), 0.5), "residual": residual}
+    got = est.judge(out, p.x0, p.x1, p.K)
+    assert got.ok and rre_deg(got.R, R_gt) < 1e-6 and got.inliers.all()
+    # the paper's rule, the last iteration, would give the wrong E with 10 inliers
+    last = est.judge({k: v[-1:] for k, v in out.items()}, p.x0, p.x1, p.K)
+    assert last.inliers.sum() <= 10
+
+
 def test_task_on_real_kitti_excerpt(kitti_root) -> None:
     """SIFT matches of real KITTI pairs with the ground-truth E of the poses: most matches are
     consistent with it (GT Sampson median well below a pixel^2), padded and masked to max_corr."""

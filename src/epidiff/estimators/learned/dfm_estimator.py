@@ -1,10 +1,15 @@
 """Estimator ``"DFM"``: a trained Deep Fundamental Matrix (:mod:`epidiff.models.dfm`).
 
-The model's last-iteration E (learned IRLS on the weighted 8-point) is the estimate; its
-inliers are the correspondences with Sampson distance below ``inlier_px^2`` under E, and the
-pose comes from the shared recovery (``epidiff.estimators.recover_pose_cv2``). Degenerate input
-(fewer than 8 correspondences, zero motion, fewer than 8 correspondences whose final weight
-is at least ``weight_floor``, e.g. all weights ~0, a solver failure) gives ``ok=False`` with a status.
+Of the model's D iterations (learned IRLS on the weighted 8-point), the E with the most inliers
+is the estimate (the later one on a tie), its inliers the correspondences with Sampson distance
+below ``inlier_px^2`` under it; the pose comes from the shared recovery
+(``epidiff.estimators.recover_pose_cv2``). The paper's DFM returns the last iteration: with the
+briefly trained default checkpoint the iterations are not monotone (one pair of the rendered
+KITTI-layout seq 09 went from 321 inliers at the first iteration to 1 at the last), and the
+selection never gives fewer inliers than the last iteration. Degenerate input (fewer than 8
+correspondences, zero motion, fewer than 8 correspondences whose weight at the selected
+iteration is at least ``weight_floor``, e.g. all weights ~0, a solver failure) gives
+``ok=False`` with a status.
 Deterministic (no sampling).
 """
 
@@ -57,12 +62,15 @@ class DFMEstimator(BaselineEstimator):
         return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
     def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:
-        """The last iteration's E and inliers, then :func:`~epidiff.estimators.learned.baseline.finish`."""
+        """The E and inliers of the iteration with the most inliers, then
+        :func:`~epidiff.estimators.learned.baseline.finish`."""
         c = self.model.cfg
-        n_w = int(weighted_count(out["w"][-1], c.weight_floor)[0])
+        inliers = (out["residual"][:, 0] < c.inlier_px**2).cpu().numpy()  # (D, N)
+        counts = inliers.sum(1)
+        d = len(counts) - 1 - int(np.argmax(counts[::-1]))  # the later iteration on a tie
+        n_w = int(weighted_count(out["w"][d], c.weight_floor)[0])
         if n_w < 8:
             return EstimatorResult.failure(
                 len(a), f"DFM: degenerate weighting: {n_w} correspondences with weight >= {c.weight_floor:g} (< 8)"
             )
-        inl = (out["residual"][-1, 0] < c.inlier_px**2).cpu().numpy()
-        return finish("DFM", out["E"][-1, 0].cpu().numpy(), a, b, Km, inl, c.inlier_px)
+        return finish("DFM", out["E"][d, 0].cpu().numpy(), a, b, Km, inliers[d], c.inlier_px)
