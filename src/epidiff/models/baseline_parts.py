@@ -15,16 +15,12 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from epidiff.checks import check_int as check_pos_int
-from epidiff.checks import check_pos_num
 from epidiff.config import config_or_default
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
 from epidiff.geometry.precision import exact_geometry
 
 __all__ = [
-    "check_pos_int",
-    "check_pos_num",
     "masked_context_norm",
     "WeightNet",
     "check_batch",
