@@ -1,6 +1,7 @@
 """What the trained-baseline estimators (DSAC, DFM) share: configuration, model loading, input and finish.
 
-A baseline estimator rebuilds its network from a checkpoint (:func:`load_baseline_model`), checks its
+A baseline estimator (a :class:`BaselineEstimator` subclass registered with
+:func:`baseline_estimator`) rebuilds its network from a checkpoint (:func:`load_baseline_model`), checks its
 input with :func:`epidiff.estimators.base.checked_input` (the 8-point minimum, :data:`MIN_POINTS`),
 runs the network on one batch (:func:`to_batch`) and hands the network's E and inliers to
 :func:`finish` (checks, then the shared pose recovery ``recover_pose_cv2``).
@@ -8,7 +9,10 @@ runs the network on one batch (:func:`to_batch`) and hands the network's E and i
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -17,9 +21,17 @@ from ...checks import is_number
 from ...config import config_or_default
 from ...errors import ConfigError
 from ...models.registry import load_model
-from ..base import CheckedEstimator, EstimatorResult, recover_pose_cv2
+from ..base import CheckedEstimator, EstimatorResult, recover_pose_cv2, register_estimator
 
-__all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "load_baseline_model", "to_batch", "finish"]
+__all__ = [
+    "MIN_POINTS",
+    "BaselineEstimatorConfig",
+    "BaselineEstimator",
+    "baseline_estimator",
+    "load_baseline_model",
+    "to_batch",
+    "finish",
+]
 
 #: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
 MIN_POINTS = 8
@@ -88,16 +100,19 @@ class BaselineEstimatorConfig:
 class BaselineEstimator(CheckedEstimator):
     """Shared construction of a trained-baseline estimator: its configuration, network and device.
 
-    Subclasses set ``name``, ``config_cls``, ``model_name`` (the checkpoint's model), implement
-    :meth:`judge` (the estimate from the network's output), may call the network differently in
-    :meth:`run` and may return inference-only model overrides from :meth:`model_overrides`.
-    :meth:`solve` runs the network without gradient and turns its failures into ``ok=False``.
-    Input checks use the 8-point minimum.
+    Subclasses get ``name`` and ``model_name`` (the checkpoint's model) from
+    :func:`baseline_estimator`, set ``config_cls`` and ``override_fields``, implement
+    :meth:`judge` (the estimate from the network's output) and may call the network differently
+    in :meth:`run`. :meth:`solve` runs the network without gradient and turns its failures into
+    ``ok=False``. Input checks use the 8-point minimum.
     """
 
     name = ""
     config_cls: type = BaselineEstimatorConfig
     model_name = ""
+    #: Fields of ``cfg`` that, when not None, replace the stored model configuration's field of
+    #: the same name (inference-only fields, :meth:`model_overrides`).
+    override_fields: tuple[str, ...] = ()
     min_points = MIN_POINTS
 
     def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
@@ -106,8 +121,14 @@ class BaselineEstimator(CheckedEstimator):
         self.device = torch.device(self.cfg.device)
 
     def model_overrides(self) -> dict:
-        """Inference-only fields of the stored model configuration replaced from ``cfg``."""
-        return {}
+        """Inference-only fields of the stored model configuration replaced from ``cfg``: those of
+        :attr:`override_fields` that are not None."""
+        return {f: v for f in self.override_fields if (v := getattr(self.cfg, f)) is not None}
+
+    @property
+    def checkpoint(self) -> Path | None:
+        """The checkpoint the model came from."""
+        return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
 
     def solve(
         self, a: np.ndarray, b: np.ndarray, Km: np.ndarray, image_size_hw: tuple[int, int] | None
@@ -128,3 +149,17 @@ class BaselineEstimator(CheckedEstimator):
     def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:  # pragma: no cover
         """The estimate from the network's output ``out`` on the pair ``a, b`` (usually via :func:`finish`)."""
         raise NotImplementedError
+
+
+B_ = TypeVar("B_", bound=type[BaselineEstimator])
+
+
+def baseline_estimator(name: str, model_name: str) -> Callable[[B_], B_]:
+    """Class decorator of a :class:`BaselineEstimator` subclass: sets its ``name`` and
+    ``model_name`` (the model its checkpoints hold) and registers it as estimator ``name``."""
+
+    def deco(cls: B_) -> B_:
+        cls.name, cls.model_name = name, model_name
+        return register_estimator(name)(cls)
+
+    return deco

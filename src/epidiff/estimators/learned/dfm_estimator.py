@@ -23,8 +23,8 @@ from epidiff.checks import is_number
 from epidiff.errors import ConfigError
 from epidiff.models.dfm import DeepFundamentalMatrix, weighted_count
 
-from ..base import EstimatorResult, register_estimator
-from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish
+from ..base import EstimatorResult
+from .baseline import BaselineEstimator, BaselineEstimatorConfig, baseline_estimator, finish
 
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
@@ -44,22 +44,21 @@ class DFMEstimatorConfig(BaselineEstimatorConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.inlier_px is not None and (not is_number(self.inlier_px) or self.inlier_px <= 0):
-            raise ConfigError(f"DFMEstimatorConfig.inlier_px: expected None or a number > 0, got {self.inlier_px!r}")
+        if self.inlier_px is not None:
+            if not is_number(self.inlier_px) or self.inlier_px <= 0:
+                raise ConfigError(
+                    f"DFMEstimatorConfig.inlier_px: expected None or a number > 0, got {self.inlier_px!r}"
+                )
+            object.__setattr__(self, "inlier_px", float(self.inlier_px))  # a Python float, as DFMConfig takes it
 
 
-@register_estimator("DFM")
+@baseline_estimator("DFM", model_name="dfm")
 class DFMEstimator(BaselineEstimator):
     """Trained Deep Fundamental Matrix (see the module docstring)."""
 
-    name = "DFM"
     config_cls = DFMEstimatorConfig
-    model_name = "dfm"
+    override_fields = ("inlier_px",)
     model: DeepFundamentalMatrix
-
-    def model_overrides(self) -> dict:
-        """The Sampson inlier threshold, when ``cfg.inlier_px`` is set."""
-        return {} if self.cfg.inlier_px is None else {"inlier_px": float(self.cfg.inlier_px)}
 
     def judge(self, out: dict, a: np.ndarray, b: np.ndarray, Km: np.ndarray) -> EstimatorResult:
         """The E and inliers of the iteration with the most inliers, then

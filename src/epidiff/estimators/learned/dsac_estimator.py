@@ -14,7 +14,6 @@ The checkpoint loading, input checks, guarded network call and pose finishing it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,8 +22,15 @@ from epidiff.checks import is_int
 from epidiff.errors import ConfigError
 from epidiff.models.dsac import DSAC
 
-from ..base import EstimatorResult, register_estimator
-from .baseline import BaselineEstimator, BaselineEstimatorConfig, finish, load_baseline_model, to_batch
+from ..base import EstimatorResult
+from .baseline import (
+    BaselineEstimator,
+    BaselineEstimatorConfig,
+    baseline_estimator,
+    finish,
+    load_baseline_model,
+    to_batch,
+)
 
 __all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
 
@@ -52,23 +58,13 @@ class DSACEstimatorConfig(BaselineEstimatorConfig):
             )
 
 
-@register_estimator("DSAC")
+@baseline_estimator("DSAC", model_name="dsac")
 class DSACEstimator(BaselineEstimator):
     """Trained DSAC (see the module docstring)."""
 
-    name = "DSAC"
     config_cls = DSACEstimatorConfig
-    model_name = "dsac"
+    override_fields = ("seed",)
     model: DSAC
-
-    def model_overrides(self) -> dict:
-        """The hypothesis sampling seed."""
-        return {"seed": self.cfg.seed}
-
-    @property
-    def checkpoint(self) -> Path | None:
-        """The checkpoint the model came from."""
-        return Path(self.cfg.checkpoint) if self.cfg.checkpoint else None
 
     def run(self, x0: torch.Tensor, x1: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> dict:
         """The network with its hypothesis sampling seeded by ``cfg.seed`` and ``cfg.hypotheses``."""
