@@ -43,7 +43,6 @@ __all__ = [
     "BaselinePair",
     "BaselinePairDataset",
     "synthetic_pairs",
-    "corrupt",
     "DSACTask",
     "DFMTask",
     "make_dsac_task",
