@@ -24,7 +24,8 @@ COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m"
 #: Keys that may differ between params/paper and params/paper-mini: sizes of the run...
 #: (a key of a `train:` / `task:` mapping is named by its dotted path, a list item by its index)
 SIZE_KEYS = {
-    "epochs_baselines",
+    "epochs_dsac",
+    "epochs_dfm",
     "eval_pairs",
     "eval_frames",
     "n_frames",

@@ -33,7 +33,10 @@ task:
     # the pose of the selected hypothesis polished by 5 reweighted 8-point solves (Cauchy kernel on
     # the Sampson distance; the paper's single solve is 0)
     pose_irls_steps: 5
-epochs_baselines: 3
+# DSAC is best after a few epochs (40 were worse on rendered seq 09: RTE 0.045 -> 0.111 m); DFM
+# needs more (3 -> 30 epochs: val e_dist 0.198 -> 0.067)
+epochs_dsac: 3
+epochs_dfm: 30
 dsac_ckpt_out: outputs/default/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt
 eval_root: data/rendered/kitti

@@ -30,7 +30,8 @@ task:
     w_align: 1.0
     w_epi: 1.0
     w_svd: 1.0
-epochs_baselines: 1
+epochs_dsac: 1
+epochs_dfm: 1
 dsac_ckpt_out: outputs/paper-mini/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper-mini/04_train_graph_svd/dfm.pt
 eval_root: ../shared/data/kitti_odometry_mini

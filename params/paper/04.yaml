@@ -30,7 +30,8 @@ task:
     w_align: 1.0
     w_epi: 1.0
     w_svd: 1.0
-epochs_baselines: 100
+epochs_dsac: 100
+epochs_dfm: 100
 dsac_ckpt_out: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper/04_train_graph_svd/dfm.pt
 eval_root: /data/kitti

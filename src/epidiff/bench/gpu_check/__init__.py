@@ -31,7 +31,7 @@
    measured seconds per validation pair (second batch of each validation on), and the measured
    rest of an epoch's end (precise BatchNorm, checkpoints; independent of the validation size);
    and the hours of the paper's epochs (the profile's ``train.epochs``; DSAC and DFM:
-   ``epochs_baselines``).
+   ``epochs_dsac`` and ``epochs_dfm``).
 
 Writes ``OUT/results.json`` and ``OUT/REPORT.md``. Nothing is hard-coded about timings: every
 number is measured in the run. ``--quick`` shrinks sizes for a CPU wiring run.

@@ -23,8 +23,8 @@ STAGES: dict[str, tuple[str, str]] = {
     "matcher": ("02", "train.epochs"),
     "ddpm": ("03", "train.epochs"),
     "graph": ("04", "train.epochs"),
-    "dsac": ("04", "epochs_baselines"),
-    "dfm": ("04", "epochs_baselines"),
+    "dsac": ("04", "epochs_dsac"),
+    "dfm": ("04", "epochs_dfm"),
 }
 EVAL_SEQ = "09"
 #: Training steps of each stage's first epoch left out of the steady rate.
@@ -65,7 +65,7 @@ def stage_settings(number: str, profile: str = "paper") -> dict[str, Any]:
 
 
 def setting(s: dict[str, Any], path: str) -> Any:
-    """The value at dotted ``path`` of settings ``s`` (``"train.epochs"``, ``"epochs_baselines"``)."""
+    """The value at dotted ``path`` of settings ``s`` (``"train.epochs"``, ``"epochs_dfm"``)."""
     node: Any = s
     for name in path.split("."):
         node = node[name]
