@@ -178,6 +178,13 @@ class TestScale:
         assert np.isnan(stereo_scale(P_i, x_j, K, R, np.zeros(3))[0])
         with pytest.raises(ValueError, match="P_i"):
             stereo_scale(P_i[:, :2], x_j, K, R, t_unit)
+        with pytest.raises(ValueError, match="max_candidates"):
+            stereo_scale(P_i, x_j, K, R, t_unit, max_candidates=0)
+        # fewer candidates than points: evenly spaced quantiles of the per-point scales, same answer here
+        assert (
+            abs(stereo_scale(P_i, x_j, K, R, t_unit, max_candidates=16)[0] - stereo_scale(P_i, x_j, K, R, t_unit)[0])
+            < 1e-3
+        )
         with pytest.raises(ValueError, match="non-zero"):
             scale_translation(np.zeros(3), 1.0)
 
