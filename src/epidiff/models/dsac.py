@@ -228,18 +228,19 @@ class DSAC(PointSetModel):
         best = scores.detach().argmax(-1)
         rows = torch.arange(B, device=x0.device)
         E, kept_score = E_h[rows, best], scores.detach()[rows, best]
+        with torch.no_grad():  # soft memberships under the kept E, carried with it
+            soft_kept = self._soft(pixel_sampson(x0, x1, E, K)) * m
         for _ in range(c.refine_steps):
-            with torch.no_grad():
-                s = self._soft(pixel_sampson(x0, x1, E, K)) * m
-            E_new = weighted_eight_point_torch(x0, x1, w * s + 1e-9 * m, K0=K)
+            E_new = weighted_eight_point_torch(x0, x1, w * soft_kept + 1e-9 * m, K0=K)
             with torch.no_grad():  # the score of step 3 under the refined E
                 s_new = self._soft(pixel_sampson(x0, x1, E_new, K)) * m
                 sc = (s_new * w).sum(-1) / w.sum(-1).clamp(min=1e-12)
                 better = (sc > kept_score) & torch.isfinite(E_new).flatten(1).all(1)
+            if not bool(better.any()):  # nothing changed: a further step would solve the same system
+                break
             E = torch.where(better[:, None, None], E_new, E)
+            soft_kept = torch.where(better[:, None], s_new, soft_kept)
             kept_score = torch.where(better, sc, kept_score)
-        with torch.no_grad():
-            soft_final = self._soft(pixel_sampson(x0, x1, E, K)) * m
         return {
             "w": w,
             "idx": idx,
@@ -249,7 +250,7 @@ class DSAC(PointSetModel):
             "p": p,
             "best": best,
             "E": E,
-            "soft_inliers": soft_final,
+            "soft_inliers": soft_kept,
         }
 
     @exact_geometry()
