@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..checks import check_int
 from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
 from ..geometry.se3 import invert_T, make_T, rotation_angle_deg
 
@@ -161,8 +162,7 @@ def stereo_scale(
     t = np.asarray(t_unit, np.float64).reshape(-1)
     if Km.shape != (3, 3) or Rm.shape != (3, 3) or t.shape != (3,):
         raise ValueError(f"stereo_scale: expected K (3,3), R (3,3), t (3,), got {Km.shape}, {Rm.shape}, {t.shape}")
-    if not (isinstance(max_candidates, (int, np.integer)) and max_candidates >= 1):
-        raise ValueError(f"stereo_scale: max_candidates must be an integer >= 1, got {max_candidates!r}")
+    check_int("stereo_scale: max_candidates", max_candidates)
     inliers = np.zeros(len(P), bool)
     tn = np.linalg.norm(t)
     valid = np.isfinite(P).all(1) & np.isfinite(x).all(1) & (P[:, 2] > 0)
