@@ -13,6 +13,7 @@ from .epipolar import (
     to_homogeneous,
 )
 from .precision import exact_float, exact_geometry
+from .refine import refine_essential, robust_sampson_cost
 from .graph import edges_to_mask, knn_graph, mst_edges, steiner_graph
 from .se3 import (
     R_to_quat_xyzw,
@@ -70,6 +71,8 @@ __all__ = [
     "sgbm_disparity",
     "skew",
     "so3_exp",
+    "refine_essential",
+    "robust_sampson_cost",
     "steiner_graph",
     "to_homogeneous",
     "triangulate",

@@ -1,0 +1,117 @@
+"""Non-linear refinement of an essential matrix on its manifold (numpy, float64).
+
+The linear 8-point projected onto the essential manifold is a poor fit for the short forward
+motions of driving sequences: the projection to singular values ``(1, 1, 0)`` moves the estimate
+off the minimum of the pixel error. :func:`refine_essential` minimises the robust Sampson error
+over the manifold itself, the way a gold-standard two-view estimate is polished (Hartley &
+Zisserman, Sec. 11.4.3 and 11.5): ``E = U diag(1, 1, 0) V^T`` with ``U = U0 exp([a]x)``,
+``V = V0 exp([b]x)``, the six rotation parameters ``(a, b)`` (one of them a gauge of the
+manifold's five dimensions, which the trust-region solver tolerates), and the residuals
+
+    r_i = sqrt(w_i) * (x1_i^T F x0_i) / sqrt(g_i)       (pixels; r_i^2 is the Sampson distance)
+
+with ``F = K^-T E K^-1``, ``g_i`` the squared gradient of the algebraic residual, ``w_i >= 0``
+optional per-correspondence weights. The loss is Cauchy's, ``sigma^2 log(1 + r^2 / sigma^2)``,
+solved by :func:`scipy.optimize.least_squares` (trust-region reflective, robust loss): a
+well-tested solver rather than a Levenberg-Marquardt of our own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..errors import ConfigError
+from .se3 import so3_exp
+
+__all__ = ["refine_essential", "robust_sampson_cost"]
+
+_SIGMA = np.diag([1.0, 1.0, 0.0])
+
+
+def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Kinv: np.ndarray, sw: np.ndarray):
+    """Weighted signed Sampson residuals (px) of ``E = U diag(1, 1, 0) V^T``."""
+    Fm = Kinv.T @ (U @ _SIGMA @ V.T) @ Kinv
+    Fm = Fm / np.linalg.norm(Fm)
+    Fx0 = h0 @ Fm.T  # rows: F x0_i
+    Ftx1 = h1 @ Fm  # rows: F^T x1_i
+    num = np.einsum("ij,ij->i", h1, Fx0)
+    g = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    return sw * num / np.sqrt(g + 1e-30)
+
+
+def _inputs(E, x0, x1, K, w):
+    E, x0, x1, K = (np.asarray(v, dtype=np.float64) for v in (E, x0, x1, K))
+    if E.shape != (3, 3) or K.shape != (3, 3):
+        raise ConfigError(f"refine_essential: E and K must be (3, 3), got {E.shape} and {K.shape}")
+    if x0.ndim != 2 or x0.shape[1] != 2 or x1.shape != x0.shape:
+        raise ConfigError(f"refine_essential: x0, x1 must be (N, 2) of one shape, got {x0.shape}, {x1.shape}")
+    w = np.ones(len(x0)) if w is None else np.asarray(w, dtype=np.float64)
+    if w.shape != (len(x0),) or not np.isfinite(w).all() or (w < 0).any():
+        raise ConfigError(f"refine_essential: w must be ({len(x0)},) finite and >= 0, got shape {w.shape}")
+    ones = np.ones((len(x0), 1))
+    return E, np.hstack([x0, ones]), np.hstack([x1, ones]), K, np.linalg.inv(K), np.sqrt(w)
+
+
+def robust_sampson_cost(
+    E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, w: np.ndarray | None = None, sigma_px: float = 1.0
+) -> float:
+    """``sum_i sigma^2 log(1 + w_i d_S(x0_i, x1_i; F) / sigma^2)``, the cost :func:`refine_essential` minimises."""
+    E, h0, h1, K, Kinv, sw = _inputs(E, x0, x1, K, w)
+    U, _, Vt = np.linalg.svd(E)
+    r = _residuals(U, Vt.T, h0, h1, Kinv, sw)
+    return float(np.sum(sigma_px**2 * np.log1p((r / sigma_px) ** 2)))
+
+
+def refine_essential(
+    E: np.ndarray,
+    x0: np.ndarray,
+    x1: np.ndarray,
+    K: np.ndarray,
+    w: np.ndarray | None = None,
+    sigma_px: float = 1.0,
+    max_evals: int = 20,
+) -> np.ndarray:
+    """``E`` polished by minimising the robust Sampson error on the essential manifold.
+
+    Args:
+        E: ``(3, 3)`` initial essential matrix (any scale or sign; projected to the manifold).
+        x0, x1: ``(N, 2)`` pixel correspondences of images i and j (``N >= 6``).
+        K: ``(3, 3)`` intrinsics of both images.
+        w: ``(N,)`` non-negative weights of the residuals (None: all 1).
+        sigma_px: width of the Cauchy loss (pixels).
+        max_evals: cap on residual evaluations (each iteration also evaluates a numerical
+            Jacobian: 6 more).
+
+    Returns:
+        ``(3, 3)`` essential matrix with singular values ``(1, 1, 0)``: the solver's minimum, or the
+        projected input when that is no lower (the refinement never raises the cost).
+
+    Raises:
+        ConfigError: on shapes, weights or parameters out of range.
+    """
+    if not sigma_px > 0 or int(max_evals) < 1:
+        raise ConfigError(
+            f"refine_essential: sigma_px > 0 and max_evals >= 1 expected, got {sigma_px!r}, {max_evals!r}"
+        )
+    E, h0, h1, K, Kinv, sw = _inputs(E, x0, x1, K, w)
+    if len(h0) < 6:
+        raise ConfigError(f"refine_essential: at least 6 correspondences expected, got {len(h0)}")
+    U0, _, V0t = np.linalg.svd(E)
+    U0, V0 = U0 * np.sign(np.linalg.det(U0)), V0t.T * np.sign(np.linalg.det(V0t))  # both in SO(3)
+    E0 = U0 @ _SIGMA @ V0.T
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return _residuals(U0 @ so3_exp(p[:3]), V0 @ so3_exp(p[3:]), h0, h1, Kinv, sw)
+
+    if not np.isfinite(fun(np.zeros(6))).all():
+        return E0
+    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0)
+    E1 = (U0 @ so3_exp(sol.x[:3])) @ _SIGMA @ (V0 @ so3_exp(sol.x[3:])).T
+
+    def cost(p_res: np.ndarray) -> float:
+        return float(np.sum(np.log1p((p_res / sigma_px) ** 2)))
+
+    if not np.isfinite(E1).all() or cost(fun(sol.x)) >= cost(fun(np.zeros(6))):
+        return E0
+    return E1

@@ -1,0 +1,102 @@
+"""The robust fit of an essential matrix on its manifold (``epidiff.geometry.refine``)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from epidiff.errors import ConfigError
+from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
+from epidiff.geometry.refine import refine_essential, robust_sampson_cost
+from epidiff.geometry.se3 import rotation_angle_deg
+from epidiff.geometry.solvers import decompose_essential
+from epidiff.train.tasks.synthetic import BoxScene, two_view
+
+
+def _pair(seed: int, outliers: float = 0.2, sigma_px: float = 0.7):
+    rng = np.random.default_rng(seed)
+    v = two_view(rng, 300, BoxScene(y_half=5.0), rot_sigma=0.05, t_sigma=0.3)
+    x0 = v.x0 + rng.normal(0, sigma_px, v.x0.shape)
+    x1 = v.x1 + rng.normal(0, sigma_px, v.x1.shape)
+    bad = rng.random(len(x0)) < outliers
+    x1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+    return v, x0, x1
+
+
+def _turned(v, seed: int, deg: float) -> np.ndarray:
+    """The essential matrix of the true motion, rotation turned by ``deg`` and t tilted."""
+    rng = np.random.default_rng(100 + seed)
+    axis = rng.normal(size=3)
+    dR = cv2.Rodrigues(np.radians(deg) * axis / np.linalg.norm(axis))[0]
+    t = v.t / np.linalg.norm(v.t) + rng.normal(0, 0.05, 3)
+    return essential_from_Rt(dR @ v.R, t / np.linalg.norm(t))
+
+
+def _rot_err(E: np.ndarray, R_gt: np.ndarray) -> float:
+    Rs, _ = decompose_essential(E)
+    return float(min(rotation_angle_deg(R.T @ R_gt) for R in Rs))
+
+
+def _e_dist(E: np.ndarray, E_gt: np.ndarray) -> float:
+    a, b = E / np.linalg.norm(E), E_gt / np.linalg.norm(E_gt)
+    return float(min(np.linalg.norm(a - b), np.linalg.norm(a + b)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_noiseless_recovers_the_true_essential_matrix(seed):
+    v = two_view(np.random.default_rng(seed), 200, BoxScene(y_half=5.0), rot_sigma=0.05, t_sigma=0.3)
+    E = refine_essential(_turned(v, seed, 2.0), v.x0, v.x1, v.K, max_evals=50)
+    assert _e_dist(E, essential_from_Rt(v.R, v.t)) < 1e-6
+    assert float(sampson_distance(v.x0, v.x1, fundamental_from_essential(E, v.K)).max()) < 1e-10
+    np.testing.assert_allclose(np.linalg.svd(E, compute_uv=False), [1.0, 1.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noisy_with_outliers_reaches_the_robust_optimum(seed):
+    v, x0, x1 = _pair(seed)
+    E0 = _turned(v, seed, 1.0)  # a network's near solve (the fit is local: it needs a start in the basin)
+    E = refine_essential(E0, x0, x1, v.K, max_evals=50)
+    E_gt = essential_from_Rt(v.R, v.t)
+    # a minimum of the robust cost: no higher than the start or than the true motion's cost
+    assert robust_sampson_cost(E, x0, x1, v.K) <= robust_sampson_cost(E0, x0, x1, v.K)
+    assert robust_sampson_cost(E, x0, x1, v.K) <= robust_sampson_cost(E_gt, x0, x1, v.K)
+    # independent reference: OpenCV's USAC MAGSAC++ (local optimisation and a final polish)
+    E_cv, _ = cv2.findEssentialMat(x0, x1, v.K, cv2.USAC_MAGSAC, 0.999, 1.0)
+    assert robust_sampson_cost(E, x0, x1, v.K) <= robust_sampson_cost(E_cv[:3], x0, x1, v.K)
+    e0, e, ecv = _rot_err(E0, v.R), _rot_err(E, v.R), _rot_err(E_cv[:3], v.R)
+    assert e < 0.5 * e0, (e0, e)
+    # same accuracy class as OpenCV's (0.05-0.08 deg here); noise moves the optimum ~0.1 deg
+    assert e < max(4 * ecv, 0.25), (e, ecv)
+
+
+def test_weights_zero_leave_correspondences_out():
+    v, x0, x1 = _pair(4, outliers=0.0, sigma_px=0.3)
+    x1_bad = x1.copy()
+    x1_bad[:40] += 25.0  # gross errors on the first 40
+    w = np.ones(len(x0))
+    w[:40] = 0.0
+    start = _turned(v, 4, 1.0)
+    E_w = refine_essential(start, x0, x1_bad, v.K, w, max_evals=50)
+    E_clean = refine_essential(start, x0[40:], x1[40:], v.K, max_evals=50)
+    assert _e_dist(E_w, E_clean) < 1e-5
+
+
+def test_never_raises_the_cost():
+    v, x0, x1 = _pair(5)
+    E1 = refine_essential(_turned(v, 5, 1.0), x0, x1, v.K, max_evals=50)
+    E2 = refine_essential(E1, x0, x1, v.K, max_evals=1)  # already at the minimum
+    assert robust_sampson_cost(E2, x0, x1, v.K) <= robust_sampson_cost(E1, x0, x1, v.K)
+
+
+def test_bad_input_names_the_problem():
+    v, x0, x1 = _pair(6)
+    E = essential_from_Rt(v.R, v.t)
+    with pytest.raises(ConfigError, match="x0, x1 must be"):
+        refine_essential(E, x0, x1[:10], v.K)
+    with pytest.raises(ConfigError, match="w must be"):
+        refine_essential(E, x0, x1, v.K, w=-np.ones(len(x0)))
+    with pytest.raises(ConfigError, match="sigma_px"):
+        refine_essential(E, x0, x1, v.K, sigma_px=0.0)
+    with pytest.raises(ConfigError, match="at least 6"):
+        refine_essential(E, x0[:5], x1[:5], v.K)
