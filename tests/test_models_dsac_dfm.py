@@ -254,3 +254,64 @@ def test_task_on_real_kitti_excerpt(kitti_root) -> None:
     d = sampson_distance(it["x0"].numpy()[m], it["x1"].numpy()[m], F)
     assert np.median(d) < 1.0, np.median(d)
     assert task.describe_data()["matcher"] == "SIFT"
+
+
+def test_dfm_inlier_loss_closed_form() -> None:
+    # labels from the ground-truth Sampson distance; weights at the labels give ~0, the
+    # complementary weights log(1e6) per correspondence; bce_weight 0 leaves the paper's loss
+    from epidiff.models.dfm import inlier_bce, pixel_sampson
+
+    x0, x1, K, mask = _batch()
+    pairs = synthetic_pairs(2, 40, 0)
+    E_gt = torch.from_numpy(np.stack([essential_from_Rt(p.R, p.t) for p in pairs]))
+    x1 = x1.clone()
+    x1[:, :10] += 8.0  # gross errors: outside 4 px^2
+    batch = {"x0": x0, "x1": x1, "K": K, "mask": mask, "E_gt": E_gt}
+    y = (pixel_sampson(x0, x1, E_gt, K) < 4.0).double()
+    assert y[:, :10].mean() < 0.5 and y[:, 10:30].all()  # a shift along its epipolar line stays an inlier
+    w = y.clamp(1e-9, 1 - 1e-9)[None].repeat(2, 1, 1)  # (D, B, N)
+    assert inlier_bce(w, batch, 4.0).max() < 1e-5
+    assert torch.allclose(inlier_bce(1 - w, batch, 4.0), torch.full((2,), math.log(1e6), dtype=torch.float64))
+    torch.manual_seed(0)
+    for bce in (0.0, 0.5):
+        m = DeepFundamentalMatrix(DFMConfig(iterations=2, hidden=16, blocks=1, bce_weight=bce))
+        out = m(x0, x1, K, mask)
+        loss = m.loss(out, batch)
+        paper = loss["e_dist"] + 0.5 * loss["virt"]
+        extra = bce * inlier_bce(out["w"], batch, 4.0) if bce else 0.0
+        assert torch.allclose(loss["total"], paper + extra) and ("bce" in loss) == (bce > 0)
+    with pytest.raises(ConfigError, match="bce_weight"):
+        DFMConfig(bce_weight=-1.0)
+
+
+def test_dfm_polish_lowers_the_robust_cost_and_the_error(trained: dict) -> None:
+    # 1 px noise, 20 % uniform outliers, a briefly trained checkpoint (no inlier loss): the polished
+    # E has a robust Sampson cost no higher than the selected iteration's and a lower mean
+    # rotation error, approaching OpenCV's USAC MAGSAC++ on the same pairs; polish 0 / 0 is the
+    # checkpoint's own setting (trained without polish fields)
+    import cv2
+
+    from epidiff.geometry.refine import robust_sampson_cost
+
+    path = str(trained["dfm"][1].best_path)
+    plain = make_estimator("DFM", checkpoint=path, polish_irls_steps=0, polish_lm_evals=0)
+    polished = make_estimator("DFM", checkpoint=path, polish_irls_steps=10, polish_lm_evals=20)
+    rng = np.random.default_rng(1)
+    errs = []
+    for p in synthetic_pairs(6, 200, 11):
+        x1 = p.x1 + rng.normal(0.0, 1.0, p.x1.shape)
+        x1[:40] = rng.uniform([0, 0], [640, 480], (40, 2))
+        a, b = plain.estimate(p.x0, x1, p.K), polished.estimate(p.x0, x1, p.K)
+        assert a.ok and b.ok
+        assert robust_sampson_cost(b.E, p.x0, x1, p.K) <= robust_sampson_cost(a.E, p.x0, x1, p.K)
+        E_cv, _ = cv2.findEssentialMat(p.x0, x1, p.K, cv2.USAC_MAGSAC, 0.999, 1.0)
+        _, R_cv, _, _ = cv2.recoverPose(E_cv[:3], p.x0, x1, p.K)
+        errs.append((rre_deg(a.R, p.R), rre_deg(b.R, p.R), rre_deg(R_cv, p.R)))
+    e_a, e_b, e_cv = np.mean(errs, axis=0)
+    print("DFM mean RRE (deg): unpolished %.3f, polished %.3f, OpenCV MAGSAC++ %.3f" % (e_a, e_b, e_cv))
+    assert e_b < 0.7 * e_a and e_b < max(5 * e_cv, 0.5), (e_a, e_b, e_cv)
+    assert np.array_equal(
+        plain.estimate(p.x0, x1, p.K).E, make_estimator("DFM", checkpoint=path).estimate(p.x0, x1, p.K).E
+    )
+    with pytest.raises(ConfigError, match="polish_lm_evals"):
+        make_estimator("DFM", checkpoint=path, polish_lm_evals=-1)

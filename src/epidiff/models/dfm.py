@@ -22,6 +22,11 @@ Loss (per pair, mean over the ``D`` iterations, each iteration supervised as in 
   exactly consistent with ``E_gt``), ``mean_i min(sqrt(d_S(x0_i, x1v_i; F_d)), gamma) / gamma``
   with ``d_S`` the pixel Sampson distance under ``F_d = K^-T E_d K^-1`` (``gamma = virt_clip_px``).
 
+Ours, off in the paper's setting (``bce_weight = 0``): ``+ bce_weight * BCE(w_d, y)`` with the
+labels ``y = [d_S(x0, x1; F_gt) < label_threshold_px2]`` (:func:`inlier_bce`), which makes the
+weights separate the matcher's mild outliers; at inference the estimator can polish the selected
+E (``polish_irls_steps``, ``polish_lm_evals``; :mod:`epidiff.estimators.learned.dfm_estimator`).
+
 The pieces DSAC (:mod:`epidiff.models.dsac`) shares, the weight network with masked context
 normalisation, :func:`essential_distance` and :func:`pixel_sampson`, are
 :mod:`epidiff.models.baseline_parts`'s (importable from here too).
@@ -61,6 +66,7 @@ __all__ = [
     "essential_distance",
     "pixel_sampson",
     "virtual_loss",
+    "inlier_bce",
     "check_batch",
     "weighted_count",
 ]
@@ -80,8 +86,21 @@ class DFMConfig:
         e_weight: weight of the sign-invariant Frobenius distance ``d_E`` in the loss.
         virt_weight: weight of the virtual-correspondence Sampson loss.
         virt_clip_px: gamma, saturation of the virtual-correspondence error (pixels).
+        bce_weight: weight of an auxiliary inlier loss on the weights (0 in the paper): the
+            binary cross-entropy of every iteration's weights against the labels
+            ``[d_S(x0, x1; F_gt) < label_threshold_px2]``.
+        label_threshold_px2: ground-truth Sampson distance (px^2) below which a correspondence
+            is an inlier of that loss.
         inlier_px: inference only: correspondences with Sampson distance below
             ``inlier_px^2`` under the final E are its inliers (used by the pose recovery).
+        polish_irls_steps: inference only: the selected iteration's E polished by this many
+            reweighted 8-point solves (Cauchy kernel on the Sampson distance, the network's
+            weights as priors; :func:`epidiff.models.graph_svd.solver.reweighted_essential`,
+            GraphDiffSVD's ``pose_irls_steps``); 0 in the paper.
+        polish_lm_evals: inference only: then at most this many evaluations of a robust
+            non-linear fit on the essential manifold
+            (:func:`epidiff.geometry.refine.refine_essential`); 0 (the paper) skips it.
+        polish_sigma_px: width (px) of the Cauchy kernel of both polishing steps.
         weight_floor: inference only: a correspondence counts as weighted when its final weight
             (in (0, 1)) is at least ``weight_floor``; fewer than 8 weighted correspondences
             (e.g. all weights ~0) flag a degenerate estimate.
@@ -95,13 +114,30 @@ class DFMConfig:
     e_weight: float = 1.0
     virt_weight: float = 0.5
     virt_clip_px: float = 10.0
+    bce_weight: float = 0.0
+    label_threshold_px2: float = 4.0
     inlier_px: float = 2.0
+    polish_irls_steps: int = 0
+    polish_lm_evals: int = 0
+    polish_sigma_px: float = 1.0
     weight_floor: float = 1e-3
 
     def __post_init__(self) -> None:
         require_ints(self, ("iterations", "hidden", "blocks"), "DFMConfig.")
-        require_pos_nums(self, ("residual_scale_px2", "virt_clip_px", "inlier_px", "weight_floor"), "DFMConfig.")
-        require_pos_nums(self, ("e_weight", "virt_weight"), "DFMConfig.", zero_ok=True)
+        require_ints(self, ("polish_irls_steps", "polish_lm_evals"), "DFMConfig.", minimum=0)
+        require_pos_nums(
+            self,
+            (
+                "residual_scale_px2",
+                "virt_clip_px",
+                "label_threshold_px2",
+                "inlier_px",
+                "polish_sigma_px",
+                "weight_floor",
+            ),
+            "DFMConfig.",
+        )
+        require_pos_nums(self, ("e_weight", "virt_weight", "bce_weight"), "DFMConfig.", zero_ok=True)
         if not isinstance(self.detach_residuals, bool):
             raise ConfigError(f"DFMConfig.detach_residuals: expected true or false, got {self.detach_residuals!r}")
 
@@ -201,4 +237,20 @@ class DeepFundamentalMatrix(PointSetModel):
             ]
         )
         total = (c.e_weight * ed + c.virt_weight * vl).mean(0)
-        return {"total": total, "e_dist": ed.mean(0), "virt": vl.mean(0), "e_dist_last": ed[-1]}
+        res = {"total": total, "e_dist": ed.mean(0), "virt": vl.mean(0), "e_dist_last": ed[-1]}
+        if c.bce_weight > 0:
+            res["bce"] = inlier_bce(out["w"], batch, c.label_threshold_px2)
+            res["total"] = total + c.bce_weight * res["bce"]
+        return res
+
+
+@exact_geometry()
+def inlier_bce(w: torch.Tensor, batch: dict[str, torch.Tensor], threshold_px2: float) -> torch.Tensor:
+    """Masked binary cross-entropy of the weights ``w (D, B, N)`` against the ground-truth inlier
+    labels ``[d_S(x0, x1; E_gt) < threshold_px2]``, mean over the real correspondences and the
+    iterations: ``(B,)``."""
+    y = (pixel_sampson(batch["x0"], batch["x1"], batch["E_gt"], batch["K"]) < threshold_px2).double()
+    m = batch["mask"].double()
+    p = w.double().clamp(1e-6, 1 - 1e-6)
+    bce = -(y * torch.log(p) + (1 - y) * torch.log1p(-p))  # (D, B, N)
+    return ((bce * m).sum(-1) / m.sum(-1).clamp(min=1.0)).mean(0)
