@@ -31,6 +31,7 @@ task:
     w_svd: 1.0
 epochs_dsac: 1
 epochs_dfm: 1
+dfm_model: {bce_weight: 0.3, polish_irls_steps: 20, polish_lm_evals: 20}
 dsac_ckpt_out: outputs/ci/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/ci/04_train_graph_svd/dfm.pt
 eval_root: outputs/ci/data/kitti

@@ -37,6 +37,10 @@ task:
 # needs more (3 -> 30 epochs: val e_dist 0.198 -> 0.067)
 epochs_dsac: 3
 epochs_dfm: 30
+# DFM (ours): an inlier loss on its weights (bce_weight) and the selected E polished by 20
+# reweighted 8-point solves and a robust fit on the essential manifold; rendered seq 09, 33
+# pairs, oracle scale: RRE 0.60 -> 0.036 deg, RTE 0.17 -> 0.014 m
+dfm_model: {bce_weight: 0.3, polish_irls_steps: 20, polish_lm_evals: 20}
 dsac_ckpt_out: outputs/default/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/default/04_train_graph_svd/dfm.pt
 eval_root: data/rendered/kitti

@@ -32,6 +32,8 @@ task:
     w_svd: 1.0
 epochs_dsac: 100
 epochs_dfm: 100
+# the paper's DFM loss and no polish of its estimate (docs/DEVIATIONS.md)
+dfm_model: {bce_weight: 0.0, polish_irls_steps: 0, polish_lm_evals: 0}
 dsac_ckpt_out: outputs/paper/04_train_graph_svd/dsac.pt
 dfm_ckpt_out: outputs/paper/04_train_graph_svd/dfm.pt
 eval_root: /data/kitti
