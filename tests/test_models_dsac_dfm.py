@@ -315,3 +315,8 @@ def test_dfm_polish_lowers_the_robust_cost_and_the_error(trained: dict) -> None:
     )
     with pytest.raises(ConfigError, match="polish_lm_evals"):
         make_estimator("DFM", checkpoint=path, polish_lm_evals=-1)
+    # a non-finite solve is not polished: finish() flags it
+    n = len(p.x0)
+    bad = {"E": torch.full((1, 1, 3, 3), float("nan"), dtype=torch.float64), "w": torch.full((1, 1, n), 0.5)}
+    r = polished.judge({**bad, "residual": torch.zeros(1, 1, n, dtype=torch.float64)}, p.x0, x1, p.K)
+    assert not r.ok and "non-finite" in r.status, r.status

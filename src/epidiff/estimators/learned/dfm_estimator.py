@@ -89,7 +89,7 @@ class DFMEstimator(BaselineEstimator):
                 len(a), f"DFM: degenerate weighting: {n_w} correspondences with weight >= {c.weight_floor:g} (< 8)"
             )
         E, inl = out["E"][d, 0].cpu().numpy(), inliers[d]
-        if c.polish_irls_steps or c.polish_lm_evals:
+        if (c.polish_irls_steps or c.polish_lm_evals) and np.isfinite(E).all():  # else finish() says non-finite
             E, inl = self.polish(E, out["w"][d, 0].cpu().numpy(), a, b, Km)
         return finish("DFM", E, a, b, Km, inl, c.inlier_px)
 
