@@ -98,5 +98,7 @@ def test_bad_input_names_the_problem():
         refine_essential(E, x0, x1, v.K, w=-np.ones(len(x0)))
     with pytest.raises(ConfigError, match="sigma_px"):
         refine_essential(E, x0, x1, v.K, sigma_px=0.0)
+    with pytest.raises(ConfigError, match="max_evals"):
+        refine_essential(E, x0, x1, v.K, max_evals=0)
     with pytest.raises(ConfigError, match="at least 6"):
         refine_essential(E, x0[:5], x1[:5], v.K)

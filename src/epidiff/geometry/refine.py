@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
+from ..checks import check_int, check_pos_num
 from ..errors import ConfigError
 from .se3 import so3_exp
 
@@ -90,10 +91,8 @@ def refine_essential(
     Raises:
         ConfigError: on shapes, weights or parameters out of range.
     """
-    if not sigma_px > 0 or int(max_evals) < 1:
-        raise ConfigError(
-            f"refine_essential: sigma_px > 0 and max_evals >= 1 expected, got {sigma_px!r}, {max_evals!r}"
-        )
+    check_pos_num("refine_essential: sigma_px", sigma_px)
+    check_int("refine_essential: max_evals", max_evals)
     E, h0, h1, K, Kinv, sw = _inputs(E, x0, x1, K, w)
     if len(h0) < 6:
         raise ConfigError(f"refine_essential: at least 6 correspondences expected, got {len(h0)}")
