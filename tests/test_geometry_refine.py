@@ -70,6 +70,16 @@ def test_noisy_with_outliers_reaches_the_robust_optimum(seed):
     assert e < max(4 * ecv, 0.25), (e, ecv)
 
 
+def test_two_cameras():
+    # image j seen by another camera (focal 600, shifted centre): exact recovery with K1
+    v = two_view(np.random.default_rng(7), 200, BoxScene(y_half=5.0), rot_sigma=0.05, t_sigma=0.3)
+    K1 = np.array([[600.0, 0.0, 300.0], [0.0, 600.0, 250.0], [0.0, 0.0, 1.0]])
+    x1 = (np.hstack([v.x1, np.ones((len(v.x1), 1))]) @ np.linalg.inv(v.K).T @ K1.T)[:, :2]
+    E = refine_essential(_turned(v, 7, 2.0), v.x0, x1, v.K, max_evals=50, K1=K1)
+    assert _e_dist(E, essential_from_Rt(v.R, v.t)) < 1e-6
+    assert robust_sampson_cost(E, v.x0, x1, v.K, K1=K1) < 1e-12
+
+
 def test_weights_zero_leave_correspondences_out():
     v, x0, x1 = _pair(4, outliers=0.0, sigma_px=0.3)
     x1_bad = x1.copy()

@@ -294,8 +294,9 @@ def test_consensus_refiner_against_opencv_and_the_ground_truth(model):
         Ki = np.linalg.inv(r.K0)
         F_cv = Ki.T @ E_cv[:3] @ Ki
     before = sampson_distance(corr.x0, corr.x1, F_cv)
-    # F: the same OpenCV call; E: OpenCV's own K path, agreeing to within 1 % of the input residual
-    assert sampson_distance(ref.x0, ref.x1, F_cv).mean() < (1e-3 if model == "F" else 1e-2) * before.mean()
+    # F: the same OpenCV call; E: OpenCV's own K path, agreeing to within 3 % of the input residual
+    # (the consensus E is polished on the pixels, so it is not OpenCV's estimate itself)
+    assert sampson_distance(ref.x0, ref.x1, F_cv).mean() < (1e-3 if model == "F" else 3e-2) * before.mean()
     gt_before, gt_after = sampson_distance(corr.x0, corr.x1, r.F).mean(), sampson_distance(ref.x0, ref.x1, r.F).mean()
     assert gt_after < 0.3 * gt_before, (gt_before, gt_after)
     clipped = REFINERS["Consensus"](model=model).refine(None, None, corr, r.K0)  # default bound: the prior's 2 px

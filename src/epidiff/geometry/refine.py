@@ -10,7 +10,7 @@ manifold's five dimensions, which the trust-region solver tolerates), and the re
 
     r_i = sqrt(w_i) * (x1_i^T F x0_i) / sqrt(g_i)       (pixels; r_i^2 is the Sampson distance)
 
-with ``F = K^-T E K^-1``, ``g_i`` the squared gradient of the algebraic residual, ``w_i >= 0``
+with ``F = K1^-T E K0^-1``, ``g_i`` the squared gradient of the algebraic residual, ``w_i >= 0``
 optional per-correspondence weights. The loss is Cauchy's, ``sigma^2 log(1 + r^2 / sigma^2)``,
 solved by :func:`scipy.optimize.least_squares` (trust-region reflective, robust loss): a
 well-tested solver rather than a Levenberg-Marquardt of our own.
@@ -30,9 +30,9 @@ __all__ = ["refine_essential", "robust_sampson_cost"]
 _SIGMA = np.diag([1.0, 1.0, 0.0])
 
 
-def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Kinv: np.ndarray, sw: np.ndarray):
-    """Weighted signed Sampson residuals (px) of ``E = U diag(1, 1, 0) V^T``."""
-    Fm = Kinv.T @ (U @ _SIGMA @ V.T) @ Kinv
+def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Ki: tuple, sw: np.ndarray):
+    """Weighted signed Sampson residuals (px) of ``E = U diag(1, 1, 0) V^T``; ``Ki = (K0^-1, K1^-1)``."""
+    Fm = Ki[1].T @ (U @ _SIGMA @ V.T) @ Ki[0]
     Fm = Fm / np.linalg.norm(Fm)
     Fx0 = h0 @ Fm.T  # rows: F x0_i
     Ftx1 = h1 @ Fm  # rows: F^T x1_i
@@ -41,26 +41,33 @@ def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Kin
     return sw * num / np.sqrt(g + 1e-30)
 
 
-def _inputs(E, x0, x1, K, w):
-    E, x0, x1, K = (np.asarray(v, dtype=np.float64) for v in (E, x0, x1, K))
-    if E.shape != (3, 3) or K.shape != (3, 3):
-        raise ConfigError(f"refine_essential: E and K must be (3, 3), got {E.shape} and {K.shape}")
+def _inputs(E, x0, x1, K, w, K1=None):
+    K1 = K if K1 is None else K1
+    E, x0, x1, K, K1 = (np.asarray(v, dtype=np.float64) for v in (E, x0, x1, K, K1))
+    if E.shape != (3, 3) or K.shape != (3, 3) or K1.shape != (3, 3):
+        raise ConfigError(f"refine_essential: E, K and K1 must be (3, 3), got {E.shape}, {K.shape}, {K1.shape}")
     if x0.ndim != 2 or x0.shape[1] != 2 or x1.shape != x0.shape:
         raise ConfigError(f"refine_essential: x0, x1 must be (N, 2) of one shape, got {x0.shape}, {x1.shape}")
     w = np.ones(len(x0)) if w is None else np.asarray(w, dtype=np.float64)
     if w.shape != (len(x0),) or not np.isfinite(w).all() or (w < 0).any():
         raise ConfigError(f"refine_essential: w must be ({len(x0)},) finite and >= 0, got shape {w.shape}")
     ones = np.ones((len(x0), 1))
-    return E, np.hstack([x0, ones]), np.hstack([x1, ones]), K, np.linalg.inv(K), np.sqrt(w)
+    return E, np.hstack([x0, ones]), np.hstack([x1, ones]), (np.linalg.inv(K), np.linalg.inv(K1)), np.sqrt(w)
 
 
 def robust_sampson_cost(
-    E: np.ndarray, x0: np.ndarray, x1: np.ndarray, K: np.ndarray, w: np.ndarray | None = None, sigma_px: float = 1.0
+    E: np.ndarray,
+    x0: np.ndarray,
+    x1: np.ndarray,
+    K: np.ndarray,
+    w: np.ndarray | None = None,
+    sigma_px: float = 1.0,
+    K1: np.ndarray | None = None,
 ) -> float:
     """``sum_i sigma^2 log(1 + w_i d_S(x0_i, x1_i; F) / sigma^2)``, the cost :func:`refine_essential` minimises."""
-    E, h0, h1, K, Kinv, sw = _inputs(E, x0, x1, K, w)
+    E, h0, h1, Ki, sw = _inputs(E, x0, x1, K, w, K1)
     U, _, Vt = np.linalg.svd(E)
-    r = _residuals(U, Vt.T, h0, h1, Kinv, sw)
+    r = _residuals(U, Vt.T, h0, h1, Ki, sw)
     return float(np.sum(sigma_px**2 * np.log1p((r / sigma_px) ** 2)))
 
 
@@ -72,17 +79,19 @@ def refine_essential(
     w: np.ndarray | None = None,
     sigma_px: float = 1.0,
     max_evals: int = 20,
+    K1: np.ndarray | None = None,
 ) -> np.ndarray:
     """``E`` polished by minimising the robust Sampson error on the essential manifold.
 
     Args:
         E: ``(3, 3)`` initial essential matrix (any scale or sign; projected to the manifold).
         x0, x1: ``(N, 2)`` pixel correspondences of images i and j (``N >= 6``).
-        K: ``(3, 3)`` intrinsics of both images.
+        K: ``(3, 3)`` intrinsics of image i (and of image j when ``K1`` is None).
         w: ``(N,)`` non-negative weights of the residuals (None: all 1).
         sigma_px: width of the Cauchy loss (pixels).
         max_evals: cap on residual evaluations (each iteration also evaluates a numerical
             Jacobian: 6 more).
+        K1: ``(3, 3)`` intrinsics of image j (None: ``K``).
 
     Returns:
         ``(3, 3)`` essential matrix with singular values ``(1, 1, 0)``: the solver's minimum, or the
@@ -93,7 +102,7 @@ def refine_essential(
     """
     check_pos_num("refine_essential: sigma_px", sigma_px)
     check_int("refine_essential: max_evals", max_evals)
-    E, h0, h1, K, Kinv, sw = _inputs(E, x0, x1, K, w)
+    E, h0, h1, Ki, sw = _inputs(E, x0, x1, K, w, K1)
     if len(h0) < 6:
         raise ConfigError(f"refine_essential: at least 6 correspondences expected, got {len(h0)}")
     U0, _, V0t = np.linalg.svd(E)
@@ -101,7 +110,7 @@ def refine_essential(
     E0 = U0 @ _SIGMA @ V0.T
 
     def fun(p: np.ndarray) -> np.ndarray:
-        return _residuals(U0 @ so3_exp(p[:3]), V0 @ so3_exp(p[3:]), h0, h1, Kinv, sw)
+        return _residuals(U0 @ so3_exp(p[:3]), V0 @ so3_exp(p[3:]), h0, h1, Ki, sw)
 
     if not np.isfinite(fun(np.zeros(6))).all():
         return E0

@@ -13,11 +13,25 @@ import numpy as np
 
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
+from epidiff.geometry.refine import refine_essential
 
 from .config import CONSENSUS_MODELS
 from .targets import check_points, offset_targets
 
 __all__ = ["consensus_fundamental", "consensus_offsets"]
+
+#: Evaluations of the manifold fit that polishes the consensus E on the pixels.
+POLISH_EVALS = 20
+
+
+def _polish_on_pixels(F: np.ndarray, x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarray, thr: float):
+    """``F`` after the robust Sampson fit of its E on the pixels (:func:`epidiff.geometry.refine.refine_essential`,
+    its inliers, Sampson within ``thr^2``, as the residual weights); unchanged with fewer than 8 inliers."""
+    inl = (sampson_distance(x0, x1, F) <= thr**2).astype(np.float64)
+    if inl.sum() < 8 or not np.isfinite(F).all():
+        return F
+    E = refine_essential(K1.T @ F @ K0, x0, x1, K0, inl, 1.0, POLISH_EVALS, K1=K1)
+    return fundamental_from_essential(E, K0, K1)
 
 
 def consensus_fundamental(
@@ -32,7 +46,10 @@ def consensus_fundamental(
 
     ``model="E"``: ``findEssentialMat`` on ``K^-1 x`` (threshold ``threshold_px`` over the mean
     focal length), ``F = K1^-T E K0^-1``; of several returned solutions the one with the most
-    inliers. ``model="F"``: ``findFundamentalMat(USAC_MAGSAC, threshold_px)`` on the pixels.
+    inliers, then polished on the pixels by the robust Sampson fit on the essential manifold
+    (:func:`epidiff.geometry.refine.refine_essential`, its inliers as weights; measured: USAC on
+    the ``K^-1 x`` of an identity camera is less accurate than that fit on real KITTI and the
+    rendered sequences). ``model="F"``: ``findFundamentalMat(USAC_MAGSAC, threshold_px)`` on the pixels.
 
     Returns:
         ``(3, 3)`` F, or ``None`` when fewer than 8 matches or no estimate.
@@ -65,6 +82,7 @@ def consensus_fundamental(
                 return None
             cands = [fundamental_from_essential(e, K0, K1) for e in E.reshape(-1, 3, 3)]
             F_est = max(cands, key=lambda Fc: int((sampson_distance(x0, x1, Fc) <= threshold_px**2).sum()))
+            F_est = _polish_on_pixels(F_est, x0, x1, K0, K1, threshold_px)
     except cv2.error:
         return None
     if F_est is None or F_est.shape != (3, 3) or not np.isfinite(F_est).all():
