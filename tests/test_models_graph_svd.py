@@ -110,7 +110,9 @@ def test_gradcheck_weighted_svd_with_selection():
         )
         return h["E"], h["prob"], (h["prob"] * d).sum(1)
 
-    assert torch.autograd.gradcheck(f, (logits,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    # central differences at eps 1e-4 (truncation error ~1e-7): at 1e-6 the float64 round-off of the
+    # SVDs, amplified by the temperature 25, reaches 1e-5 on some CPUs
+    assert torch.autograd.gradcheck(f, (logits,), eps=1e-4, atol=1e-5, rtol=1e-4)
     E, prob, _ = f(logits)
     assert torch.allclose(prob.sum(1), torch.ones(1, dtype=torch.float64))
     s = torch.linalg.svdvals(E[0])
