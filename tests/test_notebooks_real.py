@@ -188,7 +188,13 @@ def test_real_tables_have_every_row_and_column(mini_run, nb, rows):
     for name, r in table.items():
         assert r["pairs"] == m["dataset"]["pairs"] and 0 <= r["failures"] <= r["pairs"]
         if r["failures"] < r["pairs"]:
+            # one solved pair after failures only (they repeat no motion): the estimate stands still,
+            # then takes one step, a straight line that Umeyama cannot align (ATE '-', absolute_metrics)
+            ok = [p["ok"] for p in m["per_pair"] if p["method"] == name]
+            line_only = ok == [False] * (len(ok) - 1) + [True]
             for k in COLUMNS:
+                if k == "ATE_m" and line_only and r[k] is None:
+                    continue
                 assert r[k] is not None and math.isfinite(r[k]), (nb, name, k)
         else:  # every pair failed: the table shows '-' and the failure count, never a number
             assert r["RRE_deg"] is None and r["RTE_m"] is None
