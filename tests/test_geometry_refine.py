@@ -112,3 +112,22 @@ def test_bad_input_names_the_problem():
         refine_essential(E, x0, x1, v.K, max_evals=0)
     with pytest.raises(ConfigError, match="at least 6"):
         refine_essential(E, x0[:5], x1[:5], v.K)
+
+
+def test_batched_residuals_are_the_per_pose_residuals():
+    # the Jacobian's batched evaluation must be the residual function row by row; and each row
+    # squared is the Sampson distance (sampson_distance, an independent implementation)
+    from epidiff.geometry.refine import _inputs, _residuals
+    from epidiff.geometry.se3 import so3_exp
+
+    v, x0, x1 = _pair(3)
+    E, h0, h1, Ki, sw = _inputs(_turned(v, 3, 1.0), x0, x1, v.K, None)
+    rng = np.random.default_rng(0)
+    U = so3_exp(rng.normal(0, 0.5, (7, 3)))
+    V = so3_exp(rng.normal(0, 0.5, (7, 3)))
+    batch = _residuals(U, V, h0, h1, Ki, sw)
+    assert batch.shape == (7, len(x0))
+    for k in range(7):
+        assert np.allclose(batch[k], _residuals(U[k], V[k], h0, h1, Ki, sw), rtol=1e-12, atol=1e-12)
+        F = fundamental_from_essential(U[k] @ np.diag([1.0, 1.0, 0.0]) @ V[k].T, v.K, v.K)
+        assert np.allclose(batch[k] ** 2, sampson_distance(x0, x1, F), rtol=1e-6, atol=1e-9)

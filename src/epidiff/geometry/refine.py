@@ -28,16 +28,20 @@ from .se3 import so3_exp
 __all__ = ["refine_essential", "robust_sampson_cost"]
 
 _SIGMA = np.diag([1.0, 1.0, 0.0])
+#: Relative step of the forward differences (scipy's default for ``jac="2-point"``).
+_FD_STEP = float(np.finfo(np.float64).eps) ** 0.5
 
 
 def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Ki: tuple, sw: np.ndarray):
-    """Weighted signed Sampson residuals (px) of ``E = U diag(1, 1, 0) V^T``; ``Ki = (K0^-1, K1^-1)``."""
-    Fm = Ki[1].T @ (U @ _SIGMA @ V.T) @ Ki[0]
-    Fm = Fm / np.linalg.norm(Fm)
-    Fx0 = h0 @ Fm.T  # rows: F x0_i
+    """Weighted signed Sampson residuals (px) of ``E = U diag(1, 1, 0) V^T``; ``Ki = (K0^-1, K1^-1)``.
+
+    ``U``, ``V``: ``(..., 3, 3)``; returns ``(..., N)`` (one row per leading index)."""
+    Fm = Ki[1].T @ (U @ _SIGMA @ np.swapaxes(V, -1, -2)) @ Ki[0]
+    Fm = Fm / np.linalg.norm(Fm, axis=(-2, -1), keepdims=True)
+    Fx0 = h0 @ np.swapaxes(Fm, -1, -2)  # rows: F x0_i
     Ftx1 = h1 @ Fm  # rows: F^T x1_i
-    num = np.einsum("ij,ij->i", h1, Fx0)
-    g = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    num = np.einsum("nj,...nj->...n", h1, Fx0)
+    g = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
     return sw * num / np.sqrt(g + 1e-30)
 
 
@@ -109,12 +113,21 @@ def refine_essential(
     U0, V0 = U0 * np.sign(np.linalg.det(U0)), V0t.T * np.sign(np.linalg.det(V0t))  # both in SO(3)
     E0 = U0 @ _SIGMA @ V0.T
 
-    def fun(p: np.ndarray) -> np.ndarray:
-        return _residuals(U0 @ so3_exp(p[:3]), V0 @ so3_exp(p[3:]), h0, h1, Ki, sw)
+    def fun(p: np.ndarray) -> np.ndarray:  # (6,) -> (N,), or (k, 6) -> (k, N)
+        return _residuals(U0 @ so3_exp(p[..., :3]), V0 @ so3_exp(p[..., 3:]), h0, h1, Ki, sw)
+
+    def jac(p: np.ndarray) -> np.ndarray:
+        # scipy's "2-point" forward differences (same steps), the six columns in one batched call
+        h = _FD_STEP * np.where(p >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(p))
+        dx = (p + h) - p
+        r = fun(np.vstack([p, p + np.diag(dx)]))
+        return ((r[1:] - r[0]) / dx[:, None]).T
 
     if not np.isfinite(fun(np.zeros(6))).all():
         return E0
-    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0)
+    sol = least_squares(
+        fun, np.zeros(6), jac=jac, loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0
+    )
     E1 = (U0 @ so3_exp(sol.x[:3])) @ _SIGMA @ (V0 @ so3_exp(sol.x[3:])).T
 
     def cost(p_res: np.ndarray) -> float:
