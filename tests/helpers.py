@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -50,3 +51,17 @@ def run_torchrun(task: str, params: Path, timeout: float) -> subprocess.Complete
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
+
+
+def noisy_box_pair(seed: int, outliers: float = 0.2, sigma_px: float = 0.7):
+    """A 300-point synthetic two-view pair (``two_view`` of a box scene) with Gaussian pixel noise and
+    a fraction of uniform outliers in image j: ``(view, x0, x1, bad)``, ``bad`` the outlier mask."""
+    from epidiff.train.tasks.synthetic import BoxScene, two_view
+
+    rng = np.random.default_rng(seed)
+    v = two_view(rng, 300, BoxScene(y_half=5.0), rot_sigma=0.05, t_sigma=0.3)
+    x0 = v.x0 + rng.normal(0, sigma_px, v.x0.shape)
+    x1 = v.x1 + rng.normal(0, sigma_px, v.x1.shape)
+    bad = rng.random(len(x0)) < outliers
+    x1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+    return v, x0, x1, bad

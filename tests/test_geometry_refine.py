@@ -12,15 +12,11 @@ from epidiff.geometry.refine import refine_essential, robust_sampson_cost
 from epidiff.geometry.se3 import rotation_angle_deg
 from epidiff.geometry.solvers import decompose_essential
 from epidiff.train.tasks.synthetic import BoxScene, two_view
+from helpers import noisy_box_pair
 
 
 def _pair(seed: int, outliers: float = 0.2, sigma_px: float = 0.7):
-    rng = np.random.default_rng(seed)
-    v = two_view(rng, 300, BoxScene(y_half=5.0), rot_sigma=0.05, t_sigma=0.3)
-    x0 = v.x0 + rng.normal(0, sigma_px, v.x0.shape)
-    x1 = v.x1 + rng.normal(0, sigma_px, v.x1.shape)
-    bad = rng.random(len(x0)) < outliers
-    x1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+    v, x0, x1, _ = noisy_box_pair(seed, outliers, sigma_px)
     return v, x0, x1
 
 
