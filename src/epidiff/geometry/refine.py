@@ -45,6 +45,11 @@ def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Ki:
     return sw * num / np.sqrt(g + 1e-30)
 
 
+def _cauchy_cost(r: np.ndarray, sigma_px: float) -> float:
+    """``sum_i sigma^2 log(1 + r_i^2 / sigma^2)`` of residuals ``r`` (pixels)."""
+    return float(np.sum(sigma_px**2 * np.log1p((r / sigma_px) ** 2)))
+
+
 def _inputs(E, x0, x1, K, w, K1=None):
     K1 = K if K1 is None else K1
     E, x0, x1, K, K1 = (np.asarray(v, dtype=np.float64) for v in (E, x0, x1, K, K1))
@@ -71,8 +76,7 @@ def robust_sampson_cost(
     """``sum_i sigma^2 log(1 + w_i d_S(x0_i, x1_i; F) / sigma^2)``, the cost :func:`refine_essential` minimises."""
     E, h0, h1, Ki, sw = _inputs(E, x0, x1, K, w, K1)
     U, _, Vt = np.linalg.svd(E)
-    r = _residuals(U, Vt.T, h0, h1, Ki, sw)
-    return float(np.sum(sigma_px**2 * np.log1p((r / sigma_px) ** 2)))
+    return _cauchy_cost(_residuals(U, Vt.T, h0, h1, Ki, sw), sigma_px)
 
 
 def refine_essential(
@@ -123,16 +127,13 @@ def refine_essential(
         r = fun(np.vstack([p, p + np.diag(dx)]))
         return ((r[1:] - r[0]) / dx[:, None]).T
 
-    if not np.isfinite(fun(np.zeros(6))).all():
+    r0 = fun(np.zeros(6))
+    if not np.isfinite(r0).all():
         return E0
     sol = least_squares(
         fun, np.zeros(6), jac=jac, loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0
     )
     E1 = (U0 @ so3_exp(sol.x[:3])) @ _SIGMA @ (V0 @ so3_exp(sol.x[3:])).T
-
-    def cost(p_res: np.ndarray) -> float:
-        return float(np.sum(np.log1p((p_res / sigma_px) ** 2)))
-
-    if not np.isfinite(E1).all() or cost(fun(sol.x)) >= cost(fun(np.zeros(6))):
+    if not np.isfinite(E1).all() or _cauchy_cost(fun(sol.x), sigma_px) >= _cauchy_cost(r0, sigma_px):
         return E0
     return E1
