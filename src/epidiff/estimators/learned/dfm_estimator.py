@@ -27,6 +27,7 @@ from epidiff.checks import check_int, is_number
 from epidiff.errors import ConfigError
 from epidiff.geometry.refine import refine_essential
 from epidiff.models.dfm import DeepFundamentalMatrix, pixel_sampson, weighted_count
+from epidiff.models.graph_svd.config import GraphSVDConfig
 from epidiff.models.graph_svd.solver import reweighted_essential
 
 from ..base import EstimatorResult
@@ -35,7 +36,7 @@ from .baseline import BaselineEstimator, BaselineEstimatorConfig, baseline_estim
 __all__ = ["DFMEstimatorConfig", "DFMEstimator"]
 
 #: Truncation (px^2) of the Sampson distances in the score that keeps an IRLS step (GraphDiffSVD's).
-POLISH_CLAMP_PX2 = 25.0
+POLISH_CLAMP_PX2 = GraphSVDConfig.sampson_clamp_px2
 
 
 @dataclass(frozen=True)
