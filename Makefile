@@ -16,8 +16,9 @@ $(VENV)/.installed: environment.lock pyproject.toml
 	$(PY) -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (epidiff)" >/dev/null
 	touch $@
 
-reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (PROFILE=ci|default|paper)
+reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (PROFILE=ci|default|paper), then the README's generated blocks from figures/
 	$(PY) scripts/reproduce.py --profile $(PROFILE)
+	$(PY) -m epidiff.plotting.readme
 
 test: $(VENV)/.installed  ## the linters and the test suite (what CI runs)
 	$(VENV)/bin/lint-imports
