@@ -214,6 +214,10 @@ def path_digests(params: dict, root: Path, exclude: tuple[Path, ...] = ()) -> di
     return out
 
 
+# files a notebook reads that no parameter names (the report quotes the departures table)
+NOTEBOOK_INPUTS = {"07_figures": ("docs/DEVIATIONS.md",)}
+
+
 def step_parts(
     nb: Path, params: dict, root: Path, package_dir: Path, exclude: tuple[Path, ...] = (), defaults: dict | None = None
 ) -> dict[str, str]:
@@ -230,6 +234,7 @@ def step_parts(
         "parameters": hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest(),
         "epidiff source": source_digest(package_dir),
         **path_digests({**(defaults or {}), **params}, root, exclude),
+        **{f"file {rel}": _sha_file(root / rel) for rel in NOTEBOOK_INPUTS.get(nb.stem, ())},
     }
 
 

@@ -359,10 +359,7 @@ def test_opencv_essential_ignores_the_global_seed():
 
 # ----------------------------------------------------------------------------- checkpoints
 TINY = {
-    "sparse_epi_matcher": (
-        "matcher",
-        dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20),
-    ),
+    "sparse_epi_matcher": ("matcher", dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6)),
     "ddpm": ("ddpm", dict(d_model=32, n_layers=1, n_heads=4, num_steps=20, ddim_steps=5, descriptor="none")),
     "graph_diff_svd": ("graph_svd", dict(d_model=32, n_layers=1, n_heads=4)),
     "dsac": ("dsac", dict(hypotheses=16, hidden=16, blocks=1)),

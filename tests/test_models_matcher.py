@@ -17,6 +17,7 @@ from epidiff.models.matcher import (
     SparseEpiMatcherConfig,
     log_sinkhorn,
     mutual_matches,
+    sinkhorn,
     sample_points,
     sinusoidal_pe_2d,
     token_centers,
@@ -29,7 +30,7 @@ from epidiff.models.matcher_loss import (
     project_with_depth,
 )
 
-SMALL = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20)
+SMALL = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6)
 
 
 pytestmark = pytest.mark.usefixtures("two_threads")
@@ -137,6 +138,65 @@ class TestSinkhorn:
         P = log_sinkhorn(torch.randn(1, 4, 6, dtype=torch.float64), 300).exp()[0]
         np.testing.assert_allclose(P.sum(1).numpy(), 1.0, atol=1e-9)
         np.testing.assert_allclose(P.sum(0).numpy(), 4 / 6, atol=1e-12)
+
+
+class TestSinkhornToTolerance:
+    def _sharp(self, seed: int = 0, n: int = 30, scale: float = 40.0) -> torch.Tensor:
+        return torch.randn(2, n, n, generator=torch.Generator().manual_seed(seed)) * scale
+
+    def test_stops_when_every_marginal_is_within_tol(self):
+        S = self._sharp()
+        out = sinkhorn(S, 5000, tol=1e-3)
+        assert out.converged and out.iterations < 5000
+        P = out.log_assignment.exp()
+        assert (P.sum(2) - 1).abs().max() <= 1e-3 and (P.sum(1) - 1).abs().max() <= 1e-3
+        np.testing.assert_allclose(
+            out.marginal_error.numpy(),
+            [max((P[b].sum(1) - 1).abs().max().item(), (P[b].sum(0) - 1).abs().max().item()) for b in range(2)],
+            atol=1e-6,
+        )
+        # the same fixed point as many fixed iterations (float64 reference)
+        ref = log_sinkhorn(S.double(), 20000).exp()
+        assert (P.double() - ref).abs().max() < 2e-3
+
+    def test_with_dustbin_meets_the_dustbin_marginals(self):
+        S = self._sharp(seed=1, n=12, scale=10.0)
+        out = sinkhorn(S, 5000, torch.tensor(1.0), tol=1e-4)
+        Z = out.log_assignment.exp()[0]
+        np.testing.assert_allclose(Z.sum(1).numpy(), [1.0] * 12 + [12], rtol=1e-4)
+        np.testing.assert_allclose(Z.sum(0).numpy(), [1.0] * 12 + [12], rtol=1e-4)
+
+    def test_cap_is_reported(self):
+        S = self._sharp(scale=200.0)
+        with pytest.warns(RuntimeWarning, match="cap of 30 iterations"):
+            out = sinkhorn(S, 30, tol=1e-6)
+        assert not out.converged and out.iterations == 30 and (out.marginal_error > 1e-6).any()
+
+    def test_fixed_count_without_tol_is_log_sinkhorn(self):
+        S = self._sharp(scale=3.0)
+        out = sinkhorn(S, 37, tol=None)
+        assert out.iterations == 37
+        assert torch.equal(out.log_assignment, log_sinkhorn(S, 37))
+
+    def test_gradient_is_that_of_the_converged_plan(self):
+        # the differentiated tail from converged potentials against backpropagation through
+        # every iteration of a fully converged float64 run
+        g = torch.Generator().manual_seed(2)
+        S = torch.randn(1, 10, 10, dtype=torch.float64, generator=g) * 3
+        w = torch.randn(1, 10, 10, dtype=torch.float64, generator=g)
+        S1 = S.clone().requires_grad_(True)
+        (sinkhorn(S1, 3000, tol=1e-10, grad_iters=30).log_assignment.exp() * w).sum().backward()
+        S2 = S.clone().requires_grad_(True)
+        (log_sinkhorn(S2, 400).exp() * w).sum().backward()
+        # 30 differentiated iterations: within 1e-4 of the exact gradient (its entries reach 0.2)
+        np.testing.assert_allclose(S1.grad.numpy(), S2.grad.numpy(), atol=1e-4)
+
+    def test_no_gradient_mode_runs_no_tail(self):
+        S = self._sharp(scale=5.0).requires_grad_(True)
+        with torch.no_grad():
+            n_eval = sinkhorn(S, 5000, tol=1e-3, grad_iters=20).iterations
+        n_train = sinkhorn(S, 5000, tol=1e-3, grad_iters=20).iterations
+        assert n_train == n_eval + 20
 
 
 class TestMutualMatches:

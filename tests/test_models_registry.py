@@ -19,7 +19,7 @@ from epidiff.models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 from epidiff.train import TrainConfig, load_checkpoint, load_model_from_checkpoint, make_task, save_checkpoint, train
 from helpers import checkpoint_state
 
-MATCHER = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20)
+MATCHER = dict(image_hw=(96, 128), feature_dim=32, fine_dim=16, patch_size=6)
 DDPM = dict(d_model=32, n_layers=1, n_heads=4, num_steps=20, ddim_steps=5, descriptor="none")
 GRAPH = dict(d_model=32, n_layers=1, n_heads=4)
 DSAC_ = dict(hypotheses=16, hidden=16, blocks=1)

@@ -183,6 +183,17 @@ def test_each_learned_estimator_trained_on_the_input_its_rows_evaluate(mini_run)
     assert ft["task_params"]["data"] == "tartanair" and ft["task_params"]["frames"] == [0, 5]
 
 
+def test_matcher_assignment_is_doubly_stochastic_on_held_out_real_frames(mini_run):
+    transport = _metrics("02_train_matcher")["transport"]
+    for name in ("Sparse Epi Matcher", "Sparse Epi Matcher (untrained)"):  # trained and untrained
+        t = transport[name]
+        assert t["pairs"] >= 1 and t["pairs_at_cap"] == 0, (name, t)
+        assert t["max_sinkhorn_error"] <= 1e-3 and t["sinkhorn_tol"] == 1e-3, (name, t)
+        assert 1 - 1e-3 <= t["row_sum_range"][0] and t["row_sum_range"][1] <= 1 + 1e-3, (name, t)
+        assert 1 - 1e-3 <= t["col_sum_range"][0] and t["col_sum_range"][1] <= 1 + 1e-3, (name, t)
+        assert t["matches_after_top_k"] <= min(t["matches_before_top_k"], t["top_k"]), (name, t)
+
+
 def test_training_used_only_training_frames(mini_run):
     s02 = _metrics("02_train_matcher")["data"]
     assert s02["roots"][0]["frames"] == [0, 31]

@@ -58,7 +58,7 @@ def test_matcher_trains_under_torchrun_2_processes(tiny_render, tmp_path):
         image_hw=[96, 320],
         max_baseline=1,
         val_fraction=0.5,
-        model=dict(sinkhorn_iters=5, top_k=32),
+        model=dict(top_k=32),
     )
     ckpt = _torchrun("matcher", params, tmp_path)
     assert ckpt["task"] == "matcher" and ckpt["world_size"] == 2 and len(ckpt["history"]) == 1

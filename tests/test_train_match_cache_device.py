@@ -28,7 +28,7 @@ from epidiff.train.tasks.graph_task import GraphPairDataset, PackedMask, make_re
 #: torch warns about TF32 of Intel GPUs when the oneDNN flags are toggled
 NO_ONEDNN_WARNING = pytest.mark.filterwarnings("ignore:TF32 acceleration on top of oneDNN")
 #: A tiny untrained Sparse Epi Matcher (tau low enough that random weights give matches).
-TINY = dict(image_hw=[96, 128], feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=20, tau=0.05)
+TINY = dict(image_hw=[96, 128], feature_dim=32, fine_dim=16, patch_size=6, tau=0.05)
 
 
 @pytest.fixture(scope="module")

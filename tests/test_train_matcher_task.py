@@ -23,7 +23,7 @@ from epidiff.train.tasks import MatcherTask
 
 RENDER_HW = (120, 200)  # original (rendered) size; the network runs at NET_HW
 NET_HW = (96, 128)
-TINY_MODEL = dict(feature_dim=32, fine_dim=16, patch_size=6, sinkhorn_iters=10, top_k=16, tau=0.0)
+TINY_MODEL = dict(feature_dim=32, fine_dim=16, patch_size=6, top_k=16, tau=0.0)
 
 
 pytestmark = pytest.mark.usefixtures("two_threads")

@@ -25,7 +25,9 @@ task:
   model:
     tau: 0.65
     top_k: 100
-    sinkhorn_iters: 20
+    # Sinkhorn to a relative marginal tolerance (doubly stochastic P), capped
+    sinkhorn_iters: 3000
+    sinkhorn_tol: 0.001
     # no dustbin here: 8 training steps leave a dustbin model with almost no match above tau
     dustbin: false
     trunk: resnet34

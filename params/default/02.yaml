@@ -35,7 +35,9 @@ task:
   model:
     tau: 0.2
     top_k: 512
-    sinkhorn_iters: 50
+    # Sinkhorn to a relative marginal tolerance (doubly stochastic P), capped
+    sinkhorn_iters: 3000
+    sinkhorn_tol: 0.001
     dustbin: true
     trunk: xfeat
     xfeat_keypoints_per_cell: 8

@@ -27,7 +27,9 @@ task:
     tau: 0.65
     # half of the 10 x 10 tokens at 240x320, the ratio of the paper profile (200 of 400)
     top_k: 50
-    sinkhorn_iters: 50
+    # Sinkhorn to a relative marginal tolerance (doubly stochastic P), capped
+    sinkhorn_iters: 3000
+    sinkhorn_tol: 0.001
     dustbin: false
     trunk: resnet34
   loss:

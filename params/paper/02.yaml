@@ -36,7 +36,9 @@ task:
     # of the 20 x 20 = 400 tokens: K below the token count, so the TopK of the paper selects
     # (the paper gives no K)
     top_k: 200
-    sinkhorn_iters: 50
+    # Sinkhorn to a relative marginal tolerance (doubly stochastic P), capped
+    sinkhorn_iters: 3000
+    sinkhorn_tol: 0.001
     dustbin: false
     trunk: resnet34
   loss:

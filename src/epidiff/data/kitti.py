@@ -10,7 +10,7 @@ Layout::
                                            not in the real dataset, written by the renderer
     ROOT/poses/SS.txt                      12 numbers per line: row-major 3x4 T_w_c of camera 0
 
-Choices, documented here and in the README's "Interpretations":
+Choices, documented here and in docs/CONVENTIONS.md:
 
 - Rectified projection matrices are ``P_k = K [I | t_k]`` (all cameras share the rectified
   orientation of camera 0), so ``t_k = K^-1 P_k[:, 3]`` and camera k's centre is ``-t_k`` in

@@ -28,7 +28,7 @@ from ..geometry.epipolar import sampson_distance
 from ..matchers.base import Correspondences, Matcher
 from .datacheck import gt_fundamental
 
-__all__ = ["evaluate_matchers", "consecutive_pairs", "summarise_pairs", "true_positions"]
+__all__ = ["evaluate_matchers", "consecutive_pairs", "summarise_pairs", "transport_summary", "true_positions"]
 
 SeqPairs = Sequence[tuple]
 """``[(sequence, [(i, j), ...]), ...]`` or ``[(sequence, pairs, depth), ...]`` with ``depth(i) ->
@@ -225,3 +225,41 @@ def evaluate_matchers(
             dt = time.perf_counter() - t0
             records[name].append(_pair_record(seq, i, j, corr, dt, est, depth0, true_error_px, far_depth_m))
     return {name: summarise_pairs(recs) for name, recs in records.items()}
+
+
+def transport_summary(seq: StereoSequence, pairs: Sequence[tuple[int, int]], runner: Any) -> dict[str, Any]:
+    """The Sinkhorn assignment and the top-K of a Sparse Epi Matcher on pairs of one sequence.
+
+    Args:
+        seq: the sequence whose left frames are matched.
+        pairs: ``[(i, j), ...]``.
+        runner: a :class:`epidiff.matchers.epi.SparseEpiMatcherRunner` (its ``transport_report``).
+
+    Returns:
+        ``pairs``; ``max_sinkhorn_error`` (the largest relative row or column marginal error of
+        ``P`` over the pairs), ``sinkhorn_iterations_mean`` / ``_max``, ``pairs_at_cap`` (pairs
+        whose Sinkhorn stopped at ``sinkhorn_iters`` above ``sinkhorn_tol``), the range of the
+        real row and column sums of ``P``, ``matches_before_top_k`` / ``matches_after_top_k``
+        (mean per pair), ``top_k`` and ``per_pair`` (the reports).
+    """
+    if not pairs:
+        raise ConfigError("transport_summary: no pair")
+    mcfg = runner.model.cfg
+    reps = [{"i": int(i), "j": int(j), **runner.transport_report(seq.load_left(i), seq.load_left(j))} for i, j in pairs]
+    tol = mcfg.sinkhorn_tol
+    iters = [r["sinkhorn_iterations"] for r in reps]
+    return {
+        "pairs": len(reps),
+        "sinkhorn_tol": tol,
+        "sinkhorn_iters_cap": int(mcfg.sinkhorn_iters),
+        "max_sinkhorn_error": max(r["sinkhorn_error"] for r in reps),
+        "sinkhorn_iterations_mean": float(np.mean(iters)),
+        "sinkhorn_iterations_max": int(max(iters)),
+        "pairs_at_cap": int(sum(tol is not None and r["sinkhorn_error"] > tol for r in reps)),
+        "row_sum_range": [min(r["row_sum_min"] for r in reps), max(r["row_sum_max"] for r in reps)],
+        "col_sum_range": [min(r["col_sum_min"] for r in reps), max(r["col_sum_max"] for r in reps)],
+        "top_k": int(mcfg.top_k),
+        "matches_before_top_k": float(np.mean([r["matches_before_top_k"] for r in reps])),
+        "matches_after_top_k": float(np.mean([r["matches_after_top_k"] for r in reps])),
+        "per_pair": reps,
+    }

@@ -225,6 +225,31 @@ class SparseEpiMatcherRunner:
             desc1=out["descriptors1"][0][keep].float().cpu().numpy() if ret_d else None,
         )
 
+    def transport_report(self, img0: np.ndarray, img1: np.ndarray) -> dict[str, float]:
+        """The assignment and the top-K of one pair: what :meth:`match` does not return.
+
+        Returns:
+            ``sinkhorn_iterations``, ``sinkhorn_error`` (the largest relative error of a row or
+            column sum of ``P``, dustbin included), ``row_sum_min`` / ``row_sum_max`` and
+            ``col_sum_min`` / ``col_sum_max`` of ``P`` over the real tokens (1 for a doubly
+            stochastic ``P`` without dustbin; below 1 where a dustbin takes mass),
+            ``matches_before_top_k`` and ``matches_after_top_k``.
+        """
+        f0, f1 = self.extract(img0), self.extract(img1)
+        with torch.inference_mode():
+            out = self.model.match_features(f0.feats, f1.feats)
+        P = out["assignment"][0].double()
+        return {
+            "sinkhorn_iterations": int(out["sinkhorn_iterations"]),
+            "sinkhorn_error": float(out["sinkhorn_error"][0]),
+            "row_sum_min": float(P.sum(1).min()),
+            "row_sum_max": float(P.sum(1).max()),
+            "col_sum_min": float(P.sum(0).min()),
+            "col_sum_max": float(P.sum(0).max()),
+            "matches_before_top_k": int(out["matches_before_top_k"][0]),
+            "matches_after_top_k": int(out["match_mask"][0].sum()),
+        }
+
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Correspondences:
         """Match image i to image j (see :class:`epidiff.matchers.base.Matcher`)."""
         return self.match_features(self.extract(img0), self.extract(img1))

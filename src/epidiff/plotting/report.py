@@ -119,11 +119,20 @@ def copy_tables(metrics: Mapping[str, dict | None], figures_dir: Path) -> dict[s
     return res
 
 
-def interpretations_section(readme: Path) -> str:
-    """The README's "Interpretations" section (one source for README and report)."""
-    text = Path(readme).read_text()
-    m = re.search(r"^## Interpretations\n(.*?)(?=^## )", text, flags=re.S | re.M)
-    return m.group(1).strip() if m else "(README has no Interpretations section)"
+DEPARTURES_HEADING = "## The departures, one switch each"
+
+
+def departures_section(deviations: Path) -> str:
+    """The departures table of ``docs/DEVIATIONS.md`` (one source for the docs and the report).
+
+    Raises:
+        ValueError: the file has no such section (named, with the heading looked for).
+    """
+    text = Path(deviations).read_text()
+    m = re.search(rf"^{re.escape(DEPARTURES_HEADING)}\n(.*?)(?=^## |\Z)", text, flags=re.S | re.M)
+    if m is None:
+        raise ValueError(f"{deviations}: no section {DEPARTURES_HEADING!r}")
+    return m.group(1).strip()
 
 
 def _missing(key: str) -> str:
@@ -189,7 +198,7 @@ def write_report(
     profile: str,
     metrics: Mapping[str, dict | None],
     figures: Mapping[str, list[Path]],
-    readme: Path,
+    deviations: Path,
     commands: list[str],
 ) -> Path:
     """Write ``REPORT.md``: data, both tables beside the paper, training summaries, figures, commands."""
@@ -264,9 +273,9 @@ def write_report(
         *commands,
         "```",
         "",
-        "## Interpretations",
+        "## Departures from the paper (docs/DEVIATIONS.md)",
         "",
-        interpretations_section(readme),
+        departures_section(deviations),
         "",
     ]
     with atomic_write(path) as fh:

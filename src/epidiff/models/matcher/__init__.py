@@ -13,8 +13,14 @@ Pipeline for an image pair at the network resolution ``H x W`` (default 480 x 64
    cell centre ``((c + 0.5) 32 - 0.5, (r + 0.5) 24 - 0.5)``.
 3. 2-D sinusoidal positional encoding (DETR / LoFTR form, token-grid units) added to the
    tokens, scaled by ``pos_enc_weight``.
-4. Score matrix ``S = F0 F1^T / (sqrt(d) * temperature)`` (paper ``S_1 = F^_1 F^_2^T``).
-5. Log-domain Sinkhorn (paper ``P_1 = Sinkhorn(S_1)``), optionally with a SuperGlue dustbin.
+4. Score matrix ``S = F0 F1^T / (sqrt(d) * temperature)`` (paper ``S_1 = F^_1 F^_2^T``), with
+   every token scaled to norm ``sqrt(d)`` first (``token_norm="sqrt_d"``: the unit-variance
+   features that the ``1/sqrt(d)`` scale assumes; raw ResNet tokens have squared norms of
+   about 2,000, for which Sinkhorn does not converge in thousands of iterations).
+5. Log-domain Sinkhorn (paper ``P_1 = Sinkhorn(S_1)``), optionally with a SuperGlue dustbin,
+   iterated until every row and column sum is within ``sinkhorn_tol`` of its marginal (the
+   paper's doubly stochastic ``P``), at most ``sinkhorn_iters`` iterations (a warning when the
+   cap is hit); :func:`epidiff.models.matcher.transport.sinkhorn`.
 6. Mutual nearest matches with ``P > tau`` (paper ``M = {(i, j) | P_1(i, j) > tau}``).
 7. Patch projection: fine features (stride 4 or 8, ``fine_dim`` channels) are sampled in a
    ``patch_size x patch_size`` window around each token's centre in image 0 and around its
@@ -62,13 +68,15 @@ the pipeline).
 from .config import SparseEpiMatcherConfig
 from .grid import sample_points, sinusoidal_pe_2d, token_centers
 from .model import SparseEpiMatcher
-from .transport import log_sinkhorn, mutual_matches
+from .transport import SinkhornResult, log_sinkhorn, mutual_matches, sinkhorn
 
 __all__ = [
     "SparseEpiMatcherConfig",
     "SparseEpiMatcher",
     "sinusoidal_pe_2d",
     "log_sinkhorn",
+    "sinkhorn",
+    "SinkhornResult",
     "mutual_matches",
     "token_centers",
     "sample_points",

@@ -10,6 +10,7 @@ __all__ = ["SparseEpiMatcherConfig", "COARSE_STRIDE", "TRUNKS"]
 
 COARSE_STRIDE = 8  # the stride at which coarse features are fused before pooling to tokens
 TRUNKS = ("resnet34", "xfeat")
+TOKEN_NORMS = ("sqrt_d", "none")
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,15 @@ class SparseEpiMatcherConfig:
     token_cell_hw: tuple[int, int] = (24, 32)  # px per coarse token: grid H/24 x W/32 (paper)
     feature_dim: int = 256  # d, channels of the coarse tokens (paper d = 256)
     temperature: float = 0.1  # T in S = F0 F1^T / (sqrt(d) T)
-    sinkhorn_iters: int = 50  # log-domain Sinkhorn iterations
+    sinkhorn_iters: int = 3000  # the most log-domain Sinkhorn iterations (a run that reaches it
+    #   before sinkhorn_tol warns and reports the pair's marginal error)
+    sinkhorn_tol: float | None = 1e-3  # iterate until every row and column sum of P is within
+    #   this relative error of its marginal (the paper's doubly stochastic P); None = exactly
+    #   sinkhorn_iters iterations, all differentiated
+    sinkhorn_grad_iters: int = 20  # training: iterations differentiated, run from the converged
+    #   (detached) potentials, so memory does not grow with the iteration count
+    token_norm: str = "sqrt_d"  # resnet34 trunk: "sqrt_d" scales every coarse token to norm
+    #   sqrt(d), the unit-variance features the score's 1/sqrt(d) assumes; "none" = raw tokens
     dustbin: bool = False  # SuperGlue dustbin row/column with a learnt score, so that a token
     #   can stay unmatched (occluded / out of view); False = the paper's doubly stochastic P
     dustbin_init: float = 1.0  # initial dustbin score (in units of S) when dustbin is True
@@ -67,6 +76,16 @@ class SparseEpiMatcherConfig:
         for name in ("feature_dim", "sinkhorn_iters", "fine_dim", "patch_size", "top_k"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"SparseEpiMatcherConfig.{name}: expected >= 1, got {getattr(self, name)}")
+        if int(self.sinkhorn_grad_iters) < 0:
+            raise ConfigError(
+                f"SparseEpiMatcherConfig.sinkhorn_grad_iters: expected >= 0, got {self.sinkhorn_grad_iters}"
+            )
+        if self.sinkhorn_tol is not None and not float(self.sinkhorn_tol) > 0:
+            raise ConfigError(f"SparseEpiMatcherConfig.sinkhorn_tol: expected > 0 or null, got {self.sinkhorn_tol}")
+        if self.token_norm not in TOKEN_NORMS:
+            raise ConfigError(
+                f"SparseEpiMatcherConfig.token_norm: expected one of {TOKEN_NORMS}, got {self.token_norm!r}"
+            )
         if self.feature_dim % 4:
             raise ConfigError(f"SparseEpiMatcherConfig.feature_dim: expected a multiple of 4, got {self.feature_dim}")
         for name in ("temperature", "fine_temperature"):

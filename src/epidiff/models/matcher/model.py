@@ -17,7 +17,7 @@ from ..xfeat_trunk import XFEAT_DIM, XFeatTrunk, cell_keypoints, sample_descript
 from .config import COARSE_STRIDE, SparseEpiMatcherConfig
 from .fine import keypoint_matches, patch_projection
 from .grid import sinusoidal_pe_2d, token_centers
-from .transport import log_sinkhorn, mutual_matches
+from .transport import mutual_matches, sinkhorn
 
 __all__ = ["SparseEpiMatcher"]
 
@@ -150,11 +150,15 @@ class SparseEpiMatcher(nn.Module):
             ``soft_keypoints1 [B x M x 2]``: ``sum_j P_ij q_j / sum_j P_ij``, the soft match of
             every image-0 token (for the loss); ``soft_mass0 [B x M]``: ``sum_j P_ij``;
             ``partner0 [B x M]``: ``argmax_j P_ij``; ``partner_prob0 [B x M]``: its ``P``;
+            ``sinkhorn_iterations`` (0-d int64): Sinkhorn iterations run; ``sinkhorn_error
+            [B]``: the largest relative marginal error of ``P`` (:func:`.transport.sinkhorn`);
             ``fine_keypoints1 [B x M x 2]``: soft-argmax refinement of the partner of every
             token; ``fine_confidence0 [B x M]``: peak of that softmax;
             ``patch_similarity0 [B x M]``: cosine similarity of the flattened patches;
             ``keypoints0 / keypoints1 [B x K x 2]``, ``scores [B x K]`` (patch similarity),
             ``match_mask [B x K]`` (bool, False for padding when fewer than K matches),
+            ``matches_before_top_k [B]``: the valid matches the top-K ranked (mutual with
+            ``P > tau``; XFeat trunk: keypoint matches inside them),
             ``match_indices [B x K]`` (image-0 token of each row),
             ``descriptors0 / descriptors1 [B x K x fine_dim]``: unit fine descriptors at the keypoints.
 
@@ -175,8 +179,18 @@ class SparseEpiMatcher(nn.Module):
         N = F1.shape[1]
         scale = cfg.xfeat_temperature if cfg.trunk == "xfeat" else math.sqrt(d) * cfg.temperature
         with exact_geometry():  # scores and Sinkhorn in float32: the partner argmax and tau decide matches
-            S = torch.einsum("bmd,bnd->bmn", exact_float(F0), exact_float(F1)) / scale
-            log_assign = log_sinkhorn(S, cfg.sinkhorn_iters, self.bin_score if cfg.dustbin else None)
+            T0, T1 = exact_float(F0), exact_float(F1)
+            if cfg.trunk != "xfeat" and cfg.token_norm == "sqrt_d":
+                T0, T1 = (math.sqrt(d) * F.normalize(t, dim=-1) for t in (T0, T1))
+            S = torch.einsum("bmd,bnd->bmn", T0, T1) / scale
+            transport = sinkhorn(
+                S,
+                cfg.sinkhorn_iters,
+                self.bin_score if cfg.dustbin else None,
+                tol=cfg.sinkhorn_tol,
+                grad_iters=cfg.sinkhorn_grad_iters,
+            )
+        log_assign = transport.log_assignment
         P = log_assign[:, :M, :N].exp()
         matches0, matches1, mscores0 = mutual_matches(P.detach(), cfg.tau)
 
@@ -199,6 +213,8 @@ class SparseEpiMatcher(nn.Module):
             "soft_mass0": mass,
             "partner0": partner,
             "partner_prob0": prob,
+            "sinkhorn_iterations": torch.tensor(transport.iterations),
+            "sinkhorn_error": transport.marginal_error,
         }
         if cfg.trunk == "xfeat":
             return {**common, **keypoint_matches(cfg, f0, f1, partner, matches0, c)}

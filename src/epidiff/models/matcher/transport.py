@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import math
+import warnings
+from typing import NamedTuple
 
 import torch
 
-__all__ = ["log_sinkhorn", "mutual_matches"]
+__all__ = ["SinkhornResult", "log_sinkhorn", "mutual_matches", "sinkhorn"]
+
+CHECK_EVERY = 10  # iterations between two marginal checks of :func:`sinkhorn`
 
 
 def log_sinkhorn(scores: torch.Tensor, iters: int, bin_score: torch.Tensor | None = None) -> torch.Tensor:
@@ -27,21 +31,131 @@ def log_sinkhorn(scores: torch.Tensor, iters: int, bin_score: torch.Tensor | Non
     """
     if scores.ndim != 3:
         raise ValueError(f"log_sinkhorn: expected scores (B, M, N), got {tuple(scores.shape)}")
-    B, M, N = scores.shape
-    log_mu = scores.new_zeros(B, M)
-    log_nu = scores.new_full((B, N), math.log(M / N))
-    Z = scores
-    if bin_score is not None:
-        b = bin_score.to(scores).expand(B, 1, 1)
-        Z = torch.cat([torch.cat([scores, b.expand(B, M, 1)], 2), b.expand(B, 1, N + 1)], 1)
-        log_mu = torch.cat([scores.new_zeros(B, M), scores.new_full((B, 1), math.log(N))], 1)
-        log_nu = torch.cat([scores.new_zeros(B, N), scores.new_full((B, 1), math.log(M))], 1)
+    Z, log_mu, log_nu = _augment(scores, bin_score)
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     for _ in range(iters):
-        u = log_mu - _logsumexp(Z + v[:, None, :], dim=2)
-        v = log_nu - _logsumexp(Z + u[:, :, None], dim=1)
+        u, v = _step(Z, u, v, log_mu, log_nu)
     return Z + u[:, :, None] + v[:, None, :]
+
+
+class SinkhornResult(NamedTuple):
+    """What :func:`sinkhorn` returns.
+
+    Attributes:
+        log_assignment: ``(B, M, N)`` (``(B, M + 1, N + 1)`` with a dustbin) ``log P``.
+        iterations: row/column updates run (those differentiated included).
+        marginal_error: ``(B,)`` the largest relative error of a row or column sum of ``P``
+            against its marginal, ``max |P 1 / mu - 1|, |P^T 1 / nu - 1|``.
+        converged: ``marginal_error <= tol`` for every pair (True with ``tol=None``).
+    """
+
+    log_assignment: torch.Tensor
+    iterations: int
+    marginal_error: torch.Tensor
+    converged: bool
+
+
+def sinkhorn(
+    scores: torch.Tensor,
+    max_iters: int,
+    bin_score: torch.Tensor | None = None,
+    tol: float | None = 1e-3,
+    grad_iters: int = 20,
+) -> SinkhornResult:
+    """Log-domain Sinkhorn iterated until ``P`` meets its marginals (the paper's doubly stochastic ``P``).
+
+    The marginals are those of :func:`log_sinkhorn`. With ``tol`` the iterations run without
+    gradient until every row and column sum is within relative error ``tol`` of its marginal
+    (checked every ``CHECK_EVERY`` iterations) or ``max_iters - grad_iters`` iterations are
+    spent; when gradients are recorded, ``grad_iters`` more iterations from those (detached)
+    potentials are differentiated, so that the gradient is that of the converged plan at a
+    memory cost independent of the iteration count. Reaching ``max_iters`` before ``tol``
+    issues a warning and returns ``converged=False``. With ``tol=None`` exactly ``max_iters``
+    iterations run, all differentiated (:func:`log_sinkhorn`).
+
+    Args:
+        scores: ``(B, M, N)`` scores ``S``.
+        max_iters: the most row/column updates.
+        bin_score: scalar tensor, the dustbin score; ``None`` for no dustbin.
+        tol: relative marginal tolerance, or ``None`` for a fixed count.
+        grad_iters: differentiated iterations after convergence (``tol`` given, gradient mode on).
+
+    Returns:
+        a :class:`SinkhornResult`.
+    """
+    if scores.ndim != 3:
+        raise ValueError(f"sinkhorn: expected scores (B, M, N), got {tuple(scores.shape)}")
+    if int(max_iters) < 1 or int(grad_iters) < 0:
+        raise ValueError(f"sinkhorn: expected max_iters >= 1 and grad_iters >= 0, got {max_iters}, {grad_iters}")
+    if tol is not None and not float(tol) > 0:
+        raise ValueError(f"sinkhorn: expected tol > 0 or None, got {tol}")
+    Z, log_mu, log_nu = _augment(scores, bin_score)
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    if tol is None:
+        for _ in range(max_iters):
+            u, v = _step(Z, u, v, log_mu, log_nu)
+        it = int(max_iters)
+    else:
+        tail = min(int(grad_iters), int(max_iters)) if torch.is_grad_enabled() and Z.requires_grad else 0
+        it = 0
+        with torch.no_grad():
+            Zd = Z.detach()
+            while it < max_iters - tail:
+                u, v = _step(Zd, u, v, log_mu, log_nu)
+                it += 1
+                if it % CHECK_EVERY == 0 and _plan_error(Zd, u, v, log_mu, log_nu).max() <= tol:
+                    break
+        u, v = u.detach(), v.detach()
+        for _ in range(tail):
+            u, v = _step(Z, u, v, log_mu, log_nu)
+        it += tail
+    log_assign = Z + u[:, :, None] + v[:, None, :]
+    with torch.no_grad():
+        err = marginal_error(log_assign, log_mu, log_nu)
+    converged = tol is None or bool((err <= tol).all())
+    if not converged:
+        warnings.warn(
+            f"Sinkhorn reached its cap of {max_iters} iterations with a marginal error above {tol}; "
+            "raise SparseEpiMatcherConfig.sinkhorn_iters (the outputs hold 'sinkhorn_error')",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return SinkhornResult(log_assign, it, err, converged)
+
+
+def marginal_error(log_assign: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` the largest relative error of a row or column sum of ``exp(log_assign)`` against ``mu`` / ``nu``."""
+    rows = (torch.logsumexp(log_assign, dim=2) - log_mu).exp().sub(1).abs().amax(dim=1)
+    cols = (torch.logsumexp(log_assign, dim=1) - log_nu).exp().sub(1).abs().amax(dim=1)
+    return torch.maximum(rows, cols)
+
+
+def _plan_error(
+    Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor
+) -> torch.Tensor:
+    return marginal_error(Z + u[:, :, None] + v[:, None, :], log_mu, log_nu)
+
+
+def _augment(scores: torch.Tensor, bin_score: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The (dustbin-augmented) score matrix and the log marginals ``log mu``, ``log nu``."""
+    B, M, N = scores.shape
+    if bin_score is None:
+        return scores, scores.new_zeros(B, M), scores.new_full((B, N), math.log(M / N))
+    b = bin_score.to(scores).expand(B, 1, 1)
+    Z = torch.cat([torch.cat([scores, b.expand(B, M, 1)], 2), b.expand(B, 1, N + 1)], 1)
+    log_mu = torch.cat([scores.new_zeros(B, M), scores.new_full((B, 1), math.log(N))], 1)
+    log_nu = torch.cat([scores.new_zeros(B, N), scores.new_full((B, 1), math.log(M))], 1)
+    return Z, log_mu, log_nu
+
+
+def _step(
+    Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One row update then one column update (the columns are exact after it)."""
+    u = log_mu - _logsumexp(Z + v[:, None, :], dim=2)
+    return u, log_nu - _logsumexp(Z + u[:, :, None], dim=1)
 
 
 def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
