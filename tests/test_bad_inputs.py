@@ -632,6 +632,7 @@ def _row(failures: int) -> dict:
         "RRE_deg": 0.5,
         "RTE_m": 0.1,
         "Sampson_px2": 0.3,
+        "Sampson_inliers_px2": 0.35,
         "Sampson_gt_px2": 0.4,
         "ATE_m": 1.5,
         "APE_m": 2.5,

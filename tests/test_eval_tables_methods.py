@@ -92,3 +92,66 @@ def test_eval_kitti_on_real_excerpt_meets_spec_reference(kitti_root, tmp_path):
     # repeated draws: the ci profile's run, tests/test_notebooks_run.py)
     assert set(rows) == {"SIFT + RANSAC", "SIFT + MAGSAC++"}
     assert rows["SIFT + RANSAC"]["RRE_deg"] != ref["RRE_deg"]
+
+
+def test_sampson_columns_paper_definition_inliers_and_gt_f():
+    """Sampson (px^2) is the mean over every correspondence handed to the estimator under the F it
+    returns (the paper's column); "Sampson inliers" the same over its inliers; GT-F under the true F.
+    Checked against OpenCV's cv2.sampsonDistance."""
+    import cv2
+    import numpy as np
+
+    from epidiff.estimators.base import EstimatorResult
+    from epidiff.eval.pipeline import EvalConfig, _estimate_pair
+    from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
+    from epidiff.geometry.se3 import invert_T, make_T
+
+    rng = np.random.default_rng(0)
+    K = np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]])
+    ang = 0.02
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    t = np.array([0.05, 0.0, -1.0])
+    X = np.c_[rng.uniform(-10, 10, 80), rng.uniform(-2, 2, 80), rng.uniform(5, 40, 80)]
+    x0 = (X @ K.T)[:, :2] / X[:, 2:]
+    Xj = X @ R.T + t
+    x1 = (Xj @ K.T)[:, :2] / Xj[:, 2:]
+    x1[:20] += rng.normal(0, 30, (20, 2))  # 20 outliers
+    inl = np.ones(80, bool)
+    inl[:20] = False
+    # an estimate slightly off the truth
+    ang2 = ang + 0.002
+    R2 = np.array([[np.cos(ang2), 0, np.sin(ang2)], [0, 1, 0], [-np.sin(ang2), 0, np.cos(ang2)]])
+    t2 = np.array([0.06, 0.0, -1.0]) / np.linalg.norm([0.06, 0.0, -1.0])
+    E2 = essential_from_Rt(R2, t2)
+
+    class _Fixed:
+        def estimate(self, a, b, K, **kw):
+            return EstimatorResult(E2, R2, t2, inl.copy(), True, "ok")
+
+    from epidiff.matchers.base import Correspondences
+
+    T_i_j = invert_T(make_T(R, t))  # camera j in camera i
+    F_est = fundamental_from_essential(E2, K)
+    F_gt = fundamental_from_essential(essential_from_Rt(R, t), K)
+    rec = _estimate_pair(
+        _Fixed(),
+        Correspondences(x0=x0, x1=x1, scores=np.ones(80)),
+        K,
+        0,
+        1,
+        T_i_j,
+        F_gt,
+        None,
+        EvalConfig(scale="oracle"),
+    )
+
+    def cv(F, a, b):
+        h = lambda p: np.c_[p, np.ones(len(p))].astype(np.float64)  # noqa: E731
+        return np.array([cv2.sampsonDistance(h(a)[k : k + 1].T, h(b)[k : k + 1].T, F) for k in range(len(a))])
+
+    assert rec.ok and rec.n_corr == 80 and rec.n_used == 60
+    np.testing.assert_allclose(rec.sampson_px2, cv(F_est, x0, x1).mean(), rtol=1e-9)
+    np.testing.assert_allclose(rec.sampson_inliers_px2, cv(F_est, x0[inl], x1[inl]).mean(), rtol=1e-9)
+    np.testing.assert_allclose(rec.sampson_gt_px2, cv(F_gt, x0[inl], x1[inl]).mean(), rtol=1e-9, atol=1e-18)
+    assert rec.sampson_gt_px2 < 1e-18  # exact inliers under the true F
+    assert rec.sampson_px2 > 10 * rec.sampson_inliers_px2  # the outliers count in the paper's column

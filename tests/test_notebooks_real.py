@@ -21,7 +21,7 @@ from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs" / "paper-mini"
 PROFILE_DATA = ROOT.parent / "shared" / "data"  # the roots params/paper-mini names (relative: ../shared/data)
-COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
+COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_inliers_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
 
 #: Keys that may differ between params/paper and params/paper-mini: sizes of the run...
 #: (a key of a `train:` / `task:` mapping is named by its dotted path, a list item by its index)

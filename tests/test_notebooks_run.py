@@ -17,7 +17,7 @@ from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS, sl
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs" / "ci"
-COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
+COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_inliers_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
 
 
 @pytest.fixture(scope="module")

@@ -67,8 +67,9 @@ class PairRecord:
     n_used: int
     rre_deg: float = float("nan")
     rte_m: float = float("nan")
-    sampson_px2: float = float("nan")
-    sampson_gt_px2: float = float("nan")
+    sampson_px2: float = float("nan")  #: mean over all the correspondences, the estimated F
+    sampson_inliers_px2: float = float("nan")  #: mean over the estimator's inliers, the estimated F
+    sampson_gt_px2: float = float("nan")  #: mean over the estimator's inliers, the ground-truth F
     scale: float = float("nan")
     T_i_j: np.ndarray | None = None  #: estimated relative pose (camera j in camera i), scaled
 
@@ -101,6 +102,7 @@ class RowResult:
             "RRE_deg": mean("rre_deg"),
             "RTE_m": mean("rte_m"),
             "Sampson_px2": mean("sampson_px2"),
+            "Sampson_inliers_px2": mean("sampson_inliers_px2"),
             "Sampson_gt_px2": mean("sampson_gt_px2"),
             "ATE_m": absm["ATE_m"],
             "APE_m": absm["APE_m"],
@@ -293,7 +295,8 @@ def _estimate_pair(
         int(used.sum()),
         rre_deg=float(metrics.rre_deg(out.R, R_gt)),
         rte_m=float(metrics.rte_m(t_est, t_gt)),
-        sampson_px2=float(np.mean(sampson_distance(x0, x1, F_est))) if len(x0) else float("nan"),
+        sampson_px2=float(np.mean(sampson_distance(corr.x0, corr.x1, F_est))) if n else float("nan"),
+        sampson_inliers_px2=float(np.mean(sampson_distance(x0, x1, F_est))) if len(x0) else float("nan"),
         sampson_gt_px2=float(np.mean(sampson_distance(x0, x1, F_gt))) if len(x0) else float("nan"),
         scale=scale,
         T_i_j=T_i_j,
@@ -349,6 +352,7 @@ def per_pair_table(results: Sequence[RowResult]) -> list[dict]:
                     "RRE_deg": p.rre_deg,
                     "RTE_m": p.rte_m,
                     "Sampson_px2": p.sampson_px2,
+                    "Sampson_inliers_px2": p.sampson_inliers_px2,
                     "Sampson_gt_px2": p.sampson_gt_px2,
                     "scale": p.scale,
                 }

@@ -20,6 +20,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("APE_R_deg", "APE_R_deg", "APE-R (deg)"),
 )
 EXTRA_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("Sampson_inliers_px2", "Sampson inliers (px^2)"),
     ("Sampson_gt_px2", "Sampson GT-F (px^2)"),
     ("t_rel_pct", "KITTI t_rel (%)"),
     ("r_rel_deg_per_100m", "KITTI r_rel (deg/100 m)"),
@@ -30,7 +31,12 @@ EXTRA_COLUMNS: tuple[tuple[str, str], ...] = (
 TABLE_IDS = {"I": "I_kitti_seq09_first100", "II": "II_tartanair_neighbourhood_100"}
 
 #: The keys of a table row measured on solved pairs: ``None`` (shown ``-``) in a row that solved none.
-METRIC_KEYS: tuple[str, ...] = tuple(c[0] for c in COLUMNS) + ("Sampson_gt_px2", "t_rel_pct", "r_rel_deg_per_100m")
+METRIC_KEYS: tuple[str, ...] = tuple(c[0] for c in COLUMNS) + (
+    "Sampson_inliers_px2",
+    "Sampson_gt_px2",
+    "t_rel_pct",
+    "r_rel_deg_per_100m",
+)
 
 
 def blank_unsolved(row: Mapping) -> dict:
