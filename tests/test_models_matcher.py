@@ -157,7 +157,7 @@ class TestSinkhornToTolerance:
         )
         # the same fixed point as many fixed iterations (float64 reference)
         ref = log_sinkhorn(S.double(), 20000).exp()
-        assert (P.double() - ref).abs().max() < 2e-3
+        assert (P.double() - ref).abs().max() < 5e-3  # entries within a few times the marginal tolerance
 
     def test_with_dustbin_meets_the_dustbin_marginals(self):
         S = self._sharp(seed=1, n=12, scale=10.0)
@@ -197,6 +197,14 @@ class TestSinkhornToTolerance:
             n_eval = sinkhorn(S, 5000, tol=1e-3, grad_iters=20).iterations
         n_train = sinkhorn(S, 5000, tol=1e-3, grad_iters=20).iterations
         assert n_train == n_eval + 20
+
+    def test_each_pair_of_a_batch_ends_where_it_would_alone(self):
+        S = torch.cat([self._sharp(seed=3, scale=5.0)[:1], self._sharp(seed=4, scale=40.0)[:1]])
+        both = sinkhorn(S, 5000, tol=1e-3)
+        for b in range(2):
+            alone = sinkhorn(S[b : b + 1], 5000, tol=1e-3)
+            torch.testing.assert_close(both.log_assignment[b : b + 1], alone.log_assignment, rtol=0, atol=1e-5)
+        assert sinkhorn(S[:1], 5000, tol=1e-3).iterations < both.iterations  # the soft one stops first
 
 
 class TestMutualMatches:

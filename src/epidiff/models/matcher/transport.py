@@ -44,7 +44,8 @@ class SinkhornResult(NamedTuple):
 
     Attributes:
         log_assignment: ``(B, M, N)`` (``(B, M + 1, N + 1)`` with a dustbin) ``log P``.
-        iterations: row/column updates run (those differentiated included).
+        iterations: row/column updates of the pair that took the most (those differentiated
+            included); every pair of a batch stops at its own first check within ``tol``.
         marginal_error: ``(B,)`` the largest relative error of a row or column sum of ``P``
             against its marginal, ``max |P 1 / mu - 1|, |P^T 1 / nu - 1|``.
         converged: ``marginal_error <= tol`` for every pair (True with ``tol=None``).
@@ -102,11 +103,18 @@ def sinkhorn(
         it = 0
         with torch.no_grad():
             Zd = Z.detach()
+            done = torch.zeros(Z.shape[0], dtype=torch.bool, device=Z.device)
             while it < max_iters - tail:
-                u, v = _step(Zd, u, v, log_mu, log_nu)
+                # a pair that met the tolerance keeps its potentials: each pair of a batch ends
+                # where it would alone
+                u_new, v_new = _step(Zd, u, v, log_mu, log_nu)
+                u = torch.where(done[:, None], u, u_new)
+                v = torch.where(done[:, None], v, v_new)
                 it += 1
-                if it % CHECK_EVERY == 0 and _plan_error(Zd, u, v, log_mu, log_nu).max() <= tol:
-                    break
+                if it % CHECK_EVERY == 0:
+                    done = _plan_error(Zd, u, v, log_mu, log_nu) <= tol
+                    if bool(done.all()):
+                        break
         u, v = u.detach(), v.detach()
         for _ in range(tail):
             u, v = _step(Z, u, v, log_mu, log_nu)
