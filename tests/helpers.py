@@ -43,11 +43,21 @@ def free_port() -> int:
 def run_torchrun(task: str, params: Path, timeout: float) -> subprocess.CompletedProcess:
     """``python -m epidiff.train TASK --params PARAMS`` under torchrun: 2 gloo processes on this node, one
     thread each; fails the test (with the tail of both streams) unless it exits 0."""
+    return _torchrun(["-m", "epidiff.train", task, "--params", str(params), "--no-progress"], timeout)
+
+
+def run_torchrun_stages(stages: dict[str, Path], timeout: float) -> subprocess.CompletedProcess:
+    """The training command of every ``{task: params}`` in turn, in ONE torchrun launch of 2 gloo
+    processes (``tests/train_stages_script.py``); fails the test unless it exits 0."""
+    script = Path(__file__).with_name("train_stages_script.py")
+    return _torchrun([str(script), *(f"{t}={p}" for t, p in stages.items())], timeout)
+
+
+def _torchrun(args: list[str], timeout: float) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2"]
-    cmd += ["--master_addr=127.0.0.1", f"--master_port={free_port()}"]
-    cmd += ["-m", "epidiff.train", task, "--params", str(params), "--no-progress"]
+    cmd += ["--master_addr=127.0.0.1", f"--master_port={free_port()}", *args]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc

@@ -1,7 +1,9 @@
 """Every training stage (matcher, ddpm, graph, dsac, dfm) runs under torchrun with 2 gloo
-processes on CPU and writes a loadable checkpoint; one test per stage, tiny data."""
+processes on CPU and writes a loadable checkpoint; tiny data, all five in one launch."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 import yaml
@@ -9,7 +11,7 @@ import yaml
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout
 from epidiff.train import load_checkpoint
-from helpers import run_torchrun
+from helpers import run_torchrun_stages
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ STAGES = {
 }
 
 
-def _torchrun(task: str, task_params: dict, tmp) -> dict:
+def _params_file(task: str, task_params: dict, tmp) -> Path:
     params = tmp / f"{task}.yaml"
     train = {
         "epochs": 1,
@@ -41,24 +43,20 @@ def _torchrun(task: str, task_params: dict, tmp) -> dict:
         "max_steps_per_epoch": 1,
     }
     params.write_text(yaml.safe_dump({"train": train, "task": task_params}))
-    run_torchrun(task, params, timeout=300)
-    return load_checkpoint(tmp / f"{task}.pt")
+    return params
 
 
-@pytest.mark.parametrize("task", sorted(STAGES))
-def test_stage_trains_under_torchrun_2_processes(task, tmp_path):
-    ckpt = _torchrun(task, STAGES[task], tmp_path)
-    assert ckpt["task"] == task and ckpt["world_size"] == 2
-    assert len(ckpt["history"]) == 1
-
-
-def test_matcher_trains_under_torchrun_2_processes(tiny_render, tmp_path):
-    params = dict(
+def test_every_stage_trains_under_torchrun_2_processes(tiny_render, tmp_path):
+    matcher = dict(
         roots=[{"layout": "kitti", "root": str(tiny_render), "seqs": ["00", "01"]}],
         image_hw=[96, 320],
         max_baseline=1,
         val_fraction=0.5,
         model=dict(top_k=32),
     )
-    ckpt = _torchrun("matcher", params, tmp_path)
-    assert ckpt["task"] == "matcher" and ckpt["world_size"] == 2 and len(ckpt["history"]) == 1
+    stages = {**STAGES, "matcher": matcher}
+    run_torchrun_stages({t: _params_file(t, p, tmp_path) for t, p in stages.items()}, timeout=600)
+    for task in stages:
+        ckpt = load_checkpoint(tmp_path / f"{task}.pt")
+        assert ckpt["task"] == task and ckpt["world_size"] == 2, task
+        assert len(ckpt["history"]) == 1, task

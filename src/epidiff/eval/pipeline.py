@@ -157,9 +157,10 @@ def evaluate_sequence(
     if len({s.name for s in specs}) != len(specs):
         raise ConfigError(f"methods: duplicate rows in {list(methods)}")
     # Build every part first, so a missing checkpoint stops the run before any work.
-    matchers = {s.matcher: build_matcher(s.matcher) for s in specs}
-    refiners = {s.refiner: build_refiner(s.refiner) for s in specs if s.refiner}
-    estimators = {s.estimator: build_estimator(s.estimator) for s in specs}
+    # Each part once, however many rows share it.
+    matchers = {name: build_matcher(name) for name in dict.fromkeys(s.matcher for s in specs)}
+    refiners = {name: build_refiner(name) for name in dict.fromkeys(s.refiner for s in specs if s.refiner)}
+    estimators = {name: build_estimator(name) for name in dict.fromkeys(s.estimator for s in specs)}
     results = [RowResult(s) for s in specs]
     for res in results:
         if not getattr(estimators[res.spec.estimator], "deterministic", True):

@@ -19,7 +19,6 @@ well-tested solver rather than a Levenberg-Marquardt of our own.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..checks import check_int, check_pos_num
 from ..errors import ConfigError
@@ -130,6 +129,8 @@ def refine_essential(
     r0 = fun(np.zeros(6))
     if not np.isfinite(r0).all():
         return E0
+    from scipy.optimize import least_squares  # here: scipy.optimize takes half a second to import
+
     sol = least_squares(
         fun, np.zeros(6), jac=jac, loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0
     )

@@ -34,6 +34,7 @@ from .ddpm import DDPMConfig, KeypointDiffusion
 from .dfm import DeepFundamentalMatrix, DFMConfig
 from .dsac import DSAC, DSACConfig
 from .graph_svd import GraphDiffSVD, GraphSVDConfig
+from .resnet import weights_follow
 from .matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 
 __all__ = [
@@ -216,8 +217,25 @@ def _is_allocation_error(exc: BaseException) -> bool:
     )
 
 
+_WEIGHT_BYTES: dict[tuple[type, Any], int | None] = {}
+
+
 def _weight_bytes(model_cls: type, cfg: Any) -> int | None:
-    """Bytes of the parameters and buffers ``model_cls(cfg)`` would hold (built on the meta device; None if it cannot be)."""
+    """Bytes of the parameters and buffers ``model_cls(cfg)`` would hold (built on the meta device; None if it cannot be).
+
+    Counted once per (class, configuration) in a process.
+    """
+    try:
+        key = (model_cls, cfg)
+        hash(key)
+    except TypeError:  # an unhashable configuration is counted every time
+        return _count_weight_bytes(model_cls, cfg)
+    if key not in _WEIGHT_BYTES:
+        _WEIGHT_BYTES[key] = _count_weight_bytes(model_cls, cfg)
+    return _WEIGHT_BYTES[key]
+
+
+def _count_weight_bytes(model_cls: type, cfg: Any) -> int | None:
     try:
         # a model that loads shipped weights in its constructor copies them into meta tensors (a
         # no-op that torch warns about): only the shapes count here
@@ -354,7 +372,8 @@ def rebuild_model(
             raise ConfigError(f"{p}: bad override of {spec.config_cls.__name__} ({exc})") from exc
     check_finite_weights(state, p)
     try:
-        model = build_network(spec.model_cls, cfg)
+        with weights_follow():  # every weight is loaded strictly below
+            model = build_network(spec.model_cls, cfg)
     except ConfigError as exc:
         raise CheckpointError(f"{p}: {exc}") from None
     try:

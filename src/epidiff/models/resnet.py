@@ -13,6 +13,9 @@ it lacks are likewise not loaded. Every other key of the file must match the mod
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 
 import torch
@@ -20,7 +23,22 @@ from torch import nn
 
 from ..errors import CheckpointError, ConfigError
 
-__all__ = ["BasicBlock", "ResNet34", "RESNET34_LAYERS", "load_torchvision_weights"]
+__all__ = ["BasicBlock", "ResNet34", "RESNET34_LAYERS", "load_torchvision_weights", "weights_follow"]
+
+_WEIGHTS_FOLLOW: ContextVar[bool] = ContextVar("resnet_weights_follow", default=False)
+
+
+@contextmanager
+def weights_follow() -> Iterator[None]:
+    """Inside it a :class:`ResNet34` skips torchvision's Kaiming initialisation, for a caller that
+    loads every weight next (a strict ``load_state_dict`` of a checkpoint): the initialisation
+    is most of the time it takes to build the trunk."""
+    token = _WEIGHTS_FOLLOW.set(True)
+    try:
+        yield
+    finally:
+        _WEIGHTS_FOLLOW.reset(token)
+
 
 #: Number of BasicBlocks per stage of ResNet-34 (He et al. 2016, Table 1).
 RESNET34_LAYERS: tuple[int, int, int, int] = (3, 4, 6, 3)
@@ -91,7 +109,8 @@ class ResNet34(nn.Module):
             blocks += [BasicBlock(_WIDTHS[s], _WIDTHS[s]) for _ in range(RESNET34_LAYERS[s] - 1)]
             self.add_module(f"layer{s + 1}", nn.Sequential(*blocks))
             in_ch = _WIDTHS[s]
-        self.reset_parameters()
+        if not _WEIGHTS_FOLLOW.get():
+            self.reset_parameters()
 
     @property
     def channels(self) -> dict[int, int]:
