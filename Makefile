@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 PROFILE ?= default
 
-.PHONY: reproduce test lab bench lock clean-outputs
+.PHONY: reproduce test lab bench ablation lock clean-outputs
 
 $(VENV)/.installed: environment.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
@@ -36,6 +36,10 @@ bench: $(VENV)/.installed  ## GPU check of the paper path (BENCH_ARGS="--device 
 	cp outputs/bench/gpu_check/results.json outputs/bench/gpu_check/REPORT.md figures/bench/gpu_check/
 	cp outputs/bench/gpu_check/plots/*.png figures/bench/gpu_check/plots/
 	$(PY) -m epidiff.plotting.readme
+
+ABLATION_ARGS ?=
+ablation: $(VENV)/.installed  ## each departure of docs/DEVIATIONS.md switched back alone (after make reproduce) -> figures/ablation.*
+	$(PY) scripts/ablation.py --profile $(PROFILE) $(ABLATION_ARGS)
 
 lock:  ## regenerate environment.lock from the current .venv
 	$(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//' > environment.lock

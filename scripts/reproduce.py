@@ -287,6 +287,28 @@ def main(argv: list[str] | None = None) -> int:
         if profile[nb]:
             check_parameters(profile[nb], nb, str(pfile.relative_to(ROOT)))
     out = ROOT / "outputs" / args.profile / "executed"
+    return run_steps(notebooks, profile, out, args.force, f"params/{args.profile}", all_notebooks)
+
+
+def run_steps(
+    notebooks: list[Path],
+    profile: dict[Path, dict],
+    out: Path,
+    force: bool = False,
+    label: str = "params",
+    all_notebooks: list[Path] | None = None,
+) -> int:
+    """Run ``notebooks`` in order with ``profile[nb]`` as parameters, each skipped when its stamp
+    in ``out`` says nothing that determines it changed (the module docstring); 0 when all ran or
+    were skipped, 1 at the first failing notebook (named with its cell).
+
+    Args:
+        notebooks: the steps to run; profile: each step's parameters; out: where the executed
+            notebooks and the stamps go; force: run every step; label: how the parameters are
+            named in the log (``params/<profile>``); all_notebooks: every step of the pipeline
+            (the stamps of the steps after a rerun step are removed), default ``notebooks``.
+    """
+    all_notebooks = list(all_notebooks or notebooks)
     out.mkdir(parents=True, exist_ok=True)
     upstream_changed = False
     total = time.perf_counter()
@@ -296,10 +318,10 @@ def main(argv: list[str] | None = None) -> int:
         defaults = notebook_defaults(nb)
         parts = step_parts(nb, params, ROOT, PACKAGE_DIR, exclude=(out,), defaults=defaults)
         old = read_stamp(stamp)
-        if not args.force and not upstream_changed and old.get("digest") == step_digest(parts):
+        if not force and not upstream_changed and old.get("digest") == step_digest(parts):
             print(f"[skip] {nb.name}: unchanged since its last run ({stamp})")
             continue
-        if args.force:
+        if force:
             why = "--force"
         elif upstream_changed:
             why = "an earlier step ran"
@@ -309,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         for later in all_notebooks[all_notebooks.index(nb) :]:  # a killed run must not leave stamps behind
             (out / f"{later.stem}.done").unlink(missing_ok=True)
         t0 = time.perf_counter()
-        print(f"[run ] {nb.name} with params/{args.profile}/{nb.name[:2]}.yaml ({why})", flush=True)
+        print(f"[run ] {nb.name} with {label}/{nb.name[:2]}.yaml ({why})", flush=True)
         try:
             pm.execute_notebook(
                 str(nb), str(out / nb.name), parameters=params, cwd=str(ROOT), progress_bar=False, log_output=False

@@ -1,0 +1,281 @@
+"""The ablation of the suite's departures from the paper (``make ablation``, ``scripts/ablation.py``).
+
+``docs/DEVIATIONS.md`` lists every departure with its switch, a parameter ``NN:key.path`` of
+notebook ``NN``, and the paper's value of it. The ablation starts from a base profile
+(``default``) and, for each departure, builds a *variant*: the base parameters with that one
+switch set back to the paper's value, the stage that reads it and every later stage retrained
+into ``outputs/ablation/<variant>/`` (their checkpoint parameters pointed there), the earlier
+stages' outputs reused from the base run. One more variant, ``all of them``, switches every
+departure at once (the paper as written, at the base profile's sizes). Each variant is
+evaluated by notebook 05 on the rendered sequence of the base profile and, when given, on real
+KITTI frames no stage trained on; the rows a departure affects are compared with the base.
+
+This module holds the pieces that need no notebook: the table's rows
+(:func:`read_departures`), the parameters of a variant (:func:`variant_parameters`), the rows a
+stage's change affects (:func:`affected_rows`) and the result table (:func:`ablation_table`,
+:func:`write_ablation`).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+from .eval.methods import TABLE_I_ROWS
+from .io.atomic import atomic_write
+
+__all__ = [
+    "ALL_OF_THEM",
+    "DEPARTURES_HEADING",
+    "Departure",
+    "STAGES",
+    "ablation_table",
+    "affected_rows",
+    "read_departures",
+    "slug",
+    "variant_parameters",
+    "write_ablation",
+]
+
+DEPARTURES_HEADING = "## The departures, one switch each"
+_COLUMNS = ["departure", "the paper", "parameter", "paper value", "default value", "measured effect"]
+#: The training stages and the evaluation, in pipeline order (notebook numbers).
+STAGES = ("02", "03", "04", "05")
+#: The name of the variant that switches every departure.
+ALL_OF_THEM = "all of them"
+#: The table's metrics (metrics.json keys of a notebook-05 row).
+METRICS = ("RRE_deg", "RTE_m", "ATE_m", "Sampson_px2", "failures")
+
+
+@dataclass(frozen=True)
+class Departure:
+    """One row of the departures table.
+
+    Attributes:
+        name: the departure; nb: the notebook whose parameter switches it (``"02"``);
+        path: the key path inside that notebook's parameters; paper_value / default_value: as
+        written in the table (YAML); note: the paper-value cell after its value (a size of an
+        excerpt profile, for instance).
+    """
+
+    name: str
+    nb: str
+    path: tuple[str, ...]
+    paper_value: Any
+    default_value: Any
+    note: str = ""
+
+    @property
+    def parameter(self) -> str:
+        """``NN:key.path`` as the table writes it."""
+        return f"{self.nb}:{'.'.join(self.path)}"
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def _code(cell: str, where: str) -> str:
+    if cell.count("`") < 2:
+        raise ConfigError(f"{where}: expected a `value`, got {cell!r}")
+    return cell.split("`")[1]
+
+
+def read_departures(path: str | Path) -> list[Departure]:
+    """The rows of the table under :data:`DEPARTURES_HEADING` of ``docs/DEVIATIONS.md``.
+
+    Raises:
+        ConfigError: naming the file: no such section, a header other than the six columns,
+            a row with another number of cells, a parameter not written ``NN:key.path`` or a
+            value that is not YAML.
+    """
+    path = Path(path)
+    text = path.read_text()
+    if f"\n{DEPARTURES_HEADING}\n" not in text:
+        raise ConfigError(f"{path}: no section {DEPARTURES_HEADING!r}")
+    lines = text.split(f"\n{DEPARTURES_HEADING}\n", 1)[1].splitlines()
+    block = []
+    for ln in lines[next((k for k, ln in enumerate(lines) if ln.startswith("|")), len(lines)) :]:
+        if not ln.startswith("|"):
+            break
+        block.append(ln)
+    if len(block) < 2 or _cells(block[0]) != _COLUMNS:
+        raise ConfigError(f"{path}: the departures table must have the columns {_COLUMNS}")
+    out = []
+    for ln in block[2:]:
+        cells = _cells(ln)
+        where = f"{path}, row {cells[0]!r}"
+        if len(cells) != len(_COLUMNS):
+            raise ConfigError(f"{where}: {len(cells)} cells, expected {len(_COLUMNS)}")
+        row = dict(zip(_COLUMNS, cells))
+        nb, _, key = _code(row["parameter"], where).partition(":")
+        if not (len(nb) == 2 and nb.isdigit() and key):
+            raise ConfigError(f"{where}: parameter {row['parameter']!r}: expected `NN:key.path`")
+        try:
+            paper = yaml.safe_load(_code(row["paper value"], where))
+            default = yaml.safe_load(_code(row["default value"], where))
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{where}: a value is not YAML ({exc})") from None
+        note = row["paper value"].split("`", 2)[2].strip() if row["paper value"].count("`") >= 2 else ""
+        out.append(Departure(row["departure"], nb, tuple(key.split(".")), paper, default, note.lstrip("` ")))
+    return out
+
+
+def slug(name: str) -> str:
+    """A folder name for a variant: ``"DSAC guarded refinement"`` -> ``"dsac-guarded-refinement"``."""
+    s = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+    return s or "variant"
+
+
+def _set(params: dict, path: Sequence[str], value: Any, where: str) -> None:
+    node = params
+    for k, key in enumerate(path[:-1]):
+        nxt = node.get(key)
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{where}: {'.'.join(path[: k + 1])} is not a mapping of the parameters")
+        node = nxt
+    node[path[-1]] = copy.deepcopy(value)
+
+
+def _redirect(value: Any, old: str, new: str, stages: Sequence[str]) -> Any:
+    """Every string of ``value`` under ``old`` + ``NN_`` (NN in ``stages``) moved under ``new``."""
+    if isinstance(value, dict):
+        return {k: _redirect(v, old, new, stages) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_redirect(v, old, new, stages) for v in value]
+    if isinstance(value, str) and any(value.startswith(f"{old}/{nb}_") for nb in stages):
+        return new + value[len(old) :]
+    return value
+
+
+def variant_parameters(
+    base: Mapping[str, dict], departures: Sequence[Departure], base_prefix: str, variant_prefix: str
+) -> tuple[list[str], dict[str, dict]]:
+    """The stages a variant runs and their parameters.
+
+    Args:
+        base: ``{NN: parameters}`` of stages 02-05, complete (the notebook's parameters cell
+            overlaid with the profile's file), as the base run used them.
+        departures: the switches set back to the paper's value.
+        base_prefix: where the base run writes (``outputs/default``); variant_prefix: where
+            this variant writes (``outputs/ablation/<slug>``).
+
+    Returns:
+        ``(stages, params)``: from the earliest stage a departure touches to 05, and their
+        parameters, every output and checkpoint path of those stages moved from
+        ``base_prefix`` to ``variant_prefix`` (paths of the earlier stages, caches and data
+        stay: the variant reads the base run's outputs there).
+
+    Raises:
+        ConfigError: no departure, a departure of a notebook that is not a training stage, or
+            a key path that is not inside the notebook's parameters.
+    """
+    if not departures:
+        raise ConfigError("variant_parameters: no departure")
+    for d in departures:
+        if d.nb not in STAGES[:-1]:
+            raise ConfigError(f"{d.parameter}: the ablation switches parameters of notebooks {STAGES[:-1]}")
+    first = min(d.nb for d in departures)
+    stages = [nb for nb in STAGES if nb >= first]
+    params = {}
+    for nb in stages:
+        if nb not in base:
+            raise ConfigError(f"variant_parameters: no base parameters of notebook {nb}")
+        params[nb] = _redirect(copy.deepcopy(dict(base[nb])), base_prefix, variant_prefix, stages)
+    for d in departures:
+        _set(params[d.nb], d.path, d.paper_value, d.parameter)
+    return stages, params
+
+
+def affected_rows(departures: Sequence[Departure]) -> list[str]:
+    """The Table I rows whose result a variant can change.
+
+    A Stage-1 switch (02) changes every row of the learned matcher; Stage 2 (03) the DDPM rows
+    (GraphDiffSVD trains on refined matches); in notebook 04 the DSAC and DFM settings their
+    rows and every other switch the GraphDiffSVD row (the TartanAir fine-tune only Table II:
+    no row here).
+    """
+    rows: list[str] = []
+    for d in departures:
+        if d.nb == "02":
+            sel = [r for r in TABLE_I_ROWS if "Sparse Epi Matcher" in r or r == "Deep Fundamental Matrix"]
+        elif d.nb == "03":
+            sel = [r for r in TABLE_I_ROWS if "DDPM" in r]
+        elif d.path[0] == "dsac_model":
+            sel = [r for r in TABLE_I_ROWS if r.endswith("DSAC")]
+        elif d.path[0] == "dfm_model":
+            sel = ["Deep Fundamental Matrix"]
+        elif d.path[0].startswith("finetune"):
+            sel = []
+        else:
+            sel = [r for r in TABLE_I_ROWS if r.endswith("GraphDiffSVD")]
+        rows += [r for r in sel if r not in rows]
+    return [r for r in TABLE_I_ROWS if r in rows]
+
+
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+
+
+def ablation_table(
+    base: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    variants: Sequence[tuple[str, str, Sequence[str], Mapping[str, Mapping[str, Mapping[str, Any]]]]],
+) -> list[dict[str, Any]]:
+    """One record per (variant, evaluation, affected row): the variant's metrics and the base's.
+
+    Args:
+        base: ``{evaluation: {row: metrics.json table row}}`` of the base run.
+        variants: ``(name, parameter, rows, {evaluation: {row: table row}})`` per variant.
+
+    Returns:
+        Records with ``variant, parameter, evaluation, row``, each metric of :data:`METRICS`
+        and ``<metric>_base``; a row the variant does not have gives NaN.
+    """
+    out = []
+    for name, parameter, rows, results in variants:
+        for ev, base_rows in base.items():
+            for row in rows:
+                rec = {"variant": name, "parameter": parameter, "evaluation": ev, "row": row}
+                got = (results.get(ev) or {}).get(row) or {}
+                ref = base_rows.get(row) or {}
+                for m in METRICS:
+                    rec[m] = _num(got.get(m))
+                    rec[f"{m}_base"] = _num(ref.get(m))
+                out.append(rec)
+    return out
+
+
+def _fmt(v: float) -> str:
+    if not math.isfinite(v):
+        return "-"
+    return f"{v:.0f}" if float(v).is_integer() and abs(v) >= 1 else f"{v:.4g}"
+
+
+def write_ablation(records: Sequence[Mapping[str, Any]], stem: str | Path, caption: str) -> dict[str, Path]:
+    """Write ``<stem>.csv`` (every field) and ``<stem>.md`` (base -> variant per metric)."""
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    fields = ["variant", "parameter", "evaluation", "row", *[f"{m}{s}" for m in METRICS for s in ("_base", "")]]
+    with atomic_write(stem.with_suffix(".csv")) as fh:
+        w = csv.DictWriter(fh, fieldnames=fields, lineterminator="\n")
+        w.writeheader()
+        for r in records:
+            w.writerow({k: r.get(k) for k in fields})
+    head = ["departure switched to the paper", "parameter", "evaluation", "row", *METRICS]
+    lines = [caption, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in records:
+        cells = [r["variant"], f"`{r['parameter']}`" if r["parameter"] else "", r["evaluation"], r["row"]]
+        cells += [f"{_fmt(r[f'{m}_base'])} -> {_fmt(r[m])}" for m in METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    with atomic_write(stem.with_suffix(".md")) as fh:
+        fh.write("\n".join(lines) + "\n")
+    return {".csv": stem.with_suffix(".csv"), ".md": stem.with_suffix(".md")}

@@ -1,0 +1,156 @@
+"""The ablation of the departures (`make ablation`): the table it reads, the parameters of each
+variant, the rows it compares, the files it writes, and the run itself with a stand-in for the
+notebooks (what each would be given and what it leaves behind)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from epidiff.ablation import (
+    ALL_OF_THEM,
+    ablation_table,
+    affected_rows,
+    read_departures,
+    slug,
+    variant_parameters,
+    write_ablation,
+)
+from epidiff.errors import ConfigError
+from epidiff.eval.methods import TABLE_I_ROWS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ablation_script():
+    spec = importlib.util.spec_from_file_location("ablation_script", ROOT / "scripts" / "ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_reads_every_row_of_the_departures_table():
+    deps = read_departures(ROOT / "docs" / "DEVIATIONS.md")
+    assert len(deps) >= 20 and len({d.parameter for d in deps}) == len(deps)
+    by = {d.parameter: d for d in deps}
+    assert by["03:task.model.prior"].paper_value == "zero" and by["03:task.model.prior"].default_value == "consensus"
+    assert by["04:finetune_frames"].paper_value == "-250:" and "paper-mini" in by["04:finetune_frames"].note
+    assert by["02:task.loss.supervised_weight"].paper_value == 0.0
+
+
+def test_bad_table_is_named(tmp_path):
+    p = tmp_path / "D.md"
+    p.write_text("# x\n\n## The departures, one switch each\n\n| a | b |\n|---|---|\n")
+    with pytest.raises(ConfigError, match="D.md: the departures table must have the columns"):
+        read_departures(p)
+    p.write_text("# x\n")
+    with pytest.raises(ConfigError, match="no section"):
+        read_departures(p)
+
+
+def test_variant_retrains_from_the_switched_stage_and_reuses_the_earlier_ones(ablation_script):
+    base = ablation_script.base_parameters("default")
+    deps = {d.parameter: d for d in read_departures(ROOT / "docs" / "DEVIATIONS.md")}
+    stages, params = variant_parameters(base, [deps["03:task.model.prior"]], "outputs/default", "outputs/ablation/x")
+    assert stages == ["03", "04", "05"]
+    assert params["03"]["task"]["model"]["prior"] == "zero"
+    assert base["03"]["task"]["model"].get("prior") != "zero"  # the base is not modified
+    assert params["03"]["out_dir"] == "outputs/ablation/x/03_train_ddpm"
+    m03 = params["03"]["task"]["matcher_ckpt"]
+    assert m03 == base["03"]["task"]["matcher_ckpt"] and m03.startswith("outputs/default/02_")  # the base's Stage 1
+    assert params["04"]["task"]["refiner_ckpt"].startswith("outputs/ablation/x/03_train_ddpm/")
+    assert params["05"]["ddpm_ckpt"].startswith("outputs/ablation/x/03_train_ddpm/")
+    assert params["05"]["matcher_ckpt"] == base["05"]["matcher_ckpt"]
+    assert params["05"]["graph_ckpt"].startswith("outputs/ablation/x/04_train_graph_svd/")
+    assert all(not str(v).startswith("outputs/ablation") for k, v in params["05"].items() if "cache" in k)
+
+
+def test_affected_rows():
+    deps = {d.parameter: d for d in read_departures(ROOT / "docs" / "DEVIATIONS.md")}
+    assert affected_rows([deps["04:dsac_model.refine_guard"]]) == [r for r in TABLE_I_ROWS if r.endswith("DSAC")]
+    assert affected_rows([deps["04:dfm_model.weights"]]) == ["Deep Fundamental Matrix"]
+    assert affected_rows([deps["04:finetune_frames"]]) == []  # Table II only
+    assert set(affected_rows([deps["03:task.model.prior"]])) == {r for r in TABLE_I_ROWS if "DDPM" in r}
+    assert set(affected_rows([deps["02:task.model.tau"]])) == set(TABLE_I_ROWS)
+
+
+def test_table_and_files(tmp_path):
+    base = {"rendered": {"A": {"RRE_deg": 1.0, "RTE_m": 0.5, "ATE_m": 2.0, "Sampson_px2": 3.0, "failures": 0}}}
+    var = {"rendered": {"A": {"RRE_deg": 2.0, "RTE_m": 0.25, "ATE_m": 1.0, "Sampson_px2": None, "failures": 3}}}
+    recs = ablation_table(base, [("switch x", "04:a.b", ["A"], var)])
+    assert (
+        recs[0]["RRE_deg"] == 2.0
+        and recs[0]["RRE_deg_base"] == 1.0
+        and recs[0]["Sampson_px2"] != recs[0]["Sampson_px2"]
+    )
+    paths = write_ablation(recs, tmp_path / "abl", "caption")
+    md = paths[".md"].read_text()
+    assert "| switch x | `04:a.b` | rendered | A | 1 -> 2 | 0.5 -> 0.25 | 2 -> 1 | 3 -> - | 0 -> 3 |" in md
+    rows = list(csv.DictReader(paths[".csv"].open()))
+    assert rows[0]["variant"] == "switch x" and float(rows[0]["failures"]) == 3
+
+
+def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_script, tmp_path, monkeypatch):
+    """scripts/ablation.py with the notebooks replaced by a stand-in that records its parameters
+    and writes the metrics.json notebook 05 would."""
+    calls = []
+
+    def fake_run_steps(notebooks, profile, out, force=False, label="params", all_notebooks=None):
+        for nb in notebooks:
+            p = profile[nb]
+            calls.append((nb.name[:2], p))
+            if nb.name.startswith("05"):
+                rows = [r.strip() for r in p["methods"].split(";")] if p["methods"] != "all" else list(TABLE_I_ROWS)
+                metrics = {"table": [{"method": r, "RRE_deg": 0.5, "RTE_m": 0.1, "ATE_m": 1.0,
+                                      "Sampson_px2": 9.0, "failures": 1} for r in rows]}  # fmt: skip
+                d = tmp_path / "repo" / p["out_dir"]
+                d.mkdir(parents=True, exist_ok=True)
+                (d / "metrics.json").write_text(json.dumps(metrics))
+        return 0
+
+    base_dir = tmp_path / "repo" / "outputs" / "ci" / "05_eval_kitti"
+    base_dir.mkdir(parents=True)
+    base_rows = [{"method": r, "RRE_deg": 1.0, "RTE_m": 0.2, "ATE_m": 2.0, "Sampson_px2": 3.0, "failures": 0}
+                 for r in TABLE_I_ROWS]  # fmt: skip
+    (base_dir / "metrics.json").write_text(json.dumps({"table": base_rows}))
+    monkeypatch.setattr(ablation_script, "ROOT", tmp_path / "repo")
+    monkeypatch.setattr(ablation_script.reproduce, "run_steps", fake_run_steps)
+    monkeypatch.setattr(ablation_script, "_notebook", lambda nb: next((ROOT / "notebooks").glob(f"{nb}_*.ipynb")))
+    rc = ablation_script.main(
+        [
+            "--profile",
+            "ci",
+            "--only",
+            "DSAC guarded refinement;all of them",
+            "--real-root",
+            "/data/kitti",
+            "--out",
+            "figures/abl",
+        ]  # fmt: skip
+    )
+    assert rc == 0
+    # the base on real frames, then per variant: its training stages, then 05 twice
+    assert [c[0] for c in calls] == ["05", "04", "05", "05", "02", "03", "04", "05", "05"]
+    real_base = calls[0][1]
+    assert real_base["kitti_root"] == "/data/kitti" and real_base["seq"] == "06" and real_base["n_frames"] == 51
+    dsac_04 = calls[1][1]
+    assert dsac_04["dsac_model"]["refine_guard"] is False
+    assert dsac_04["out_dir"] == f"outputs/ablation/{slug('DSAC guarded refinement')}/04_train_graph_svd"
+    assert calls[2][1]["methods"] == ";".join(r for r in TABLE_I_ROWS if r.endswith("DSAC"))
+    allv = {nb: p for nb, p in calls[4:7]}
+    assert allv["02"]["task"]["model"]["trunk"] == "resnet34" and allv["03"]["task"]["model"]["prior"] == "zero"
+    md = (tmp_path / "repo" / "figures" / "abl.md").read_text()
+    assert "make ablation PROFILE=ci" in md
+    assert md.count(f"| {ALL_OF_THEM} |") == 2 * len(TABLE_I_ROWS)  # rendered and real, every row
+    assert "| DSAC guarded refinement | `04:dsac_model.refine_guard` | rendered |" in md
+    assert (tmp_path / "repo" / "figures" / "abl.png").stat().st_size > 5_000
+
+
+def test_unknown_departure_is_one_line_exit_2(ablation_script, capsys):
+    assert ablation_script.main(["--profile", "ci", "--only", "no such thing", "--dry-run"]) == 2
+    assert "--only: unknown departure(s) ['no such thing']" in capsys.readouterr().err
