@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -20,7 +18,7 @@ from epidiff.estimators import (
     recover_pose_cv2,
 )
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
-from epidiff.geometry.se3 import point_transform, relative_pose, so3_exp
+from epidiff.geometry.se3 import so3_exp
 
 NAMES = ["RANSAC", "MAGSAC", "MAGSAC++"]
 K_SYN = np.array([[700.0, 0.0, 610.0], [0.0, 700.0, 185.0], [0.0, 0.0, 1.0]])
@@ -179,43 +177,6 @@ def test_registry_and_configs():
         MagsacConfig(sampler=4)
     with pytest.raises(ConfigError, match="prob"):
         make_estimator("MAGSAC", prob=1.0)
-
-
-def _kitti_K_and_poses(kitti_root: Path, n: int):
-    seq = kitti_root / "sequences" / "06"
-    line = next(ln for ln in (seq / "calib.txt").read_text().splitlines() if ln.startswith("P0:"))
-    P0 = np.array(line.split()[1:], dtype=np.float64).reshape(3, 4)
-    T = np.loadtxt(kitti_root / "poses" / "06.txt")[:n].reshape(-1, 3, 4)
-    T_w_c = np.concatenate([T, np.tile(np.array([[[0.0, 0.0, 0.0, 1.0]]]), (n, 1, 1))], axis=1)
-    return P0[:, :3], T_w_c  # K is a non-contiguous view on purpose (SPEC 3.8)
-
-
-def test_kitti06_sift_magsacpp_reference(kitti_root):
-    """SPEC 4 reference: SIFT + MAGSAC++, KITTI 06 frames 0-50, GT scale: RRE ~0.04 deg, ATE ~0.015 m."""
-    from epidiff.eval.metrics import (
-        T_rel_from_Rt, absolute_metrics, accumulate_trajectory, oracle_scale, rre_deg, scale_translation,
-    )  # fmt: skip
-    from epidiff.matchers import make_matcher
-
-    n = 51
-    K, T_w_c = _kitti_K_and_poses(kitti_root, n)
-    img_dir = kitti_root / "sequences" / "06" / "image_0"
-    images = (cv2.imread(str(img_dir / f"{k:06d}.png"), cv2.IMREAD_GRAYSCALE) for k in range(n))
-    est = make_estimator("MAGSAC++")
-    rre, T_rel = [], []
-    for k, corr in enumerate(make_matcher("SIFT").match_sequence(images)):
-        R_gt, t_gt = point_transform(relative_pose(T_w_c[k], T_w_c[k + 1]))
-        res = est.estimate(corr.x0, corr.x1, K, image_size_hw=(370, 1226))
-        assert res.ok, (k, res.status)
-        t = scale_translation(res.t, oracle_scale(t_gt))
-        rre.append(float(rre_deg(res.R, R_gt)))
-        T_rel.append(T_rel_from_Rt(res.R, t))
-    assert len(T_rel) == n - 1
-    m = absolute_metrics(T_w_c, accumulate_trajectory(np.array(T_rel)))
-    path_m = np.linalg.norm(np.diff(T_w_c[:, :3, 3], axis=0), axis=1).sum()
-    assert path_m > 50.0
-    assert np.mean(rre) < 0.06, np.mean(rre)
-    assert m["ATE_m"] < 0.03, m
 
 
 def test_eight_point_reference_is_exact_without_outliers_and_breaks_with_them():

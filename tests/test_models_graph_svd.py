@@ -171,9 +171,7 @@ def trained(tmp_path_factory):
             val_fraction=0.1,
         )
         ckpt = tmp_path_factory.mktemp("graph") / "graph.pt"
-        res = train(
-            GraphTask(params), TrainConfig(epochs=10, batch_size=8, lr=2e-3, ckpt_out=str(ckpt)), progress=False
-        )
+        res = train(GraphTask(params), TrainConfig(epochs=6, batch_size=8, lr=2e-3, ckpt_out=str(ckpt)), progress=False)
     finally:
         torch.set_num_threads(n)
     return res

@@ -73,8 +73,12 @@ def test_tables_have_every_row_and_column(ci_run, nb, rows):
         assert r["failures"] == [table[r["base"]]["failures"], table[r["refined"]]["failures"]]
         assert r["RRE_deg"] == pytest.approx([table[r["base"]]["RRE_deg"], table[r["refined"]]["RRE_deg"]])
         assert all(v is not None and math.isfinite(v) for v in r["RRE_all_deg"] + r["RTE_all_m"])
-    # the ci profile draws MAGSAC twice per pair: every MAGSAC row per run, the table holding run 0
+    # the ci profile draws MAGSAC twice per pair in Table I (once in Table II): every MAGSAC row
+    # per run, the table holding run 0
     rep = m["repeats"]
+    if nb == "06_eval_tartanair":
+        assert rep is None  # nothing repeated
+        return
     assert rep["runs"] == 2 and set(rep["rows"]) == {n for n in table if n.endswith("+ MAGSAC")}
     for name, per_run in rep["rows"].items():
         assert per_run["failures"][0] == table[name]["failures"] and len(per_run["RRE_deg"]) == 2
@@ -131,7 +135,7 @@ def test_figures_and_report(ci_run):
     assert "Table I (KITTI)" in report and "Table II (TartanAir)" in report and "Not available" not in report
     assert "Sparse Epi Matcher + DDPM + GraphDiffSVD" in report
     assert report.count("**DDPM vs no refiner, same matcher and estimator**") == 2  # Tables I and II
-    assert report.count("cannot be seeded, over 2 runs") == 2  # the MAGSAC rows per run, both tables
+    assert report.count("cannot be seeded, over 2 runs") == 1  # the MAGSAC rows per run, Table I
 
 
 def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):

@@ -7,4 +7,5 @@ graph_ckpt: outputs/ci/04_train_graph_svd/graph.pt
 dsac_ckpt: outputs/ci/04_train_graph_svd/dsac.pt
 dfm_ckpt: outputs/ci/04_train_graph_svd/dfm.pt
 table_out: outputs/ci/06_eval_tartanair/table2_tartanair
-repeats: 2
+# one draw of the unseedable MAGSAC (Table I draws two: the repeats path is tested there)
+repeats: 1
