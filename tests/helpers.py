@@ -12,6 +12,18 @@ import numpy as np
 import torch
 
 
+def load_script(name: str, module_name: str):
+    """``scripts/<name>.py`` imported as module ``module_name`` (a fresh module each call)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        module_name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def checkpoint_state(model: torch.nn.Module, task: str, task_params: dict, **extra) -> dict:
     """A complete training-checkpoint state as ``save_checkpoint`` wants it."""
     return dict(

@@ -5,7 +5,6 @@ notebooks (what each would be given and what it leaves behind)."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 
@@ -22,16 +21,14 @@ from epidiff.ablation import (
 )
 from epidiff.errors import ConfigError
 from epidiff.eval.methods import TABLE_I_ROWS
+from helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def ablation_script():
-    spec = importlib.util.spec_from_file_location("ablation_script", ROOT / "scripts" / "ablation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("ablation", "ablation_script")
 
 
 def test_reads_every_row_of_the_departures_table():

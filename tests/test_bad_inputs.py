@@ -442,12 +442,9 @@ def test_train_cli_bad_input_is_one_line(capsys, argv, needles):
 
 
 def _eval_script():
-    import importlib.util
+    from helpers import load_script
 
-    spec = importlib.util.spec_from_file_location("eval_kitti_sequences", ROOT / "scripts" / "eval_kitti_sequences.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("eval_kitti_sequences", "eval_kitti_sequences")
 
 
 SCRIPT_BAD = [

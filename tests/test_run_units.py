@@ -11,7 +11,6 @@ touch each other; a rerun with fewer rows leaves no old trajectory file; a kille
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -540,10 +539,9 @@ def test_real_notebook_05_killed_midway_keeps_previous_run(kitti_source, tmp_pat
 
 
 def _load_reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce_under_test", ROOT / "scripts" / "reproduce.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from helpers import load_script
+
+    return load_script("reproduce", "reproduce_under_test")
 
 
 def test_killed_reproduce_step_is_rerun_with_every_later_step(tmp_path, monkeypatch):

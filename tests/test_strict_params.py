@@ -7,7 +7,6 @@ notebook run by hand with papermill.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 import re
 import shutil
@@ -167,9 +166,9 @@ def test_real_notebook_hand_run_refuses_an_unknown_parameter(tmp_path):
 @pytest.fixture
 def rep(tmp_path, monkeypatch):
     """reproduce.py on a copy of notebooks 03 and 05 and the ci profile; papermill must not run."""
-    spec = importlib.util.spec_from_file_location("reproduce_strict", ROOT / "scripts" / "reproduce.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from helpers import load_script
+
+    mod = load_script("reproduce", "reproduce_strict")
     root = tmp_path / "repo"
     (root / "notebooks").mkdir(parents=True)
     for nb in ("03_train_ddpm", "05_eval_kitti"):
