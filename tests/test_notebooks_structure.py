@@ -45,6 +45,16 @@ def test_notebook_committed_without_outputs(nb_path):
             assert "def " not in c.source and "class " not in c.source, f"{nb_path.name}: logic belongs in the library"
 
 
+@pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_is_valid_nbformat_with_a_unique_id_per_cell(nb_path):
+    import json
+
+    raw = json.loads(nb_path.read_text())  # as committed: nbformat.read would fill missing ids in
+    ids = [c.get("id") for c in raw["cells"]]
+    assert all(ids) and len(set(ids)) == len(ids), f"{nb_path.name}: a cell without an id or a repeated id"
+    nbformat.validate(nbformat.reads(nb_path.read_text(), as_version=4))
+
+
 def _keys_with_lines(node: ast.AST, prefix: str):
     """(dotted name, line) of every key of a dict literal, nested dicts included."""
     if isinstance(node, ast.Dict):
