@@ -68,8 +68,10 @@ def sinkhorn(
 
     The marginals are those of :func:`log_sinkhorn`. With ``tol`` the iterations run without
     gradient until every row and column sum is within relative error ``tol`` of its marginal
-    (checked every ``CHECK_EVERY`` iterations) or ``max_iters - grad_iters`` iterations are
-    spent; when gradients are recorded, ``grad_iters`` more iterations from those (detached)
+    (checked every ``CHECK_EVERY`` iterations; each pair of a batch stops at its own check) or
+    ``max_iters - grad_iters`` iterations are spent, in Sinkhorn's scaling form in float64 where
+    the pair's score range allows (two matrix-vector products an iteration,
+    :func:`_scaling_iterations`), else in the log domain; when gradients are recorded, ``grad_iters`` more iterations from those (detached)
     potentials are differentiated, so that the gradient is that of the converged plan at a
     memory cost independent of the iteration count. Reaching ``max_iters`` before ``tol``
     issues a warning and returns ``converged=False``. With ``tol=None`` exactly ``max_iters``
@@ -92,9 +94,8 @@ def sinkhorn(
     if tol is not None and not float(tol) > 0:
         raise ValueError(f"sinkhorn: expected tol > 0 or None, got {tol}")
     Z, log_mu, log_nu = _augment(scores, bin_score)
-    u = torch.zeros_like(log_mu)
-    v = torch.zeros_like(log_nu)
     if tol is None:
+        u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
         for _ in range(max_iters):
             u, v = _step(Z, u, v, log_mu, log_nu)
         it = int(max_iters)
@@ -102,19 +103,10 @@ def sinkhorn(
         tail = min(int(grad_iters), int(max_iters)) if torch.is_grad_enabled() and Z.requires_grad else 0
         it = 0
         with torch.no_grad():
-            Zd = Z.detach()
-            done = torch.zeros(Z.shape[0], dtype=torch.bool, device=Z.device)
-            while it < max_iters - tail:
-                # a pair that met the tolerance keeps its potentials: each pair of a batch ends
-                # where it would alone
-                u_new, v_new = _step(Zd, u, v, log_mu, log_nu)
-                u = torch.where(done[:, None], u, u_new)
-                v = torch.where(done[:, None], v, v_new)
-                it += 1
-                if it % CHECK_EVERY == 0:
-                    done = _plan_error(Zd, u, v, log_mu, log_nu) <= tol
-                    if bool(done.all()):
-                        break
+            if _scaling_form_is_exact(Z):
+                u, v, it = _scaling_iterations(Z.detach(), log_mu, log_nu, tol, max_iters - tail)
+            else:
+                u, v, it = _log_iterations(Z.detach(), log_mu, log_nu, tol, max_iters - tail)
         u, v = u.detach(), v.detach()
         for _ in range(tail):
             u, v = _step(Z, u, v, log_mu, log_nu)
@@ -131,6 +123,74 @@ def sinkhorn(
             stacklevel=2,
         )
     return SinkhornResult(log_assign, it, err, converged)
+
+
+#: Largest score range (max - min of one pair) of the float64 scaling form: exp(-range) stays
+#: a normal float64 far above its underflow at exp(-708).
+SCALING_RANGE = 600.0
+
+
+def _scaling_form_is_exact(Z: torch.Tensor) -> bool:
+    Zd = Z.detach()
+    rng = Zd.flatten(1).amax(1) - Zd.flatten(1).amin(1)
+    return bool(torch.isfinite(rng).all() and (rng <= SCALING_RANGE).all())
+
+
+def _log_iterations(
+    Z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, tol: float, cap: int
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Log-domain iterations from zero potentials until every pair meets ``tol`` (at most ``cap``)."""
+    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    done = torch.zeros(Z.shape[0], dtype=torch.bool, device=Z.device)
+    some, it = False, 0
+    while it < cap:
+        # a pair that met the tolerance keeps its potentials: each pair of a batch ends where
+        # it would alone
+        u_new, v_new = _step(Z, u, v, log_mu, log_nu)
+        u, v = (torch.where(done[:, None], u, u_new), torch.where(done[:, None], v, v_new)) if some else (u_new, v_new)
+        it += 1
+        if it % CHECK_EVERY == 0:
+            done = _plan_error(Z, u, v, log_mu, log_nu) <= tol
+            some = bool(done.any())
+            if bool(done.all()):
+                break
+    return u, v, it
+
+
+def _scaling_iterations(
+    Z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, tol: float, cap: int
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The same iterations as :func:`_log_iterations` in Sinkhorn's scaling form, in float64.
+
+    With ``K = exp(S - c)`` (``c`` the pair's largest score), ``a = mu / (K b)`` and
+    ``b = nu / (K^T a)`` are the log-domain updates ``u = log a - c``, ``v = log b`` started from
+    the same zero potentials: two matrix-vector products per iteration instead of two
+    log-sum-exps over the matrix. Exact while ``exp(-range)`` is a normal float64 (the caller
+    checks :data:`SCALING_RANGE`).
+    """
+    dtype = Z.dtype
+    Z64 = Z.double()
+    c = Z64.flatten(1).amax(1)[:, None, None]
+    K = torch.exp(Z64 - c)
+    Kt = K.transpose(1, 2).contiguous()
+    mu, nu = log_mu.double().exp(), log_nu.double().exp()
+    a, b = torch.ones_like(mu), torch.ones_like(nu)
+    done = torch.zeros(Z.shape[0], dtype=torch.bool, device=Z.device)
+    some, it = False, 0
+    while it < cap:
+        a_new = mu / (K @ b[..., None])[..., 0]
+        b_new = nu / (Kt @ a_new[..., None])[..., 0]
+        a, b = (torch.where(done[:, None], a, a_new), torch.where(done[:, None], b, b_new)) if some else (a_new, b_new)
+        it += 1
+        if it % CHECK_EVERY == 0:
+            rows = (a * (K @ b[..., None])[..., 0] / mu).sub(1).abs().amax(1)
+            cols = (b * (Kt @ a[..., None])[..., 0] / nu).sub(1).abs().amax(1)
+            # a margin for the float32 log P this returns (its rounding: about 1e-5 relative)
+            done = torch.maximum(rows, cols) <= 0.9 * tol
+            some = bool(done.any())
+            if bool(done.all()):
+                break
+    return (a.log() - c[:, :, 0]).to(dtype), b.log().to(dtype), it
 
 
 def marginal_error(log_assign: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor) -> torch.Tensor:
