@@ -459,6 +459,19 @@ def _wait_reaped(pid: int | None) -> None:
         time.sleep(0.05)
 
 
+def _kill_kernel(proc: subprocess.Popen, kernel: int) -> None:
+    """SIGKILL the notebook kernel ``kernel``, checked to be a process of this test's run ``proc``."""
+    assert kernel in _descendant_pids(proc.pid), "the run folder's pid is not this test's kernel"
+    os.kill(kernel, signal.SIGKILL)
+
+
+def _end_run(proc: subprocess.Popen, kernel: int | None) -> None:
+    """Stop the run ``proc`` and wait until its killed kernel is reaped."""
+    proc.kill()
+    proc.wait(timeout=60)
+    _wait_reaped(kernel)
+
+
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the notebook's kernel")
 def test_real_notebook_05_killed_midway_keeps_previous_run(kitti_source, tmp_path):
     """Notebook 05 (SIFT + MAGSAC++, 4 frames) killed after writing its metrics.json, before its commit."""
@@ -525,12 +538,9 @@ def test_real_notebook_05_killed_midway_keeps_previous_run(kitti_source, tmp_pat
                 break
             time.sleep(0.05)
         assert kernel is not None, f"the notebook never wrote its metrics.json: {proc.stderr.read()[-3000:]}"
-        assert kernel in _descendant_pids(proc.pid), "the run folder's pid is not this test's kernel"
-        os.kill(kernel, signal.SIGKILL)
+        _kill_kernel(proc, kernel)
     finally:
-        proc.kill()
-        proc.wait(timeout=60)
-    _wait_reaped(kernel)
+        _end_run(proc, kernel)
     after = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before, "out_dir must still hold exactly the previous run"
     assert _leftovers(out), "the killed run's temporary folder (removed at the next start)"
@@ -622,11 +632,8 @@ def test_real_notebook_03_killed_mid_training_keeps_previous_run(tmp_path):
         tmps = list(tmp_path.glob("03_train_ddpm.tmp-*"))
         assert len(tmps) == 1, tmps
         kernel = int(tmps[0].name.split("-")[1])
-        assert kernel in _descendant_pids(proc.pid), "the run folder's pid is not this test's kernel"
-        os.kill(kernel, signal.SIGKILL)
+        _kill_kernel(proc, kernel)
     finally:
-        proc.kill()
-        proc.wait(timeout=60)
-    _wait_reaped(kernel)
+        _end_run(proc, kernel)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before, "out_dir must hold exactly the previous run"
     assert last.is_file(), "the killed run's last checkpoint, for resume"
