@@ -20,11 +20,14 @@ reproduce: $(VENV)/.installed  ## run notebooks 01-07 on the embedded default (P
 	$(PY) scripts/reproduce.py --profile $(PROFILE)
 	$(PY) -m epidiff.plotting.readme
 
+# The tests run in TEST_WORKERS processes (pytest-xdist), a module per process so that its
+# fixtures are built once; each process takes its share of the cores (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed  ## the linters and the test suite (what CI runs)
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check src tests scripts
 	$(VENV)/bin/ruff format --check src tests scripts
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lab: $(VENV)/.installed  ## JupyterLab on the project's environment
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
