@@ -1,11 +1,13 @@
 """`make reproduce PROFILE=ci`: all seven notebooks through papermill with params/ci, then checks
-on what they wrote (issue 6): complete tables without NaN, figures, evo-readable trajectories,
-ATE equal to evo's on the written files, the report."""
+on what they wrote: complete tables without NaN, figures, evo-readable trajectories,
+ATE equal to evo's on the written files, the report; and that a second run writes the same rendered
+data, checkpoints and Table I bit for bit (pymagsac's MAGSAC rows and wall-clock fields aside)."""
 
 from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS, slugify
+from epidiff.estimators import ESTIMATORS
+from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS, parse_method, slugify
+from epidiff.train.config import TIMING_KEYS
+from epidiff.train.tasks.match_cache import tree_sha256
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs" / "ci"
@@ -171,3 +176,64 @@ def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):
     for rows in summary["tables"].values():
         assert rows[0]["method"] == "SIFT + MAGSAC++" and rows[0]["pairs"] == 3
     assert (tmp_path / "summary.md").read_text().count("SIFT + MAGSAC++") == 2
+
+
+def _seeded_rows(csv_path: Path) -> list[str]:
+    """The lines of a table but those of an estimator without a seed (pymagsac's MAGSAC)."""
+    head, *rows = csv_path.read_text().splitlines()
+    est = {name: ESTIMATORS.get(parse_method(name).estimator) for name in (r.split(",", 1)[0] for r in rows)}
+    return [head] + [r for r in rows if getattr(est[r.split(",", 1)[0]], "deterministic", True)]
+
+
+def _checkpoint_sha256(path: Path) -> str:
+    """Everything a checkpoint holds, its history's wall-clock fields aside."""
+    import torch
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt["history"] = [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in ckpt["history"]]
+    return tree_sha256(ckpt)
+
+
+def _snapshot(out: Path) -> dict[str, object]:
+    """What a second run of the same commit must write again bit for bit."""
+    files = sorted(p for p in (out / "data").rglob("*") if p.is_file())
+    return {
+        "rendered": {str(p.relative_to(out)): p.read_bytes() for p in files},
+        "checkpoints": {str(p.relative_to(out)): _checkpoint_sha256(p) for p in sorted(out.glob("0[234]_*/*.pt"))},
+        "table I": _seeded_rows(out / "05_eval_kitti" / "table1_kitti.csv"),
+    }
+
+
+def test_a_second_run_writes_the_same_data_checkpoints_and_table(ci_run):
+    # last in this module: the first run's outputs move aside, notebooks 01-05 run again from
+    # nothing (no stamp, no cache under outputs/ci) and must write the same bytes; the first
+    # run's outputs are put back afterwards
+    first = _snapshot(OUT)
+    assert len(first["rendered"]) > 50 and len(first["checkpoints"]) >= 4 and len(first["table I"]) > 10
+    aside = OUT.with_name("ci.first-run")
+    shutil.rmtree(aside, ignore_errors=True)
+    OUT.rename(aside)
+    try:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "scripts" / "reproduce.py"),
+                "--profile",
+                "ci",
+                "--only",
+                *"01 02 03 04 05".split(),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=1500,
+        )
+        assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+        second = _snapshot(OUT)
+    finally:
+        shutil.rmtree(OUT, ignore_errors=True)
+        aside.rename(OUT)
+    assert sorted(second["rendered"]) == sorted(first["rendered"])
+    assert [k for k in first["rendered"] if first["rendered"][k] != second["rendered"][k]] == []
+    assert second["checkpoints"] == first["checkpoints"]
+    assert second["table I"] == first["table I"]

@@ -3,6 +3,7 @@ run per configuration, shared across ``max_corr`` values and tasks, keyed by con
 
 from __future__ import annotations
 
+import hashlib
 import re
 
 import numpy as np
@@ -12,7 +13,7 @@ import epidiff.matchers as matchers_mod
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout
 from epidiff.errors import ConfigError, DatasetError
-from epidiff.train.tasks.match_cache import MatchCacheWarning, load_entry
+from epidiff.train.tasks.match_cache import MatchCacheWarning, load_entry, network_sha256
 from epidiff.train.tasks.matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences
 
 
@@ -110,3 +111,27 @@ def test_bad_cache_parameter_is_named_and_a_corrupt_entry_is_removed_and_recompu
     assert len(load_entry(entry)) == 7  # rewritten, readable
     with pytest.raises(DatasetError, match="unusable match-cache entry"):
         load_entry(entry, key="0" * 64)  # another key's entry
+
+
+def test_checkpoint_is_keyed_by_its_network_not_its_wall_clock_history(tmp_path):
+    # two trainings with the same weights write files that differ in their epoch timings: one key
+    import torch
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    state = {"model": net.state_dict(), "model_name": "toy", "model_config": {"width": 2}}
+    paths = []
+    for k, seconds in enumerate((1.25, 7.5)):
+        paths.append(tmp_path / f"run{k}.pt")
+        torch.save({**state, "history": [{"epoch": 1, "seconds": seconds}]}, paths[-1])
+    assert paths[0].read_bytes() != paths[1].read_bytes()
+    assert network_sha256(paths[0]) == network_sha256(paths[1])
+    changed = {k: v.clone() for k, v in net.state_dict().items()}
+    changed["0.bias"][0] += 1e-6
+    torch.save({**state, "model": changed}, tmp_path / "changed.pt")
+    assert network_sha256(tmp_path / "changed.pt") != network_sha256(paths[0])
+    torch.save({**state, "model_config": {"width": 3}}, tmp_path / "other_config.pt")
+    assert network_sha256(tmp_path / "other_config.pt") != network_sha256(paths[0])
+    (tmp_path / "bytes.bin").write_bytes(b"not a torch file")
+    assert network_sha256(tmp_path / "bytes.bin") == hashlib.sha256(b"not a torch file").hexdigest()
+    with pytest.raises(DatasetError, match="missing.pt: matcher checkpoint not found"):
+        network_sha256(tmp_path / "missing.pt", "matcher checkpoint")

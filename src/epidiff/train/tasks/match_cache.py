@@ -3,10 +3,12 @@
 A folder (``MatchedPairsConfig.match_cache``) holds the kept correspondences of every pair as
 one ``.npz`` per configuration, keyed by a SHA-256 of everything that determines them
 (:func:`match_cache_key`: matcher name, its full settings (``matcher_params`` over the
-defaults of its configuration class), the matcher checkpoint's bytes, the sequences' identity
-with the SHA-256 of the bytes of every image the pair index reads, and the pair index;
-:func:`refined_cache_key`, for refined matches: also the refiner checkpoint's bytes,
-``max_corr`` and ``min_corr``). Hashing the image bytes, not their sizes and times, costs
+defaults of its configuration class), the network of the matcher checkpoint (:func:`network_sha256`),
+the sequences' identity with the SHA-256 of the bytes of every image the pair index reads, and
+the pair index; :func:`refined_cache_key`, for refined matches: also the network of the refiner
+checkpoint, ``max_corr`` and ``min_corr``). A checkpoint is keyed by the network it holds, not by
+its bytes: two trainings that give the same weights write files that differ in their wall-clock
+history (``seconds``, ``samples_per_s``), and they give the same matches. Hashing the image bytes, not their sizes and times, costs
 about 0.3 s per 1000 KITTI-size frames read from the page cache (0.7 s on a busy machine)
 each time a task opens the cache, far less than matching their pairs; an image rewritten with
 its old size and modification time still gives a new key. The key never holds the device
@@ -34,7 +36,17 @@ import numpy as np
 from epidiff.data.reading import file_sha256
 from epidiff.errors import DatasetError
 
-__all__ = ["Kept", "MatchCacheWarning", "match_cache_key", "refined_cache_key", "load_entry", "save_entry", "cached"]
+__all__ = [
+    "Kept",
+    "MatchCacheWarning",
+    "match_cache_key",
+    "network_sha256",
+    "refined_cache_key",
+    "tree_sha256",
+    "load_entry",
+    "save_entry",
+    "cached",
+]
 
 #: Raw or refined kept matches: ``[(seq_index, i, j, x0, x1, scores)]``.
 Kept = list[tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray]]
@@ -74,6 +86,59 @@ def _sha256_json(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
+#: The entries of a checkpoint that rebuild its network (a training checkpoint's ``model``,
+#: ``model_name`` and ``model_config``; a plain matcher file's ``model`` and ``config``).
+_NETWORK_KEYS = ("model", "model_name", "model_config", "config")
+
+
+def tree_sha256(value: Any) -> str:
+    """SHA-256 (hex) of a nested value: tensors (dtype, shape and bytes), mappings (by sorted
+    key), lists and tuples, and plain values by their ``repr``."""
+    h = hashlib.sha256()
+    _hash_value(h, value)
+    return h.hexdigest()
+
+
+def _hash_value(h: Any, value: Any) -> None:
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        h.update(f"tensor {t.dtype} {tuple(t.shape)}\n".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(value, dict):
+        for k in sorted(value, key=str):
+            h.update(f"key {k!r}\n".encode())
+            _hash_value(h, value[k])
+    elif isinstance(value, (list, tuple)):
+        h.update(f"list {len(value)}\n".encode())
+        for v in value:
+            _hash_value(h, v)
+    else:
+        h.update(f"value {value!r}\n".encode())
+
+
+def network_sha256(path: str | Path, what: str = "checkpoint") -> str:
+    """SHA-256 (hex) of the network a checkpoint holds: its weights (name, dtype, shape and
+    bytes of every tensor) and the configuration that rebuilds it (:data:`_NETWORK_KEYS`); a
+    file holding none of them (not a dict) is keyed by its bytes.
+
+    Raises:
+        DatasetError: the file cannot be read (the message names it and ``what`` it is).
+    """
+    import torch
+
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: {what} not found") from None
+    except Exception:  # noqa: BLE001 - not a torch file: its bytes are its identity
+        return file_sha256(path, what)
+    if not isinstance(raw, dict) or not any(k in raw for k in _NETWORK_KEYS):
+        return file_sha256(path, what)
+    return tree_sha256({k: raw[k] for k in _NETWORK_KEYS if k in raw})
+
+
 def _keyed_matcher_params(params: dict) -> dict:
     """``matcher_params`` without the entries that only say where the matcher runs."""
     return {k: v for k, v in params.items() if k != "device"}
@@ -106,7 +171,7 @@ def match_cache_key(cfg: Any, sequences: Sequence[tuple[Any, Any]], index: np.nd
             "version": _CACHE_VERSION,
             "matcher": cfg.matcher,
             "matcher_settings": settings,
-            "matcher_ckpt": file_sha256(ckpt, "matcher checkpoint") if ckpt else None,
+            "matcher_ckpt": network_sha256(ckpt, "matcher checkpoint") if ckpt else None,
             "sequences": [
                 _sequence_identity(s, sorted(set(rows[rows[:, 0] == si, 1:].ravel().tolist())))
                 for si, (s, _) in enumerate(sequences)
@@ -117,11 +182,11 @@ def match_cache_key(cfg: Any, sequences: Sequence[tuple[Any, Any]], index: np.nd
 
 
 def refined_cache_key(cfg: Any, raw_key: str) -> str:
-    """SHA-256 (hex) naming the refined entry: the raw key plus the refiner's bytes and the cut."""
+    """SHA-256 (hex) naming the refined entry: the raw key plus the refiner's network and the cut."""
     return _sha256_json(
         {
             "raw": raw_key,
-            "refiner_ckpt": file_sha256(cfg.refiner_ckpt, "refiner checkpoint"),
+            "refiner_ckpt": network_sha256(cfg.refiner_ckpt, "refiner checkpoint"),
             "max_corr": cfg.max_corr,
             "min_corr": cfg.min_corr,
         }
