@@ -5,7 +5,8 @@ notebook ``NN``, and the paper's value of it. The ablation starts from a base pr
 (``default``) and, for each departure, builds a *variant*: the base parameters with that one
 switch set back to the paper's value, the stage that reads it and every later stage retrained
 into ``outputs/ablation/<variant>/`` (their checkpoint parameters pointed there), the earlier
-stages' outputs reused from the base run. One more variant, ``all of them``, switches every
+stages' outputs reused from the base run (a switch of the evaluation, notebook 05, retrains
+nothing). One more variant, ``all of them``, switches every
 departure at once (the paper as written, at the base profile's sizes). Each variant is
 evaluated by notebook 05 on the rendered sequence of the base profile and, when given, on real
 KITTI frames no stage trained on; the rows a departure affects are compared with the base.
@@ -176,14 +177,14 @@ def variant_parameters(
         stay: the variant reads the base run's outputs there).
 
     Raises:
-        ConfigError: no departure, a departure of a notebook that is not a training stage, or
+        ConfigError: no departure, a departure of a notebook that is neither a training stage nor the evaluation, or
             a key path that is not inside the notebook's parameters.
     """
     if not departures:
         raise ConfigError("variant_parameters: no departure")
     for d in departures:
-        if d.nb not in STAGES[:-1]:
-            raise ConfigError(f"{d.parameter}: the ablation switches parameters of notebooks {STAGES[:-1]}")
+        if d.nb not in STAGES:
+            raise ConfigError(f"{d.parameter}: the ablation switches parameters of notebooks {STAGES}")
     first = min(d.nb for d in departures)
     stages = [nb for nb in STAGES if nb >= first]
     params = {}
@@ -202,13 +203,13 @@ def affected_rows(departures: Sequence[Departure]) -> list[str]:
     A Stage-1 switch (02) changes every row of the learned matcher; Stage 2 (03) the DDPM rows
     (GraphDiffSVD trains on refined matches); in notebook 04 the DSAC and DFM settings their
     rows and every other switch the GraphDiffSVD row (the TartanAir fine-tune only Table II:
-    no row here).
+    no row here); an evaluation switch (05, the refiner guard) the DDPM rows.
     """
     rows: list[str] = []
     for d in departures:
         if d.nb == "02":
             sel = [r for r in TABLE_I_ROWS if "Sparse Epi Matcher" in r or r == "Deep Fundamental Matrix"]
-        elif d.nb == "03":
+        elif d.nb in ("03", "05"):
             sel = [r for r in TABLE_I_ROWS if "DDPM" in r]
         elif d.path[0] == "dsac_model":
             sel = [r for r in TABLE_I_ROWS if r.endswith("DSAC")]

@@ -14,6 +14,7 @@ from ..errors import CheckpointError, ConfigError
 from ..estimators import make_estimator
 from ..matchers.base import make_matcher
 from ..refiners import REFINERS as _REFINERS
+from ..refiners.guard import GuardedRefiner, check_guard
 from .methods import parse_method
 
 #: Learned parts: name -> (checkpoint parameter, notebook that trains it).
@@ -28,7 +29,9 @@ LEARNED = {
 
 @dataclass(frozen=True)
 class PartsConfig:
-    """Checkpoint paths (the notebook parameters of the same names) and the device."""
+    """Checkpoint paths (the notebook parameters of the same names), the device and the refiner
+    guard (``refiner_guard``: :mod:`epidiff.refiners.guard`, the largest ratio of MSAC costs at
+    which a pair keeps its refined matches; None: every refiner output is used, as the paper)."""
 
     matcher_ckpt: str | None = None
     ddpm_ckpt: str | None = None
@@ -36,6 +39,10 @@ class PartsConfig:
     dsac_ckpt: str | None = None
     dfm_ckpt: str | None = None
     device: str = "cpu"
+    refiner_guard: float | None = None
+
+    def __post_init__(self) -> None:
+        check_guard(self.refiner_guard)
 
     def checkpoint(self, part: str) -> Path:
         """The checkpoint of a learned part; ConfigError naming the notebook when it is missing."""
@@ -102,6 +109,8 @@ class Parts:
     def __init__(self, cfg: PartsConfig) -> None:
         self.cfg = cfg
         self._matchers, self._estimators = _registries()
+        #: the guarded refiners built so far (``GuardedRefiner.report`` for metrics.json)
+        self.guarded: dict[str, GuardedRefiner] = {}
 
     def matcher(self, name: str):
         if name not in self._matchers:
@@ -116,10 +125,15 @@ class Parts:
         if name not in REFINERS:
             raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
         if name in LEARNED:
-            return _from_checkpoint(
+            refiner = _from_checkpoint(
                 name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device
             )
-        return REFINERS[name](device=self.cfg.device)
+        else:
+            refiner = REFINERS[name](device=self.cfg.device)
+        if self.cfg.refiner_guard is None:
+            return refiner
+        self.guarded[name] = GuardedRefiner(refiner, self.cfg.refiner_guard)
+        return self.guarded[name]
 
     def estimator(self, name: str):
         if name not in self._estimators:

@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..data.types import StereoSequence
+from ..devices import cpu_description
 from ..errors import ConfigError
 from ..io.atomic import atomic_save_json
 from . import parts as parts_mod
@@ -110,6 +111,7 @@ def run_evaluation(
             "pairs_per_s_all_rows": n_pairs / wall if wall > 0 else None,
             "per_row_s": {r.spec.name: r.seconds for r in results},
             "machine": platform.processor() or platform.machine(),
+            "cpu": cpu_description(),
         },
         "per_pair": [{k: _finite_or_none(v) for k, v in rec.items()} for rec in per_pair_table(results)],
         "files": {k: str(_final(v, out, final_dir)) for k, v in table_paths.items()},
@@ -118,6 +120,9 @@ def run_evaluation(
         # eval_cfg.repeats > 1: the rows of an estimator that cannot be seeded, per run, and the
         # refiner effect on them averaged over the runs (None when nothing was repeated)
         "repeats": repeated_runs(results, T_gt),
+        # parts_cfg.refiner_guard: per refiner, the pairs it refined and those that kept their
+        # raw matches (epidiff.refiners.guard; empty without a guard)
+        "refiner_guard": {name: g.report() for name, g in p.guarded.items()},
     }
     atomic_save_json(out / "metrics.json", metrics)
     metrics["results"] = results

@@ -1,0 +1,96 @@
+"""The refiner guard: a pair keeps its raw matches where the refined ones are less consistent with them.
+
+A refiner moves the matches towards one epipolar geometry. Where that geometry is wrong (a
+consensus fit gone astray, a denoiser following its prior on motion it never saw), the refined
+matches agree with each other and with the wrong geometry, so their own consistency says
+nothing; what does is how well the geometry the refined matches imply explains the matches the
+refiner started from. :func:`refined_or_raw` estimates both geometries the same way (the
+consensus step's polished essential matrix, :func:`epidiff.models.ddpm.consensus_fundamental`)
+and compares their MSAC costs on the raw matches (Sampson distances truncated at
+``threshold_px^2``, summed): the refined matches are kept while the refined geometry's cost is at
+most ``max_ratio`` times the raw geometry's. No ground truth enters.
+
+:class:`GuardedRefiner` wraps any refiner with it and counts the pairs it kept raw; the
+evaluation builds it from ``PartsConfig.refiner_guard`` (notebooks 05 and 06 ``refiner_guard``;
+``None``: no guard, the paper).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from epidiff.errors import ConfigError
+from epidiff.geometry.epipolar import sampson_distance
+from epidiff.matchers.base import Correspondences
+from epidiff.models.ddpm.config import DDPMConfig
+from epidiff.models.ddpm.consensus import consensus_fundamental
+
+__all__ = ["GuardedRefiner", "check_guard", "msac_cost", "refined_or_raw"]
+
+#: The inlier threshold of both geometries and of the cost (px): the consensus step's.
+THRESHOLD_PX = DDPMConfig.geo_threshold_px
+
+
+def check_guard(max_ratio: Any, name: str = "refiner_guard") -> float | None:
+    """``max_ratio`` as a float >= 1, or None (no guard); ConfigError naming ``name`` otherwise."""
+    if max_ratio is None:
+        return None
+    if isinstance(max_ratio, bool) or not isinstance(max_ratio, (int, float)) or not max_ratio >= 1.0:
+        raise ConfigError(f"{name}: expected null (no guard) or a number >= 1, got {max_ratio!r}")
+    return float(max_ratio)
+
+
+def msac_cost(F: np.ndarray, x0: np.ndarray, x1: np.ndarray, threshold_px: float = THRESHOLD_PX) -> float:
+    """Sum over the matches of their Sampson distance under ``F``, each at most ``threshold_px^2``."""
+    return float(np.minimum(sampson_distance(x0, x1, F), threshold_px**2).sum())
+
+
+def refined_or_raw(
+    raw: Correspondences, refined: Correspondences, K: np.ndarray, max_ratio: float, threshold_px: float = THRESHOLD_PX
+) -> tuple[Correspondences, bool]:
+    """``(refined, False)`` where the refined matches' geometry explains ``raw`` at most
+    ``max_ratio`` times worse than the raw matches' own (MSAC cost on ``raw``), else ``(raw, True)``.
+
+    No estimate from the raw matches (fewer than 8, degenerate): the refined ones are kept (there
+    is nothing to compare with); none from the refined ones while the raw give one: raw.
+    """
+    F_raw = consensus_fundamental(raw.x0, raw.x1, K, K, threshold_px, "E")
+    if F_raw is None:
+        return refined, False
+    F_ref = consensus_fundamental(refined.x0, refined.x1, K, K, threshold_px, "E")
+    if F_ref is None:
+        return raw, True
+    base = msac_cost(F_raw, raw.x0, raw.x1, threshold_px)
+    if msac_cost(F_ref, raw.x0, raw.x1, threshold_px) <= max_ratio * base:
+        return refined, False
+    return raw, True
+
+
+class GuardedRefiner:
+    """``refiner`` with :func:`refined_or_raw` after each pair.
+
+    Attributes:
+        name: the wrapped refiner's; pairs / kept_raw: pairs refined so far, and of them those
+            that kept their raw matches.
+    """
+
+    def __init__(self, refiner: Any, max_ratio: float, threshold_px: float = THRESHOLD_PX) -> None:
+        self.refiner, self.name = refiner, refiner.name
+        self.max_ratio = check_guard(max_ratio)
+        if self.max_ratio is None:
+            raise ConfigError("GuardedRefiner: max_ratio must be a number >= 1")
+        self.threshold_px = float(threshold_px)
+        self.pairs = self.kept_raw = 0
+
+    def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
+        refined = self.refiner.refine(img0, img1, corr, K)
+        out, kept_raw = refined_or_raw(corr, refined, np.asarray(K, np.float64), self.max_ratio, self.threshold_px)
+        self.pairs += 1
+        self.kept_raw += int(kept_raw)
+        return out
+
+    def report(self) -> dict[str, float | int]:
+        """``{"max_ratio", "pairs", "kept_raw"}`` for metrics.json."""
+        return {"max_ratio": self.max_ratio, "pairs": self.pairs, "kept_raw": self.kept_raw}
