@@ -25,17 +25,19 @@ OUT = ROOT / "outputs" / "ci"
 COLUMNS = ("RRE_deg", "RTE_m", "Sampson_px2", "Sampson_inliers_px2", "Sampson_gt_px2", "ATE_m", "APE_m", "APE_R_deg")
 
 
-@pytest.fixture(scope="module")
-def ci_run():
+def _script(name: str, *args: str) -> str:
+    """Run ``scripts/<name>`` from the repository root and return its stdout; a failure shows
+    the tail of its output."""
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "ci", "--force"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=1500,
+        [sys.executable, str(ROOT / "scripts" / name), *args], cwd=ROOT, capture_output=True, text=True, timeout=1500
     )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     return proc.stdout
+
+
+@pytest.fixture(scope="module")
+def ci_run():
+    return _script("reproduce.py", "--profile", "ci", "--force")
 
 
 def _metrics(name: str) -> dict:
@@ -145,32 +147,11 @@ def test_figures_and_report(ci_run):
 
 def test_several_sequences_evaluate_in_parallel_processes(ci_run, tmp_path):
     """scripts/eval_kitti_sequences.py: notebook 05 once per sequence, two worker processes."""
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "scripts" / "eval_kitti_sequences.py"),
-            "--seqs",
-            "9",
-            "10",
-            "--workers",
-            "2",
-            "--profile",
-            "ci",
-            "--out",
-            str(tmp_path),
-            "-p",
-            "n_frames",
-            "4",
-            "-p",
-            "methods",
-            "SIFT + MAGSAC++",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
+    _script(
+        "eval_kitti_sequences.py",
+        *("--seqs", "9", "10", "--workers", "2", "--profile", "ci", "--out", str(tmp_path)),
+        *("-p", "n_frames", "4", "-p", "methods", "SIFT + MAGSAC++"),
     )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert set(summary["tables"]) == {"09", "10"} and not summary["failures"]
     for rows in summary["tables"].values():
@@ -214,21 +195,7 @@ def test_a_second_run_writes_the_same_data_checkpoints_and_table(ci_run):
     shutil.rmtree(aside, ignore_errors=True)
     OUT.rename(aside)
     try:
-        proc = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "scripts" / "reproduce.py"),
-                "--profile",
-                "ci",
-                "--only",
-                *"01 02 03 04 05".split(),
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=1500,
-        )
-        assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+        _script("reproduce.py", "--profile", "ci", "--only", "01", "02", "03", "04", "05")
         second = _snapshot(OUT)
     finally:
         shutil.rmtree(OUT, ignore_errors=True)
