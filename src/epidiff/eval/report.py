@@ -19,11 +19,10 @@ from ..errors import ConfigError
 from ..io.atomic import atomic_save_json
 from . import parts as parts_mod
 from .compare import refiner_effect, repeated_runs
-from .methods import REFERENCE_ROWS, REFINERS, TABLE_I_ROWS, TABLE_II_ROWS
+from .methods import REFERENCE_ROWS, REFINERS
+from .params import TABLES
 from .pipeline import EvalConfig, evaluate_sequence, per_pair_table, table_rows, write_trajectories
 from .tables import blank_unsolved, read_paper_table, write_table
-
-TABLE_ROWS = {"I": TABLE_I_ROWS, "II": TABLE_II_ROWS}
 
 
 def resolve_methods(methods: str | Sequence[str], table: str) -> tuple[list[str], list[str]]:
@@ -35,7 +34,7 @@ def resolve_methods(methods: str | Sequence[str], table: str) -> tuple[list[str]
     """
     if isinstance(methods, str):
         if methods.strip().lower() == "all":
-            return parts_mod.split_available(list(TABLE_ROWS[table]) + list(REFERENCE_ROWS))
+            return parts_mod.split_available(list(TABLES[table]) + list(REFERENCE_ROWS))
         methods = [m.strip() for m in methods.split(";") if m.strip()]
     methods = list(methods)
     if not methods:

@@ -54,7 +54,6 @@ __all__ = [
     "synthetic_records",
     "evaluate_refinement",
     "make_ddpm_task",
-    "checkpoint_ddpm_task",
 ]
 
 
@@ -217,7 +216,7 @@ class DDPMTask(MatchedPairsTask):
     def __init__(self, params: dict[str, Any] | None = None) -> None:
         super().__init__(params)
         # every model field stored explicitly, so that a checkpoint keeps its meaning when a
-        # default changes (a checkpoint without "prior" predates it: see checkpoint_ddpm_task)
+        # default changes
         self.params = {**to_dict(self.cfg), "model": to_dict(self.mcfg)}
 
     def _records(self) -> list[PairRecord]:
@@ -307,11 +306,3 @@ def evaluate_refinement(
 def make_ddpm_task(params: dict[str, Any]) -> DDPMTask:
     """Factory registered as ``"ddpm"``."""
     return DDPMTask(params)
-
-
-def checkpoint_ddpm_task(params: dict[str, Any]) -> DDPMTask:
-    """The task of a stored checkpoint: a ``model`` field added after it was written ran at its old
-    behaviour there. No ``prior``: trained with the plain process (``prior="zero"``); no
-    ``consensus_model``: its consensus was the fundamental matrix (``"F"``)."""
-    model = dict(params.get("model") or {})
-    return DDPMTask({**params, "model": {"prior": "zero", "consensus_model": "F", **model}})
