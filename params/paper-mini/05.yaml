@@ -15,4 +15,3 @@ table_out: outputs/paper-mini/05_eval_kitti/table1_kitti
 repeats: 1
 device: cpu
 first_frame: 31
-refiner_guard: null  # the paper hands every refined match to the estimator (no guard)

@@ -16,4 +16,3 @@ table_out: outputs/paper-mini/06_eval_tartanair/table2_tartanair
 repeats: 1
 device: cpu
 first_frame: 5
-refiner_guard: null  # the paper hands every refined match to the estimator (no guard)

@@ -13,4 +13,3 @@ depth_cache: outputs/paper/cache/sgbm
 table_out: outputs/paper/05_eval_kitti/table1_kitti
 repeats: 5
 device: cuda
-refiner_guard: null  # the paper hands every refined match to the estimator (no guard)

@@ -15,4 +15,3 @@ dfm_ckpt: outputs/paper/04_train_graph_svd/dfm.pt
 table_out: outputs/paper/06_eval_tartanair/table2_tartanair
 repeats: 5
 device: cuda
-refiner_guard: null  # the paper hands every refined match to the estimator (no guard)

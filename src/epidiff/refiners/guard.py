@@ -4,10 +4,10 @@ A refiner moves the matches towards one epipolar geometry. Where that geometry i
 consensus fit gone astray, a denoiser following its prior on motion it never saw), the refined
 matches agree with each other and with the wrong geometry, so their own consistency says
 nothing; what does is how well the geometry the refined matches imply explains the matches the
-refiner started from. :func:`refined_or_raw` estimates both geometries the same way (the
-consensus step's polished essential matrix, :func:`epidiff.models.ddpm.consensus_fundamental`)
-and compares their MSAC costs on the raw matches (Sampson distances truncated at
-``threshold_px^2``, summed): the refined matches are kept while the refined geometry's cost is at
+refiner started from. :func:`refined_or_raw` estimates both geometries the same way, with the
+MAGSAC++ row's estimator (OpenCV USAC_MAGSAC on the pixels with ``K``, 1 px; not the consensus
+step's own estimate, which the refined matches agree with by construction), and compares their
+MSAC costs on the raw matches (Sampson distances truncated at ``threshold_px^2``, summed): the refined matches are kept while the refined geometry's cost is at
 most ``max_ratio`` times the raw geometry's. No ground truth enters.
 
 :class:`GuardedRefiner` wraps any refiner with it and counts the pairs it kept raw; the
@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from epidiff.errors import ConfigError
-from epidiff.geometry.epipolar import sampson_distance
+from epidiff.estimators import make_estimator
+from epidiff.geometry.epipolar import fundamental_from_essential, sampson_distance
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm.config import DDPMConfig
-from epidiff.models.ddpm.consensus import consensus_fundamental
 
 __all__ = ["GuardedRefiner", "check_guard", "msac_cost", "refined_or_raw"]
 
@@ -47,19 +47,25 @@ def msac_cost(F: np.ndarray, x0: np.ndarray, x1: np.ndarray, threshold_px: float
     return float(np.minimum(sampson_distance(x0, x1, F), threshold_px**2).sum())
 
 
+def _geometry(corr: Correspondences, K: np.ndarray) -> np.ndarray | None:
+    """F of the MAGSAC++ row's estimate of ``corr``, or None where it finds none."""
+    res = make_estimator("MAGSAC++").estimate(corr.x0, corr.x1, K)
+    return fundamental_from_essential(res.E, K, K) if res.ok and res.E is not None else None
+
+
 def refined_or_raw(
     raw: Correspondences, refined: Correspondences, K: np.ndarray, max_ratio: float, threshold_px: float = THRESHOLD_PX
 ) -> tuple[Correspondences, bool]:
     """``(refined, False)`` where the refined matches' geometry explains ``raw`` at most
     ``max_ratio`` times worse than the raw matches' own (MSAC cost on ``raw``), else ``(raw, True)``.
 
-    No estimate from the raw matches (fewer than 8, degenerate): the refined ones are kept (there
-    is nothing to compare with); none from the refined ones while the raw give one: raw.
+    No estimate from the raw matches (too few, degenerate): the refined ones are kept (there is
+    nothing to compare with); none from the refined ones while the raw give one: raw.
     """
-    F_raw = consensus_fundamental(raw.x0, raw.x1, K, K, threshold_px, "E")
+    F_raw = _geometry(raw, K)
     if F_raw is None:
         return refined, False
-    F_ref = consensus_fundamental(refined.x0, refined.x1, K, K, threshold_px, "E")
+    F_ref = _geometry(refined, K)
     if F_ref is None:
         return raw, True
     base = msac_cost(F_raw, raw.x0, raw.x1, threshold_px)
