@@ -7,8 +7,9 @@ nothing; what does is how well the geometry the refined matches imply explains t
 refiner started from. :func:`refined_or_raw` estimates both geometries the same way, with the
 MAGSAC++ row's estimator (OpenCV USAC_MAGSAC on the pixels with ``K``, 1 px; not the consensus
 step's own estimate, which the refined matches agree with by construction), and compares their
-MSAC costs on the raw matches (Sampson distances truncated at ``threshold_px^2``, summed): the refined matches are kept while the refined geometry's cost is at
-most ``max_ratio`` times the raw geometry's. No ground truth enters.
+MSAC costs on the raw matches (Sampson distances truncated at ``threshold_px^2``, summed): the
+refined matches are kept while the refined geometry's cost is at most ``max_ratio`` times the raw
+geometry's. No ground truth enters.
 
 :class:`GuardedRefiner` wraps any refiner with it and counts the pairs it kept raw; the
 evaluation builds it from ``PartsConfig.refiner_guard`` (notebooks 05 and 06 ``refiner_guard``;
@@ -29,7 +30,7 @@ from epidiff.models.ddpm.config import DDPMConfig
 
 __all__ = ["GuardedRefiner", "check_guard", "msac_cost", "refined_or_raw"]
 
-#: The inlier threshold of both geometries and of the cost (px): the consensus step's.
+#: The truncation of the MSAC cost (px): the consensus step's inlier threshold.
 THRESHOLD_PX = DDPMConfig.geo_threshold_px
 
 
