@@ -6,8 +6,7 @@ notebook ``NN``, and the paper's value of it. The ablation starts from a base pr
 switch set back to the paper's value, the stage that reads it and every later stage retrained
 into ``outputs/ablation/<variant>/`` (their checkpoint parameters pointed there), the earlier
 stages' outputs reused from the base run (a switch of the evaluation, notebook 05, retrains
-nothing). One more variant, ``all of them``, switches every
-departure at once (the paper as written, at the base profile's sizes). Each variant is
+nothing). One more variant, ``all of them``, switches every departure at once (the paper as written, at the base profile's sizes). Each variant is
 evaluated by notebook 05 on the rendered sequence of the base profile and, when given, on real
 KITTI frames no stage trained on; the rows a departure affects are compared with the base.
 
@@ -177,8 +176,8 @@ def variant_parameters(
         stay: the variant reads the base run's outputs there).
 
     Raises:
-        ConfigError: no departure, a departure of a notebook that is neither a training stage nor the evaluation, or
-            a key path that is not inside the notebook's parameters.
+        ConfigError: no departure, a departure of a notebook that is neither a training stage
+            nor the evaluation, or a key path that is not inside the notebook's parameters.
     """
     if not departures:
         raise ConfigError("variant_parameters: no departure")
@@ -203,7 +202,7 @@ def affected_rows(departures: Sequence[Departure]) -> list[str]:
     A Stage-1 switch (02) changes every row of the learned matcher; Stage 2 (03) the DDPM rows
     (GraphDiffSVD trains on refined matches); in notebook 04 the DSAC and DFM settings their
     rows and every other switch the GraphDiffSVD row (the TartanAir fine-tune only Table II:
-    no row here); an evaluation switch (05, the refiner guard) the DDPM rows.
+    no row here); an evaluation switch (05) the DDPM rows.
     """
     rows: list[str] = []
     for d in departures:

@@ -3,12 +3,13 @@
 A folder (``MatchedPairsConfig.match_cache``) holds the kept correspondences of every pair as
 one ``.npz`` per configuration, keyed by a SHA-256 of everything that determines them
 (:func:`match_cache_key`: matcher name, its full settings (``matcher_params`` over the
-defaults of its configuration class), the network of the matcher checkpoint (:func:`network_sha256`),
-the sequences' identity with the SHA-256 of the bytes of every image the pair index reads, and
-the pair index; :func:`refined_cache_key`, for refined matches: also the network of the refiner
-checkpoint, ``max_corr`` and ``min_corr``). A checkpoint is keyed by the network it holds, not by
-its bytes: two trainings that give the same weights write files that differ in their wall-clock
-history (``seconds``, ``samples_per_s``), and they give the same matches. Hashing the image bytes, not their sizes and times, costs
+defaults of its configuration class), the network of the matcher checkpoint
+(:func:`network_sha256`), the sequences' identity with the SHA-256 of the bytes of every image
+the pair index reads, and the pair index; :func:`refined_cache_key`, for refined matches: also
+the network of the refiner checkpoint, ``max_corr`` and ``min_corr``). A checkpoint is keyed by
+the network it holds, not by its bytes: two trainings that give the same weights write files
+that differ in their wall-clock history (``seconds``, ``samples_per_s``), and they give the same
+matches. Hashing the image bytes, not their sizes and times, costs
 about 0.3 s per 1000 KITTI-size frames read from the page cache (0.7 s on a busy machine)
 each time a task opens the cache, far less than matching their pairs; an image rewritten with
 its old size and modification time still gives a new key. The key never holds the device
