@@ -92,7 +92,10 @@ def test_never_raises_the_cost():
     v, x0, x1 = _pair(5)
     E1 = refine_essential(_turned(v, 5, 1.0), x0, x1, v.K, max_evals=50)
     E2 = refine_essential(E1, x0, x1, v.K, max_evals=1)  # already at the minimum
-    assert robust_sampson_cost(E2, x0, x1, v.K) <= robust_sampson_cost(E1, x0, x1, v.K)
+    # E1 re-projected (up to sign): the same cost up to rounding
+    assert robust_sampson_cost(E2, x0, x1, v.K) <= robust_sampson_cost(E1, x0, x1, v.K) * (1 + 1e-12)
+    E3 = refine_essential(E1, x0, x1, v.K, max_evals=20)  # no step can lower it: E1 itself
+    assert robust_sampson_cost(E3, x0, x1, v.K) <= robust_sampson_cost(E1, x0, x1, v.K) * (1 + 1e-12)
 
 
 def test_bad_input_names_the_problem():
@@ -110,9 +113,9 @@ def test_bad_input_names_the_problem():
         refine_essential(E, x0[:5], x1[:5], v.K)
 
 
-def test_batched_residuals_are_the_per_pose_residuals():
-    # the Jacobian's batched evaluation must be the residual function row by row; and each row
-    # squared is the Sampson distance (sampson_distance, an independent implementation)
+def test_residuals_are_the_sampson_distance():
+    # each residual squared is the Sampson distance (sampson_distance, an independent
+    # implementation), batched over poses or not
     from epidiff.geometry.refine import _inputs, _residuals
     from epidiff.geometry.se3 import so3_exp
 
@@ -127,3 +130,52 @@ def test_batched_residuals_are_the_per_pose_residuals():
         assert np.allclose(batch[k], _residuals(U[k], V[k], h0, h1, Ki, sw), rtol=1e-12, atol=1e-12)
         F = fundamental_from_essential(U[k] @ np.diag([1.0, 1.0, 0.0]) @ V[k].T, v.K, v.K)
         assert np.allclose(batch[k] ** 2, sampson_distance(x0, x1, F), rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_analytic_jacobian_is_the_finite_difference_one(seed):
+    from epidiff.geometry.refine import _inputs, _jacobian, _residuals
+    from epidiff.geometry.se3 import so3_exp
+
+    v, x0, x1 = _pair(seed)
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.0, 1.0, len(x0))
+    K1 = v.K * np.array([[1.1], [0.9], [1.0]])  # another camera for image j
+    E, h0, h1, Ki, sw = _inputs(_turned(v, seed, 3.0), x0, x1, v.K, w, K1)
+    U, V = so3_exp(rng.normal(0, 1, 3)), so3_exp(rng.normal(0, 1, 3))
+    J = _jacobian(U, V, h0.T, h1.T, Ki, sw)
+    eps = 1e-6  # central differences in the local parameters U exp([a]x), V exp([b]x)
+    cols = []
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        plus = _residuals(U @ so3_exp(d[:3]), V @ so3_exp(d[3:]), h0, h1, Ki, sw)
+        minus = _residuals(U @ so3_exp(-d[:3]), V @ so3_exp(-d[3:]), h0, h1, Ki, sw)
+        cols.append((plus - minus) / (2 * eps))
+    np.testing.assert_allclose(J, np.stack(cols, 1), rtol=1e-5, atol=1e-6 * np.abs(J).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 4])
+def test_reaches_the_minimum_scipy_least_squares_reaches(seed):
+    # independent reference: scipy's trust-region reflective solver on the same cost and
+    # parametrisation (Cauchy loss of the residuals, U0 exp([a]x), V0 exp([b]x))
+    from scipy.optimize import least_squares
+
+    from epidiff.geometry.refine import _SIGMA, _inputs, _residuals
+    from epidiff.geometry.se3 import so3_exp
+
+    v, x0, x1 = _pair(seed)
+    E0 = _turned(v, seed, 1.0)
+    _, h0, h1, Ki, sw = _inputs(E0, x0, x1, v.K, None)
+    U0, _, V0t = np.linalg.svd(E0)
+    U0, V0 = U0 * np.sign(np.linalg.det(U0)), V0t.T * np.sign(np.linalg.det(V0t))
+
+    def fun(p):
+        return _residuals(U0 @ so3_exp(p[:3]), V0 @ so3_exp(p[3:]), h0, h1, Ki, sw)
+
+    sol = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=1.0, max_nfev=200)
+    E_ref = (U0 @ so3_exp(sol.x[:3])) @ _SIGMA @ (V0 @ so3_exp(sol.x[3:])).T
+    E = refine_essential(E0, x0, x1, v.K, max_evals=200)
+    c, c_ref = robust_sampson_cost(E, x0, x1, v.K), robust_sampson_cost(E_ref, x0, x1, v.K)
+    assert abs(c - c_ref) <= 1e-6 * c_ref, (c, c_ref)
+    assert _e_dist(E, E_ref) < 1e-3

@@ -7,6 +7,6 @@ n_frames: 100
 scale: stereo
 methods: all
 table_out: outputs/default/06_eval_tartanair/table2_tartanair
-# two runs of the unseedable MAGSAC (pymagsac, about 0.6 s a call on 512 matches on 2 cores; the paper
-# profile keeps 5)
-repeats: 2
+# one draw of the unseedable MAGSAC (pymagsac, 0.4-0.8 s a call on 512 matches on 2 cores: two
+# draws took half of this notebook's time; the paper profile keeps 5)
+repeats: 1

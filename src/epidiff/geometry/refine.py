@@ -6,29 +6,41 @@ off the minimum of the pixel error. :func:`refine_essential` minimises the robus
 over the manifold itself, the way a gold-standard two-view estimate is polished (Hartley &
 Zisserman, Sec. 11.4.3 and 11.5): ``E = U diag(1, 1, 0) V^T`` with ``U = U0 exp([a]x)``,
 ``V = V0 exp([b]x)``, the six rotation parameters ``(a, b)`` (one of them a gauge of the
-manifold's five dimensions, which the trust-region solver tolerates), and the residuals
+manifold's five dimensions, which the damping of the solver absorbs), and the residuals
 
     r_i = sqrt(w_i) * (x1_i^T F x0_i) / sqrt(g_i)       (pixels; r_i^2 is the Sampson distance)
 
 with ``F = K1^-T E K0^-1``, ``g_i`` the squared gradient of the algebraic residual, ``w_i >= 0``
 optional per-correspondence weights. The loss is Cauchy's, ``sigma^2 log(1 + r^2 / sigma^2)``,
-solved by :func:`scipy.optimize.least_squares` (trust-region reflective, robust loss): a
-well-tested solver rather than a Levenberg-Marquardt of our own.
+minimised by Levenberg-Marquardt on the iteratively reweighted residuals (Cauchy weights
+``1 / (1 + r^2 / sigma^2)``) with the analytic Jacobian of ``r`` in the local parameters
+``U exp([a]x)``, ``V exp([b]x)`` (:func:`_jacobian`): one residual evaluation per trial step,
+none for the Jacobian (finite differences took six), and no general solver's overhead per
+iteration. The tests check the Jacobian against central differences and the minimum against
+:func:`scipy.optimize.least_squares` (trust-region reflective on the same cost), which this
+replaces where the fit runs once per training access (the DDPM's consensus features).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..checks import check_int, check_pos_num
 from ..errors import ConfigError
-from .se3 import so3_exp
 
 __all__ = ["refine_essential", "robust_sampson_cost"]
 
 _SIGMA = np.diag([1.0, 1.0, 0.0])
-#: Relative step of the forward differences (scipy's default for ``jac="2-point"``).
-_FD_STEP = float(np.finfo(np.float64).eps) ** 0.5
+#: ``[e_k]x`` for the unit vectors ``e_1, e_2, e_3``: the generators of so(3).
+_GEN = np.array(
+    [[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]], [[0, -1, 0], [1, 0, 0], [0, 0, 0]]],
+    dtype=np.float64,
+)
+#: Levenberg-Marquardt damping: start, factor, and bounds.
+_LM_START, _LM_FACTOR, _LM_MIN, _LM_MAX = 1e-3, 10.0, 1e-12, 1e12
+#: Relative decrease of the cost below which the fit stops (scipy's default ``ftol``).
+_FTOL = 1e-8
 
 
 def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Ki: tuple, sw: np.ndarray):
@@ -42,6 +54,33 @@ def _residuals(U: np.ndarray, V: np.ndarray, h0: np.ndarray, h1: np.ndarray, Ki:
     num = np.einsum("nj,...nj->...n", h1, Fx0)
     g = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
     return sw * num / np.sqrt(g + 1e-30)
+
+
+def _jacobian(U: np.ndarray, V: np.ndarray, h0T: np.ndarray, h1T: np.ndarray, Ki: tuple, sw: np.ndarray):
+    """``(N, 6)`` derivatives of :func:`_residuals` in ``(a, b)`` of ``U exp([a]x)``, ``V exp([b]x)``
+    at ``a = b = 0`` (``h0T``, ``h1T``: the ``(3, N)`` homogeneous pixels).
+
+    ``dE/da_k = U [e_k]x S V^T``, ``dE/db_k = -U S [e_k]x V^T`` (``S = diag(1, 1, 0)``); ``r`` is
+    homogeneous of degree 0 in ``F``, so ``dr = sw (dnum / sqrt(g) - num dg / (2 g^1.5))`` with
+    ``num = x1^T F x0`` and ``g`` as in :func:`_residuals`, on ``F`` and ``dF`` scaled alike.
+    """
+    dE = np.concatenate([U @ _GEN @ _SIGMA @ V.T, -(U @ _SIGMA @ _GEN @ V.T)])  # (6, 3, 3)
+    Fm = Ki[1].T @ (U @ _SIGMA @ V.T) @ Ki[0]
+    scale = np.sqrt((Fm * Fm).sum())
+    Fm, dF = Fm / scale, (Ki[1].T @ dE @ Ki[0]) / scale
+    Fx0, Ftx1 = Fm @ h0T, Fm.T @ h1T  # (3, N): F x0_i, F^T x1_i
+    dFx0, dFtx1 = dF @ h0T, np.swapaxes(dF, 1, 2) @ h1T  # (6, 3, N)
+    num = (h1T * Fx0).sum(0)
+    dnum = (h1T * dFx0).sum(1)  # (6, N)
+    g = Fx0[0] ** 2 + Fx0[1] ** 2 + Ftx1[0] ** 2 + Ftx1[1] ** 2 + 1e-30
+    dg = 2.0 * (Fx0[0] * dFx0[:, 0] + Fx0[1] * dFx0[:, 1] + Ftx1[0] * dFtx1[:, 0] + Ftx1[1] * dFtx1[:, 1])
+    return (sw * (dnum / np.sqrt(g) - 0.5 * num * dg / g**1.5)).T
+
+
+def _exp(w: np.ndarray) -> np.ndarray:
+    """``exp([w]x)`` of one rotation vector (OpenCV's Rodrigues: a tenth of the time of the
+    batched :func:`epidiff.geometry.se3.so3_exp` on a single vector)."""
+    return cv2.Rodrigues(np.ascontiguousarray(w, dtype=np.float64))[0]
 
 
 def _cauchy_cost(r: np.ndarray, sigma_px: float) -> float:
@@ -96,13 +135,13 @@ def refine_essential(
         K: ``(3, 3)`` intrinsics of image i (and of image j when ``K1`` is None).
         w: ``(N,)`` non-negative weights of the residuals (None: all 1).
         sigma_px: width of the Cauchy loss (pixels).
-        max_evals: cap on residual evaluations (each iteration also evaluates a numerical
-            Jacobian: 6 more).
+        max_evals: cap on residual evaluations, the start's included (each accepted step also
+            evaluates the analytic Jacobian, no residuals).
         K1: ``(3, 3)`` intrinsics of image j (None: ``K``).
 
     Returns:
-        ``(3, 3)`` essential matrix with singular values ``(1, 1, 0)``: the solver's minimum, or the
-        projected input when that is no lower (the refinement never raises the cost).
+        ``(3, 3)`` essential matrix with singular values ``(1, 1, 0)``: the solver's minimum (the
+        projected input where no step lowers the cost: the refinement never raises it).
 
     Raises:
         ConfigError: on shapes, weights or parameters out of range.
@@ -113,28 +152,44 @@ def refine_essential(
     if len(h0) < 6:
         raise ConfigError(f"refine_essential: at least 6 correspondences expected, got {len(h0)}")
     U0, _, V0t = np.linalg.svd(E)
-    U0, V0 = U0 * np.sign(np.linalg.det(U0)), V0t.T * np.sign(np.linalg.det(V0t))  # both in SO(3)
-    E0 = U0 @ _SIGMA @ V0.T
-
-    def fun(p: np.ndarray) -> np.ndarray:  # (6,) -> (N,), or (k, 6) -> (k, N)
-        return _residuals(U0 @ so3_exp(p[..., :3]), V0 @ so3_exp(p[..., 3:]), h0, h1, Ki, sw)
-
-    def jac(p: np.ndarray) -> np.ndarray:
-        # scipy's "2-point" forward differences (same steps), the six columns in one batched call
-        h = _FD_STEP * np.where(p >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(p))
-        dx = (p + h) - p
-        r = fun(np.vstack([p, p + np.diag(dx)]))
-        return ((r[1:] - r[0]) / dx[:, None]).T
-
-    r0 = fun(np.zeros(6))
-    if not np.isfinite(r0).all():
+    U, V = U0 * np.sign(np.linalg.det(U0)), V0t.T * np.sign(np.linalg.det(V0t))  # both in SO(3)
+    E0 = U @ _SIGMA @ V.T
+    r = _residuals(U, V, h0, h1, Ki, sw)
+    if not np.isfinite(r).all():
         return E0
-    from scipy.optimize import least_squares  # here: scipy.optimize takes half a second to import
+    U, V = _levenberg_marquardt(U, V, r, h0, h1, Ki, sw, float(sigma_px), int(max_evals) - 1)
+    return U @ _SIGMA @ V.T
 
-    sol = least_squares(
-        fun, np.zeros(6), jac=jac, loss="cauchy", f_scale=float(sigma_px), max_nfev=int(max_evals), x_scale=1.0
-    )
-    E1 = (U0 @ so3_exp(sol.x[:3])) @ _SIGMA @ (V0 @ so3_exp(sol.x[3:])).T
-    if not np.isfinite(E1).all() or _cauchy_cost(fun(sol.x), sigma_px) >= _cauchy_cost(r0, sigma_px):
-        return E0
-    return E1
+
+def _levenberg_marquardt(U, V, r, h0, h1, Ki, sw, sigma_px: float, evals: int):
+    """``(U, V)`` after at most ``evals`` trial steps of Levenberg-Marquardt on the Cauchy cost of
+    the residuals ``r`` (those of the start): each step solves the reweighted normal equations
+    ``(J^T W J + lambda diag(J^T W J)) d = -J^T W r``, ``W = diag(1 / (1 + r^2 / sigma^2))``, and is
+    kept only where it lowers the cost (so the cost never rises)."""
+    cost, lam = _cauchy_cost(r, sigma_px), _LM_START
+    h0T, h1T = np.ascontiguousarray(h0.T), np.ascontiguousarray(h1.T)
+    J = None
+    for _ in range(max(evals, 0)):
+        if J is None:  # at a new point: its Jacobian and normal equations
+            J = _jacobian(U, V, h0T, h1T, Ki, sw)
+            w = 1.0 / (1.0 + (r / sigma_px) ** 2)
+            A, grad = J.T @ (w[:, None] * J), J.T @ (w * r)
+            if not np.isfinite(A).all() or not np.any(grad):
+                break
+            D = np.diag(np.maximum(A.diagonal(), 1e-12 * max(A.trace(), 1e-300)))
+        d = np.linalg.solve(A + lam * D, -grad)
+        U1, V1 = U @ _exp(d[:3]), V @ _exp(d[3:])
+        r1 = _residuals(U1, V1, h0, h1, Ki, sw)
+        cost1 = _cauchy_cost(r1, sigma_px) if np.isfinite(r1).all() else np.inf
+        if cost1 < cost:
+            # scipy.optimize.least_squares' default tolerances (ftol, xtol 1e-8)
+            converged = cost - cost1 <= _FTOL * cost or float(d @ d) < _FTOL**4
+            U, V, r, cost, J = U1, V1, r1, cost1, None
+            lam = max(lam / _LM_FACTOR, _LM_MIN)
+            if converged:
+                break
+        else:
+            lam *= _LM_FACTOR
+            if lam > _LM_MAX:
+                break
+    return U, V
