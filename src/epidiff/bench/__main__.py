@@ -1,9 +1,10 @@
-"""``python -m epidiff.bench --out DIR``: speed of every stage, end to end, and how it scales.
+"""``python -m epidiff.bench``: where the time of a pair goes, per row and stage (:mod:`epidiff.bench.stages`).
 
-See :mod:`epidiff.bench.pipeline_bench`.
+The wider pipeline benchmark (time against the number of correspondences and the sequence
+length, DDIM against DDPM sampling) is ``python -m epidiff.bench.pipeline_bench``.
 """
 
-from .pipeline_bench import main
+from .stages import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -289,9 +289,9 @@ def plot(res: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-@reports_errors("python -m epidiff.bench")
+@reports_errors("python -m epidiff.bench.pipeline_bench")
 def main(argv: list[str] | None = None) -> int:
-    ap = ArgumentParser(prog="python -m epidiff.bench", description=__doc__)
+    ap = ArgumentParser(prog="python -m epidiff.bench.pipeline_bench", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="folder for bench.json and bench.png")
     ap.add_argument("--pairs", type=int, default=20, help="pairs per stage measurement")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
@@ -322,3 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     if "ratio_full_over_baseline" in res:
         print(f"full pipeline / {BASELINE} throughput ratio: {res['ratio_full_over_baseline']:.3f}")
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -29,6 +29,7 @@ from ..geometry.se3 import invert_T, make_T, point_transform
 from ..geometry.stereo import lift_keypoints
 from ..io.poses import write_kitti_poses, write_tum_poses
 from ..matchers.base import Correspondences
+from ..timing import section
 from . import metrics
 from .kitti_odometry import kitti_relative_metrics
 from .methods import MethodSpec, parse_method
@@ -186,7 +187,8 @@ def evaluate_sequence(
         T_i_j_gt = seq.T_i_j(i, j)
         R_gt, t_gt = point_transform(T_i_j_gt)
         F_gt = fundamental_from_essential(essential_from_Rt(R_gt, t_gt), K)
-        depth_i = depth(i) if needs_depth else None
+        with section("stereo scale"):
+            depth_i = depth(i) if needs_depth else None
         # (matcher, refiner) -> (correspondences, seconds it took including the matching)
         corr_cache: dict[tuple[str, str | None], tuple[Correspondences, float]] = {}
         for res in results:
@@ -248,11 +250,14 @@ def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> 
     """
     extract = getattr(matcher, "detect", None) or getattr(matcher, "extract", None)
     if extract is None or not hasattr(matcher, "match_features"):
-        return matcher.match(images[i], images[j])
+        with section("matching"):
+            return matcher.match(images[i], images[j])
     for k in (i, j):
         if (name, k) not in features:
-            features[(name, k)] = extract(images[k])
-    return matcher.match_features(features[(name, i)], features[(name, j)])
+            with section("features"):
+                features[(name, k)] = extract(images[k])
+    with section("matching"):  # the fine stage of a learned matcher included
+        return matcher.match_features(features[(name, i)], features[(name, j)])
 
 
 def _estimate_pair(
@@ -269,7 +274,8 @@ def _estimate_pair(
     n = len(corr)
     # learned estimators that lift correspondences (GraphDiffSVD) get frame i's depth
     kw = {"depth0": depth_i} if getattr(estimator, "uses_depth", False) else {}
-    out = estimator.estimate(corr.x0, corr.x1, K, **kw)
+    with section("estimator"):
+        out = estimator.estimate(corr.x0, corr.x1, K, **kw)
     if not out.ok:
         return PairRecord(i, j, False, out.status, n, 0)
     used = np.asarray(out.inliers, bool)
@@ -277,10 +283,11 @@ def _estimate_pair(
     if cfg.scale == "oracle":
         scale = float(np.linalg.norm(T_i_j_gt[:3, 3]))
     else:
-        P0, valid = lift_keypoints(corr.x0, depth_i, K)
-        z = P0[:, 2]
-        sel = used & valid & (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
-        scale, _ = metrics.stereo_scale(P0[sel], corr.x1[sel], K, out.R, out.t)
+        with section("stereo scale"):
+            P0, valid = lift_keypoints(corr.x0, depth_i, K)
+            z = P0[:, 2]
+            sel = used & valid & (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
+            scale, _ = metrics.stereo_scale(P0[sel], corr.x1[sel], K, out.R, out.t)
         if not np.isfinite(scale) or scale <= 0:
             return PairRecord(i, j, False, "stereo scale: too few consistent lifted inliers", n, int(used.sum()))
     t_est = scale * np.asarray(out.t, float).reshape(3) / np.linalg.norm(out.t)

@@ -12,6 +12,7 @@ from epidiff.errors import ConfigError
 from epidiff.matchers.base import Correspondences
 from epidiff.models.ddpm import KeypointDiffusion, pair_condition
 from epidiff.models.registry import load_model
+from epidiff.timing import section
 
 from .base import register_refiner
 
@@ -70,7 +71,7 @@ class DDPMRefiner:
         cond = torch.from_numpy(pair_condition(corr.x0, corr.x1, K, K, cfg, img0, img1))[None].to(self.device)
         mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=self.device)
         g = torch.Generator().manual_seed(self.seed)
-        with torch.inference_mode():
+        with torch.inference_mode(), section("refiner network"):
             k0 = self.model.sample_mean(
                 cond, mask, self.n_samples, sampler=self.sampler, steps=self.steps, eta=self.eta, generator=g
             )

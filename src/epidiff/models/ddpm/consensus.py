@@ -14,6 +14,7 @@ import numpy as np
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import fundamental_from_essential, normalize_with_K, sampson_distance
 from epidiff.geometry.refine import refine_essential
+from epidiff.timing import timed
 
 from .config import CONSENSUS_MODELS, DDPMConfig
 from .targets import check_points, offset_targets
@@ -38,6 +39,7 @@ def _polish_on_pixels(
     return fundamental_from_essential(E, K0, K1)
 
 
+@timed("consensus fit")
 def consensus_fundamental(
     x0: np.ndarray,
     x1: np.ndarray,

@@ -73,5 +73,8 @@ class KeypointDenoiser(nn.Module):
         """
         self._check(k_t, cond, mask)
         h = self.inp(torch.cat([k_t, cond], -1)) + self.t_mlp(_timestep_embedding(t, self.cfg.d_model))[:, None]
-        h = self.encoder(h, src_key_padding_mask=~mask)
+        # no padding (one pair, or a batch of equal sizes): no mask. Measured on 2 CPU cores, 4
+        # layers over 2 x 512 tokens: 36 ms, against 106 ms with an all-False padding mask (the
+        # masked kernel of the inference fast path); the result is the same up to rounding.
+        h = self.encoder(h, src_key_padding_mask=None if bool(mask.all()) else ~mask)
         return self.out(h) * mask[..., None]

@@ -12,6 +12,7 @@ from torch import nn
 from ...config import from_dict
 from ...geometry.precision import exact_float, exact_geometry
 from ...paths import resolve
+from ...timing import section
 from ..resnet import ResNet34, load_torchvision_weights
 from ..xfeat_trunk import XFEAT_DIM, XFeatTrunk, cell_keypoints, sample_descriptors
 from .config import COARSE_STRIDE, SparseEpiMatcherConfig
@@ -216,9 +217,10 @@ class SparseEpiMatcher(nn.Module):
             "sinkhorn_iterations": torch.tensor(transport.iterations),
             "sinkhorn_error": transport.marginal_error,
         }
-        if cfg.trunk == "xfeat":
-            return {**common, **keypoint_matches(cfg, f0, f1, partner, matches0, c)}
-        return {**common, **patch_projection(cfg, f0, f1, c, partner, matches0)}
+        with section("fine stage"):
+            if cfg.trunk == "xfeat":
+                return {**common, **keypoint_matches(cfg, f0, f1, partner, matches0, c)}
+            return {**common, **patch_projection(cfg, f0, f1, c, partner, matches0)}
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Match ``data["image0"]`` to ``data["image1"]`` (both ``[B x 1|3 x H x W]``, [0, 1]).

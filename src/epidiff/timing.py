@@ -1,0 +1,86 @@
+"""Named timing sections inside the pipeline, recorded only when asked (``python -m epidiff.bench``).
+
+The library marks its stages with ``with section("fine stage"): ...``; outside :func:`recording`
+a section costs one global lookup and times nothing. Inside it, each section's wall-clock seconds
+and call count add up per name (a section inside another counts in both)::
+
+    with recording() as times:
+        evaluate_sequence(...)
+    times["fine stage"].seconds
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TypeVar
+
+__all__ = ["SECTIONS", "Section", "recording", "section", "timed"]
+
+_F = TypeVar("_F", bound=Callable)
+
+#: The sections the library marks, in pipeline order (what the benchmark's per-stage table lists).
+SECTIONS = (
+    "features",  # per frame: the trunk of a learned matcher, the detector of SIFT / XFeat
+    "matching",  # per pair: token matching (scores, Sinkhorn, mutual test) or nearest neighbours
+    "fine stage",  # per pair: the fine keypoints of the matched tokens
+    "consensus fit",  # per pair: the robust E of the matches and its polish (refiner condition)
+    "refiner network",  # per pair: the DDPM's reverse process
+    "estimator",  # per pair: the row's estimator, pose recovery included
+    "stereo scale",  # per pair: the depth of frame i (SGBM or the dataset's) and the scale
+)
+
+
+@dataclass
+class Section:
+    """Seconds and calls of one named section."""
+
+    seconds: float = 0.0
+    calls: int = 0
+
+
+_active: dict[str, Section] | None = None
+
+
+@contextmanager
+def section(name: str) -> Iterator[None]:
+    """Time the block under ``name`` while :func:`recording` is active (else a no-op)."""
+    if _active is None:
+        yield
+        return
+    rec = _active
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        entry = rec.setdefault(name, Section())
+        entry.seconds += time.perf_counter() - t0
+        entry.calls += 1
+
+
+def timed(name: str) -> Callable[[_F], _F]:
+    """Decorator: every call of the function is a :func:`section` named ``name``."""
+
+    def wrap(fn: _F) -> _F:
+        @functools.wraps(fn)
+        def inner(*args, **kwargs):
+            with section(name):
+                return fn(*args, **kwargs)
+
+        return inner  # type: ignore[return-value]
+
+    return wrap
+
+
+@contextmanager
+def recording() -> Iterator[dict[str, Section]]:
+    """Record every :func:`section` entered in the block into the yielded ``{name: Section}``."""
+    global _active
+    outer, _active = _active, {}
+    try:
+        yield _active
+    finally:
+        _active = outer
