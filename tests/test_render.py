@@ -316,3 +316,21 @@ class TestPhotometric:
         assert sharpness(frames["blurred"][1][1].left) < 0.8 * sharpness(fc[1].left)
         ratios = [fg.left.mean() / fcl.left.mean() for fg, fcl in zip(frames["gained"][1], fc)]
         assert ratios[0] == pytest.approx(1.0, abs=1e-3) and max(abs(r - 1.0) for r in ratios[1:]) > 0.02
+
+
+def test_default_dataset_is_the_same_in_one_process_and_in_several(tmp_path):
+    from epidiff.data.prep import render_default_dataset
+
+    cfg = from_dict(RenderConfig, {**TINY, "n_frames": 2})
+    trees = []
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        out = render_default_dataset(root, "09", cfg, cfg, cfg, workers=workers)
+        assert out == {"kitti": root / "kitti", "tartanair": root / "tartanair" / "neighborhood" / "Easy" / "P000"}
+        files = sorted(p for p in root.rglob("*") if p.is_file())
+        trees.append({p.relative_to(root): p.read_bytes() for p in files})
+    # 11 KITTI sequences and one trajectory, two frames, two cameras each
+    assert sum(p.suffix == ".png" for p in trees[0]) == 11 * 2 * 2 + 2 * 2
+    assert trees[0] == trees[1]
+    with pytest.raises(ConfigError, match="render workers"):
+        render_default_dataset(tmp_path / "bad", "09", cfg, cfg, cfg, workers=0)

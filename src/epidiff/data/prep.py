@@ -27,6 +27,21 @@ def _check_dataset(dataset: str) -> None:
         raise ConfigError(f"dataset: expected one of {DATASETS}, got {dataset!r}")
 
 
+def _render_job(job: tuple) -> str:
+    """One sequence of :func:`render_default_dataset` in a worker process (one thread)."""
+    import cv2
+
+    from .render import render_kitti_layout, render_tartanair_layout
+
+    cv2.setNumThreads(1)
+    kind, root, cfg, args = job
+    if kind == "kitti":
+        render_kitti_layout(root, seqs=args, cfg=cfg, progress=False)
+        return f"kitti {args[0]}"
+    render_tartanair_layout(root, cfg=cfg, progress=False, **args)
+    return f"tartanair {args['traj']}"
+
+
 def render_default_dataset(
     root: str | Path,
     eval_seq: str,
@@ -36,23 +51,46 @@ def render_default_dataset(
     env: str = "neighborhood",
     difficulty: str = "Easy",
     traj: str = "P000",
+    workers: int | None = None,
 ) -> dict:
     """Render KITTI-layout sequences 00-10 (``eval_seq`` with ``kitti_eval``'s length, the others
     with ``kitti_train``'s) and one TartanAir-layout trajectory. Finished sequences with the same
     configuration are skipped by the renderer.
 
+    Each sequence is its own job, rendered in ``workers`` processes (None: one per CPU core, at
+    most one per job; 1: in this process). A sequence's frames depend only on its configuration
+    and id (its own seed), so the files are the same whatever the number of workers.
+
     Returns:
         ``{"kitti": Path, "tartanair": Path}`` roots.
     """
-    from .render import render_kitti_layout, render_tartanair_layout
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm.auto import tqdm
 
     root = Path(root)
     eval_seq = normalize_seq_id(eval_seq)
-    others = tuple(s for s in KITTI_SEQS if s != eval_seq)
-    render_kitti_layout(root / "kitti", seqs=others, cfg=kitti_train)
-    render_kitti_layout(root / "kitti", seqs=(eval_seq,), cfg=kitti_eval)
-    ta = render_tartanair_layout(root / "tartanair", cfg=tartanair, env=env, difficulty=difficulty, traj=traj)
-    return {"kitti": root / "kitti", "tartanair": Path(ta)}
+    ta_args = dict(env=env, difficulty=difficulty, traj=traj)
+    jobs = [("kitti", root / "kitti", kitti_eval, (eval_seq,))]  # the longest jobs first
+    jobs.append(("tartanair", root / "tartanair", tartanair, ta_args))
+    jobs += [("kitti", root / "kitti", kitti_train, (s,)) for s in KITTI_SEQS if s != eval_seq]
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"render workers: expected None or an integer >= 1, got {workers!r}")
+    n = min(len(jobs), workers or os.cpu_count() or 1)
+    bar = tqdm(total=len(jobs), desc="render sequences")
+    if n == 1:
+        for job in jobs:
+            bar.set_postfix_str(_render_job(job))
+            bar.update()
+    else:  # spawned, not forked: the parent may hold torch / OpenMP threads
+        with ProcessPoolExecutor(n, mp_context=get_context("spawn")) as pool:
+            for done in pool.map(_render_job, jobs):
+                bar.set_postfix_str(done)
+                bar.update()
+    bar.close()
+    return {"kitti": root / "kitti", "tartanair": root / "tartanair" / env / difficulty / traj}
 
 
 def open_sequence(
