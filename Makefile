@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 PROFILE ?= default
 
-.PHONY: reproduce test lab bench ablation lock clean-outputs
+.PHONY: reproduce test lab bench speed ablation lock clean-outputs
 
 $(VENV)/.installed: environment.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
@@ -38,6 +38,13 @@ bench: $(VENV)/.installed  ## GPU check of the paper path (BENCH_ARGS="--device 
 	mkdir -p figures/bench/gpu_check/plots
 	cp outputs/bench/gpu_check/results.json outputs/bench/gpu_check/REPORT.md figures/bench/gpu_check/
 	cp outputs/bench/gpu_check/plots/*.png figures/bench/gpu_check/plots/
+	$(PY) -m epidiff.plotting.readme
+
+SPEED_ARGS ?=
+speed: $(VENV)/.installed  ## where the time of a pair goes, per row and stage (after make reproduce) -> figures/bench/stages/, README
+	$(PY) -m epidiff.bench --out outputs/bench/stages $(SPEED_ARGS)
+	mkdir -p figures/bench/stages
+	cp outputs/bench/stages/bench.json outputs/bench/stages/BENCH.md outputs/bench/stages/bench.png figures/bench/stages/
 	$(PY) -m epidiff.plotting.readme
 
 ABLATION_ARGS ?=

@@ -73,10 +73,10 @@ def test_stage_split_adds_up_to_the_row_time(small_sequence, two_threads):
         assert r["pairs_per_s"] == pytest.approx(1e3 / r["ms_per_pair"])
     assert rows[BASELINE]["ratio_to_baseline"] == 1.0
     lines = stage_table("tiny", rows)
-    assert lines[2].startswith("| row | ms / pair | pairs / s | vs SIFT + MAGSAC++ | features | matching |")
+    assert lines[2].startswith("| row | ms / pair | pairs / s | speed vs SIFT + MAGSAC++ | features | matching |")
     assert len(lines) == 4 + len(rows)
     res = {
-        "machine": {"cpu": "test cpu", "threads": 2, "torch": "x"},
+        "machine": {"cpu": {"model": "test cpu", "flags": ["avx2"]}, "threads": 2, "torch": "x"},
         "checkpoints": "outputs/default",
         "pairs": 3,
         "datasets": {"tiny": {"rows": rows}},

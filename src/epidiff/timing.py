@@ -16,9 +16,9 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
-__all__ = ["SECTIONS", "Section", "recording", "section", "timed"]
+__all__ = ["SECTIONS", "Section", "recording", "section", "stage_table", "timed"]
 
 _F = TypeVar("_F", bound=Callable)
 
@@ -84,3 +84,17 @@ def recording() -> Iterator[dict[str, Section]]:
         yield _active
     finally:
         _active = outer
+
+
+def stage_table(label: str, rows: dict[str, Any]) -> list[str]:
+    """Markdown lines of one data set of ``python -m epidiff.bench``: a row per pipeline row, a
+    column per stage that any row spends time in (ms / pair, :data:`SECTIONS` and ``other``)."""
+    stages = [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for r in rows.values())]
+    head = ["row", "ms / pair", "pairs / s", "speed vs SIFT + MAGSAC++", *stages]
+    lines = [f"**{label}** (ms per pair)", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in rows.items():
+        ratio = r.get("ratio_to_baseline")
+        cells = [name, f"{r['ms_per_pair']:.0f}", f"{r['pairs_per_s']:.2f}", "-" if ratio is None else f"{ratio:.2f}x"]
+        cells += [f"{r['stages_ms'][s]:.0f}" for s in stages]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines

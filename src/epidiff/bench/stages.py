@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 
 from ..cli import ArgumentParser, reports_errors
-from ..timing import SECTIONS, recording
+from ..timing import SECTIONS, recording, stage_table
 
-__all__ = ["BASELINE", "FULL", "ROWS", "bench_rows", "markdown", "run"]
+__all__ = ["BASELINE", "FULL", "ROWS", "bench_rows", "markdown", "run", "stage_table"]
 
 BASELINE = "SIFT + MAGSAC++"
 FULL = "Sparse Epi Matcher + DDPM + GraphDiffSVD"
@@ -203,7 +203,8 @@ def markdown(res: dict[str, Any], command: str) -> str:
     lines = [
         "# Where the time of a pair goes",
         "",
-        f"`{command}` on {m['cpu']}, {m['threads']} threads, torch {m['torch']}; checkpoints of "
+        f"`{command}` on {m['cpu']['model']} ({', '.join(m['cpu']['flags'])}), {m['threads']} threads, "
+        f"torch {m['torch']}; checkpoints of "
         f"`{res['checkpoints']}`; {res['pairs']} consecutive pairs per row, each row alone.",
     ]
     for label, d in res["datasets"].items():
@@ -218,19 +219,6 @@ def markdown(res: dict[str, Any], command: str) -> str:
         "```",
     ]
     return "\n".join(lines) + "\n"
-
-
-def stage_table(label: str, rows: dict[str, Any]) -> list[str]:
-    """Markdown lines of one data set: a row per pipeline row, a column per stage (ms / pair)."""
-    stages = [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for r in rows.values())]
-    head = ["row", "ms / pair", "pairs / s", f"vs {BASELINE}", *stages]
-    lines = [f"**{label}** (ms per pair)", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, r in rows.items():
-        ratio = r.get("ratio_to_baseline")
-        cells = [name, f"{r['ms_per_pair']:.0f}", f"{r['pairs_per_s']:.2f}", "-" if ratio is None else f"{ratio:.2f}x"]
-        cells += [f"{r['stages_ms'][s]:.0f}" for s in stages]
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
 
 
 def plot(res: dict[str, Any], path: Path) -> None:

@@ -4,6 +4,8 @@
 ``<!-- BEGIN generated: NAME ... -->`` and ``<!-- END generated: NAME -->`` of ``README.md``:
 
 - ``results``: Tables I and II of ``figures/REPORT.md`` (written by notebook 07), our values only;
+- ``stages``: the per-stage time of a pair, ``figures/bench/stages/bench.json``
+  (``python -m epidiff.bench``, ``make speed``);
 - ``speed`` and ``epoch-times``: the GPU-check benchmark's ``results.json`` in ``figures/bench/``
   (``python -m epidiff.bench.gpu_check``), per-stage training throughput and the time of one
   epoch over the paper's training pairs.
@@ -22,10 +24,12 @@ from typing import Any
 
 from ..errors import DatasetError
 from ..paths import repo_root
+from ..timing import stage_table
 
-__all__ = ["results_block", "speed_block", "epoch_times_block", "render_blocks", "update_readme", "main"]
+__all__ = ["results_block", "stages_block", "speed_block", "epoch_times_block", "render_blocks", "update_readme", "main"]
 
 BENCH_RESULTS = Path("figures") / "bench" / "gpu_check" / "results.json"
+STAGES_RESULTS = Path("figures") / "bench" / "stages" / "bench.json"
 _BLOCK = re.compile(
     r"(<!-- BEGIN generated: (?P<name>[\w-]+)[^>]*-->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S
 )
@@ -84,8 +88,23 @@ def _machine(res: dict[str, Any]) -> str:
     return f"{m.get('device_name', m.get('device', '?'))} (torch {m.get('torch', '?')})"
 
 
+def stages_block(res: dict[str, Any]) -> str:
+    """The per-stage milliseconds per pair of one ``python -m epidiff.bench`` run, per data set."""
+    m = res["machine"]
+    lines = [
+        f"Run: `{res['command']}` on {m['cpu']['model']} ({m['threads']} threads, torch {m['torch']}), "
+        f"checkpoints of `{res['checkpoints']}`, {res['pairs']} consecutive pairs per row.",
+    ]
+    for label, d in res["datasets"].items():
+        lines += ["", *stage_table(label, d["rows"])]
+    p = res["profile"]
+    lines += ["", f"Slowest stage of the full pipeline ({p['data']}): {p['slowest_stage']}."]
+    return "\n".join(lines) + "\n"
+
+
 def speed_block(res: dict[str, Any]) -> str:
-    """Per-stage training speed and per-row evaluation time of one GPU-check run."""
+    """Per-stage training speed of one GPU-check run (its per-row evaluation times are in its
+    ``REPORT.md``)."""
     lines = [
         f"Run: `{res['command']}` on {_machine(res)}.",
         "",
@@ -99,18 +118,6 @@ def speed_block(res: dict[str, Any]) -> str:
             f"{_fmt(st.get('s_per_step'), 3)} | {_fmt(st.get('peak_gpu_mem_mb'), 0)} | "
             f"{_fmt(st.get('peak_rss_mb'), 0)} |"
         )
-    rows = res.get("eval", {}).get("rows", {})
-    if rows:
-        base = rows.get("SIFT + MAGSAC++", {}).get("seconds_per_pair")
-        lines += [
-            "",
-            "| row (evaluation, rendered seq 09) | s / pair | vs SIFT + MAGSAC++ | failures |",
-            "|---|---|---|---|",
-        ]
-        for name, r in rows.items():
-            t = r.get("seconds_per_pair")
-            ratio = f"{t / base:.1f}x" if t and base else "-"
-            lines.append(f"| {name} | {_fmt(t, 3)} | {ratio} | {r.get('failures', '-')} / {r.get('pairs', '-')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -137,6 +144,9 @@ def render_blocks(root: Path | None = None) -> dict[str, str]:
     """Every generated block, from the files under ``root`` (default: the repository)."""
     root = root or repo_root()
     blocks = {"results": results_block((root / "figures" / "REPORT.md").read_text())}
+    stages = root / STAGES_RESULTS
+    if stages.is_file():
+        blocks["stages"] = stages_block(_bench(stages))
     bench = root / BENCH_RESULTS
     if bench.is_file():
         res = _bench(bench)
