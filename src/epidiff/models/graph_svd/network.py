@@ -49,12 +49,12 @@ class _Attention(nn.Module):
         self.nq, self.nk = nn.LayerNorm(d), nn.LayerNorm(d)
         self.q, self.kv, self.o = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, allow: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, allow: torch.Tensor | None) -> torch.Tensor:
         B, N, D = x.shape
         q = self.q(self.nq(x)).view(B, N, self.h, -1).transpose(1, 2)
         k, v = self.kv(self.nk(ctx)).view(B, ctx.shape[1], 2, self.h, -1).permute(2, 0, 3, 1, 4)
         y = F_.scaled_dot_product_attention(
-            q, k, v, attn_mask=allow[:, None], dropout_p=self.p if self.training else 0.0
+            q, k, v, attn_mask=None if allow is None else allow[:, None], dropout_p=self.p if self.training else 0.0
         )
         return x + self.o(y.transpose(1, 2).reshape(B, N, D))
 
@@ -80,7 +80,7 @@ class _Block(nn.Module):
         self.cross32, self.cross23 = _Attention(d, h, p), _Attention(d, h, p)
         self.ffn3, self.ffn2 = _FFN(d, c.ffn_mult, p), _FFN(d, c.ffn_mult, p)
 
-    def forward(self, h3: Tensor, h2: Tensor, m3: Tensor, m2: Tensor, mc: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, h3: Tensor, h2: Tensor, m3: Tensor, m2: Tensor, mc: Tensor | None) -> tuple[Tensor, Tensor]:
         h3, h2 = self.self3(h3, h3, m3), self.self2(h2, h2, m2)
         h3, h2 = self.cross32(h3, h2, mc), self.cross23(h2, h3, mc)
         return self.ffn3(h3), self.ffn2(h2)
@@ -136,7 +136,7 @@ class GraphDiffSVD(nn.Module):
         self.blocks = nn.ModuleList(_Block(c) for _ in range(c.n_layers))
         self.head = nn.Sequential(nn.LayerNorm(2 * d), nn.Linear(2 * d, d), nn.GELU(), nn.Linear(d, c.n_hyp))
 
-    def _pass(self, feats: torch.Tensor, m3: torch.Tensor, m2: torch.Tensor, mc: torch.Tensor) -> torch.Tensor:
+    def _pass(self, feats: torch.Tensor, m3: torch.Tensor, m2: torch.Tensor, mc: torch.Tensor | None) -> torch.Tensor:
         h3, h2 = self.emb3(feats), self.emb2(feats)
         for blk in self.blocks:
             h3, h2 = blk(h3, h2, m3, m2, mc)
@@ -200,7 +200,9 @@ class GraphDiffSVD(nn.Module):
         x0n, x1n = normalize_with_K(x0, K), normalize_with_K(x1, K)
         eye = torch.eye(N, dtype=torch.bool, device=x0.device)
         m3, m2 = mask3d.bool() | eye, mask2d.bool() | eye
-        mc = mask[:, None, :] | eye
+        # cross-attention: every real token of the other stream (None without padding: SDPA's
+        # unmasked kernel, the same result)
+        mc = None if bool(mask.all()) else mask[:, None, :] | eye
         passes: list[dict[str, torch.Tensor]] = []
         res = None
         for _ in range(c.n_iters):
