@@ -194,3 +194,23 @@ class TestKittiReal:
         F10 = fundamental_from_essential(essential_from_Rt(R10, t10), K_KITTI)
         # (KITTI's rotations are stored to ~7 digits, so inverses agree to about 1e-5 only.)
         np.testing.assert_allclose(np.median(sampson_distance(x1, x0, F10)), np.median(d), rtol=1e-3)
+
+
+def test_fundamental_from_motion_holds_for_projected_points():
+    # closed form: points seen from two posed cameras satisfy x_j^T F x_i = 0
+    from epidiff.geometry.epipolar import fundamental_from_motion
+    from epidiff.geometry.se3 import make_T
+
+    rng = np.random.default_rng(0)
+    K0 = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
+    K1 = np.array([[650.0, 0.0, 610.0], [0.0, 660.0, 170.0], [0.0, 0.0, 1.0]])
+    R_wc = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
+    T_i_j = make_T(R_wc, np.array([0.3, -0.05, 1.2]))  # camera j in the frame of camera i
+    X_i = np.c_[rng.uniform(-5, 5, 50), rng.uniform(-2, 2, 50), rng.uniform(5, 40, 50)]
+    X_j = (X_i - T_i_j[:3, 3]) @ T_i_j[:3, :3]  # X_j = R_wc^T (X_i - t)
+    x_i = (X_i @ K0.T)[:, :2] / X_i[:, 2:]
+    x_j = (X_j @ K1.T)[:, :2] / X_j[:, 2:]
+    F = fundamental_from_motion(T_i_j, K0, K1)
+    h_i, h_j = np.c_[x_i, np.ones(50)], np.c_[x_j, np.ones(50)]
+    res = np.abs(np.einsum("ni,ij,nj->n", h_j, F / np.linalg.norm(F), h_i))
+    assert res.max() < 1e-9

@@ -147,14 +147,17 @@ class TestSiftMatcher:
         assert len(m.detect(flat)) == 0
         assert len(m.match(flat, textured_image(0))) == 0
 
-    def test_match_sequence_detects_each_frame_once(self, monkeypatch):
+    def test_a_sequence_detects_each_frame_once(self, monkeypatch):
+        from epidiff.eval.pipeline import _match  # how the evaluation matches a sequence's pairs
+
         imgs = [textured_image(0)[:, k * 3 : k * 3 + 280].copy() for k in range(4)]
         m = SiftMatcher(SiftConfig(n_features=500))
         pairwise = [m.match(imgs[k], imgs[k + 1]) for k in range(3)]
         calls = []
         orig = m.detect
         monkeypatch.setattr(m, "detect", lambda img: calls.append(1) or orig(img))
-        seq = list(m.match_sequence(iter(imgs)))
+        images, features = dict(enumerate(imgs)), {}
+        seq = [_match(m, "SIFT", images, features, k, k + 1) for k in range(3)]
         assert len(seq) == 3 and len(calls) == 4
         for a, b in zip(seq, pairwise):
             assert np.array_equal(a.x0, b.x0) and np.array_equal(a.x1, b.x1)

@@ -78,8 +78,11 @@ def test_mutual_nearest_neighbours(offline_matcher, kitti_pair):
 def test_sequence_reuses_features_and_equals_pairs(offline_matcher, kitti_pair):
     matcher, _ = offline_matcher
     imgs, _ = kitti_pair
-    seq = list(matcher.match_sequence(imgs))
-    assert len(seq) == 2
+    from epidiff.eval.pipeline import _match  # how the evaluation matches a sequence's pairs
+
+    images, features = dict(enumerate(imgs)), {}
+    seq = [_match(matcher, "XFeat", images, features, k, k + 1) for k in range(2)]
+    assert len(features) == 3  # each frame extracted once
     ref = matcher.match(imgs[1], imgs[2])
     np.testing.assert_array_equal(seq[1].x0, ref.x0)
     np.testing.assert_array_equal(seq[1].x1, ref.x1)

@@ -16,7 +16,7 @@ import torch
 
 from epidiff.errors import CheckpointError, ConfigError
 from epidiff.estimators import ESTIMATORS, make_estimator, recover_pose_cv2
-from epidiff.estimators_learned import dfm_estimator, dsac_estimator  # noqa: F401  (register DSAC, DFM)
+from epidiff.estimators.learned import dfm_estimator, dsac_estimator  # noqa: F401  (register DSAC, DFM)
 from epidiff.eval.metrics import rre_deg
 from epidiff.geometry.epipolar import essential_from_Rt
 from epidiff.geometry.solvers import weighted_eight_point, weighted_eight_point_torch

@@ -29,7 +29,7 @@ from epidiff.models.graph_svd import (
 from epidiff.train import TrainConfig, load_checkpoint, train
 from epidiff.train.tasks.graph_task import GraphTask, collate_graph, corrupt, make_record, synthetic_pair
 
-import epidiff.estimators_learned  # noqa: F401  (registers "GraphDiffSVD")
+import epidiff.estimators.learned  # noqa: F401  (registers "GraphDiffSVD")
 
 SMALL = {"d_model": 32, "n_layers": 2, "n_heads": 4}
 

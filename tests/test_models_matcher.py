@@ -408,8 +408,8 @@ def test_wrapper_returns_original_pixels_for_kitti_sized_input(tmp_path):
     again = make_matcher("Sparse Epi Matcher", checkpoint=str(path))
     c2 = again.match(img0, img1)
     np.testing.assert_array_equal(c.x1, c2.x1)
-    seq = list(again.match_sequence([img0, img1, img0]))
-    np.testing.assert_array_equal(seq[0].x1, c2.x1)
+    c3 = again.match_features(again.extract(img0), again.extract(img1))  # the features, reusable
+    np.testing.assert_array_equal(c3.x1, c2.x1)
 
 
 def test_wrapper_checkpoint_errors(tmp_path):

@@ -101,7 +101,7 @@ def _loaders():
     import epidiff.refiners  # noqa: F401  (registers REFINERS["DDPM"])
     from epidiff.estimators import make_estimator
     from epidiff.eval.parts import REFINERS
-    import epidiff.estimators_learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
+    import epidiff.estimators.learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
     from epidiff.matchers.base import make_matcher
     from epidiff.matchers.epi import load_sparse_epi_matcher
 
@@ -213,7 +213,7 @@ def test_old_ddpm_checkpoint_without_newer_fields_keeps_its_behaviour(tmp_path):
 
 def test_old_format_through_the_estimators(tmp_path):
     from epidiff.estimators import make_estimator
-    import epidiff.estimators_learned  # noqa: F401
+    import epidiff.estimators.learned  # noqa: F401
 
     model = _tiny("dsac", seed=4)
     path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "dsac", {"data": "synthetic", "model": DSAC_}))
@@ -275,7 +275,7 @@ def test_inference_code_imports_nothing_of_the_trainer():
     import subprocess
 
     code = (
-        "import sys, epidiff.estimators_learned, epidiff.refiners, epidiff.matchers.epi, epidiff.models; "
+        "import sys, epidiff.estimators.learned, epidiff.refiners, epidiff.matchers.epi, epidiff.models; "
         "print(sorted(m for m in sys.modules if m.startswith('epidiff.train')))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -16,15 +16,13 @@ from tqdm.auto import tqdm
 
 from ..data.types import StereoSequence
 from ..errors import ConfigError
-from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
-from ..geometry.se3 import point_transform
+from ..geometry.epipolar import fundamental_from_motion, sampson_distance
 from ..matchers.base import Correspondences, Matcher
 
 
 def gt_fundamental(seq: StereoSequence, i: int, j: int) -> np.ndarray:
     """Ground-truth F of pair (i, j) with ``x_j^T F x_i = 0`` (docs/CONVENTIONS.md)."""
-    R, t = point_transform(seq.T_i_j(i, j))
-    return fundamental_from_essential(essential_from_Rt(R, t), seq.K)
+    return fundamental_from_motion(seq.T_i_j(i, j), seq.K)
 
 
 def gt_sampson_check(

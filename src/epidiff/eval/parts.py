@@ -58,7 +58,7 @@ class PartsConfig:
 
 def _registries():
     from .. import matchers  # noqa: F401  (importing the package registers its matchers)
-    from .. import estimators_learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
+    from ..estimators import learned  # noqa: F401  (importing it registers GraphDiffSVD, DSAC, DFM)
     from ..estimators import ESTIMATORS
     from ..matchers.base import MATCHERS
 

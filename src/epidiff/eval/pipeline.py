@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from ..data.types import StereoSequence
 from ..errors import ConfigError
-from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
+from ..geometry.epipolar import fundamental_from_essential, fundamental_from_motion, sampson_distance
 from ..geometry.se3 import invert_T, make_T, point_transform
 from ..geometry.stereo import lift_keypoints
 from ..io.poses import write_kitti_poses, write_tum_poses
@@ -185,8 +185,7 @@ def evaluate_sequence(
             for key in [key for key in cache if (key[1] if isinstance(key, tuple) else key) < i]:
                 del cache[key]
         T_i_j_gt = seq.T_i_j(i, j)
-        R_gt, t_gt = point_transform(T_i_j_gt)
-        F_gt = fundamental_from_essential(essential_from_Rt(R_gt, t_gt), K)
+        F_gt = fundamental_from_motion(T_i_j_gt, K)
         with section("stereo scale"):
             depth_i = depth(i) if needs_depth else None
         # (matcher, refiner) -> (correspondences, seconds it took including the matching)

@@ -187,6 +187,23 @@ def fundamental_from_essential(E: Array, K0: Array, K1: Array | None = None) -> 
     return _mT(_inv(K1)) @ E @ _inv(K0)
 
 
+def fundamental_from_motion(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray | None = None) -> np.ndarray:
+    """Ground-truth ``F = K1^-T [t]x R K0^-1`` of a camera motion (numpy, float64).
+
+    Args:
+        T_i_j: ``(4, 4)`` pose of camera j in the frame of camera i (``StereoSequence.T_i_j``);
+            ``(R, t)`` is its inverse, the point transform ``X_j = R X_i + t`` (docs/CONVENTIONS.md).
+        K0, K1: ``(3, 3)`` intrinsics of images i and j (``K1`` None: ``K0``).
+
+    Returns:
+        ``(3, 3)`` with ``x_j^T F x_i = 0``.
+    """
+    from .se3 import point_transform
+
+    R, t = point_transform(np.asarray(T_i_j, np.float64))
+    return fundamental_from_essential(essential_from_Rt(R, t), np.asarray(K0, np.float64), K1)
+
+
 @exact_geometry()
 def normalize_with_K(x: Array, K: Array) -> Array:
     """Pixel points to normalized camera coordinates, ``K^-1 [u, v, 1]^T`` dehomogenised.

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Iterator, Protocol, TypeVar, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -18,15 +18,7 @@ from ..config import from_dict
 from ..errors import ConfigError
 from ..registry import registrar
 
-__all__ = [
-    "Correspondences",
-    "Matcher",
-    "MATCHERS",
-    "register_matcher",
-    "make_matcher",
-    "check_image",
-    "consecutive_pairs",
-]
+__all__ = ["Correspondences", "Matcher", "MATCHERS", "register_matcher", "make_matcher", "check_image"]
 
 
 @dataclass(frozen=True)
@@ -151,30 +143,6 @@ def check_image(img: np.ndarray, name: str = "img") -> np.ndarray:
     if a.shape[0] < 2 or a.shape[1] < 2:
         raise ConfigError(f"{name}: image of shape {a.shape} is too small")
     return a
-
-
-_F = TypeVar("_F")
-
-
-def consecutive_pairs(
-    images: Iterable[np.ndarray],
-    extract: Callable[[np.ndarray], _F],
-    match_features: Callable[[_F, _F], Correspondences],
-) -> Iterator[Correspondences]:
-    """Correspondences of the consecutive pairs ``(k-1, k)`` of an image sequence, each image described once.
-
-    The features ``extract(image k)`` serve as ``f1`` of pair ``(k-1, k)`` and as ``f0`` of pair
-    ``(k, k+1)``; images are consumed lazily (an iterator of loaded frames works).
-
-    Yields:
-        ``match_features(f_{k-1}, f_k)``, ``N - 1`` for ``N`` images.
-    """
-    prev: _F | None = None
-    for img in images:
-        cur = extract(img)
-        if prev is not None:
-            yield match_features(prev, cur)
-        prev = cur
 
 
 #: Registry of matcher factories by row-name part ("SIFT", ...). A factory is either a class with a

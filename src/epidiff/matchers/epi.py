@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -29,7 +29,7 @@ from ..data.resize import keypoints_to_original, resize_image_and_K
 from ..devices import check_device_name
 from ..errors import CheckpointError, ConfigError
 from ..paths import resolve
-from .base import Correspondences, check_image, consecutive_pairs, register_matcher
+from .base import Correspondences, check_image, register_matcher
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
@@ -253,11 +253,3 @@ class SparseEpiMatcherRunner:
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Correspondences:
         """Match image i to image j (see :class:`epidiff.matchers.base.Matcher`)."""
         return self.match_features(self.extract(img0), self.extract(img1))
-
-    def match_sequence(self, images: Iterable[np.ndarray]) -> Iterator[Correspondences]:
-        """Correspondences of consecutive pairs ``(k-1, k)``; each frame is extracted once.
-
-        Yields:
-            One :class:`Correspondences` per consecutive pair, ``N - 1`` for ``N`` images.
-        """
-        return consecutive_pairs(images, self.extract, self.match_features)

@@ -4,22 +4,21 @@ The reference rows "SIFT + RANSAC", "SIFT + MAGSAC++", ... (the paper's Sec. III
 Nearest neighbours are found by one vectorised brute-force L2 search (numpy, float32 in row
 blocks), so matching is exact and deterministic.
 
-Sequences: :meth:`SiftMatcher.match_sequence` detects each frame ONCE and reuses its features for
-the pair before and the pair after it; :meth:`SiftMatcher.detect` + :meth:`SiftMatcher.match_features`
-expose the same two steps for callers that keep their own cache.
+Sequences: :meth:`SiftMatcher.detect` + :meth:`SiftMatcher.match_features` split the two steps, so
+a caller detects each frame once and reuses its features for the pair before and the pair after
+it (the evaluation does, :func:`epidiff.eval.pipeline.evaluate_sequence`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
 
 from ..checks import require_at_least
 from ..errors import ConfigError
-from .base import Correspondences, check_image, consecutive_pairs, register_matcher
+from .base import Correspondences, check_image, register_matcher
 from ..config import config_or_default
 
 __all__ = ["SiftConfig", "SiftFeatures", "SiftMatcher", "ratio_mutual_match"]
@@ -193,14 +192,3 @@ class SiftMatcher:
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Correspondences:
         """Match image i to image j (see :class:`epidiff.matchers.base.Matcher`)."""
         return self.match_features(self.detect(img0), self.detect(img1))
-
-    def match_sequence(self, images: Iterable[np.ndarray]) -> Iterator[Correspondences]:
-        """Correspondences of the consecutive pairs ``(k-1, k)`` of an image sequence.
-
-        Each image is detected once; its features serve as ``f1`` of pair ``(k-1, k)`` and as
-        ``f0`` of pair ``(k, k+1)``. Images are consumed lazily (an iterator of loaded frames works).
-
-        Yields:
-            One :class:`Correspondences` per consecutive pair, ``N - 1`` for ``N`` images.
-        """
-        return consecutive_pairs(images, self.detect, self.match_features)

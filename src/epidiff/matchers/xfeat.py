@@ -17,7 +17,6 @@ to a multiple of 32 and rescaled, i.e. ORIGINAL pixels) followed by its mutual-N
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -27,7 +26,7 @@ from ..checks import require_at_least
 from ..devices import check_device_name
 from ..errors import CheckpointError, ConfigError
 from ..models.xfeat_trunk import xfeat_weights_file
-from .base import Correspondences, check_image, consecutive_pairs, register_matcher
+from .base import Correspondences, check_image, register_matcher
 from ..config import config_or_default
 
 __all__ = ["XFeatConfig", "XFeatFeatures", "XFeatMatcher", "xfeat_weights_path"]
@@ -135,7 +134,3 @@ class XFeatMatcher:
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Correspondences:
         """Match image i to image j (see :class:`epidiff.matchers.base.Matcher`)."""
         return self.match_features(self.extract(img0), self.extract(img1))
-
-    def match_sequence(self, images: Iterable[np.ndarray]) -> Iterator[Correspondences]:
-        """Correspondences of consecutive pairs ``(k-1, k)``; each frame is detected once."""
-        return consecutive_pairs(images, self.extract, self.match_features)

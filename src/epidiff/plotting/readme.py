@@ -26,7 +26,15 @@ from ..errors import DatasetError
 from ..paths import repo_root
 from ..timing import stage_table
 
-__all__ = ["results_block", "stages_block", "speed_block", "epoch_times_block", "render_blocks", "update_readme", "main"]
+__all__ = [
+    "results_block",
+    "stages_block",
+    "speed_block",
+    "epoch_times_block",
+    "render_blocks",
+    "update_readme",
+    "main",
+]
 
 BENCH_RESULTS = Path("figures") / "bench" / "gpu_check" / "results.json"
 STAGES_RESULTS = Path("figures") / "bench" / "stages" / "bench.json"
@@ -93,7 +101,7 @@ def stages_block(res: dict[str, Any]) -> str:
     m = res["machine"]
     lines = [
         f"Run: `{res['command']}` on {m['cpu']['model']} ({m['threads']} threads, torch {m['torch']}), "
-        f"checkpoints of `{res['checkpoints']}`, {res['pairs']} consecutive pairs per row.",
+        f"checkpoints of `{res['checkpoints']}`, {res['pairs']} consecutive pairs per row."
     ]
     for label, d in res["datasets"].items():
         lines += ["", *stage_table(label, d["rows"])]

@@ -31,7 +31,7 @@ from epidiff.checks import require_ints
 from epidiff.data.ranges import apply_frame_range, parse_frame_range
 from epidiff.devices import check_device_name
 from epidiff.errors import ConfigError, DatasetError
-from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
+from epidiff.geometry.epipolar import fundamental_from_motion
 from epidiff.geometry.se3 import point_transform
 from epidiff.geometry.stereo import lift_keypoints
 
@@ -48,7 +48,6 @@ __all__ = [
     "MatchedPair",
     "build_matched_pairs",
     "depth_sequences",
-    "gt_fundamental",
     "split_records",
     "item_rng",
     "corrupt",
@@ -200,12 +199,6 @@ class MatchedPair:
         return point_transform(self.T_i_j)
 
 
-def gt_fundamental(T_i_j: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """``F = K1^-T [t]x R K0^-1`` with ``(R, t) = inv(T_i_j)`` (docs/CONVENTIONS.md), ``(3, 3)`` float64."""
-    R, t = point_transform(T_i_j)
-    return fundamental_from_essential(essential_from_Rt(R, t), K0, K1)
-
-
 def depth_sequences(
     cfg: MatchedPairsConfig, seqs: Sequence | None = None, depth_cache: str | None = None
 ) -> list[tuple[Any, Any]]:
@@ -311,7 +304,16 @@ def build_matched_pairs(
         K = np.asarray(s.K, np.float64)
         T = np.asarray(s.T_i_j(i, j), np.float64)
         rec = MatchedPair(
-            x0, x1, scores, K, T, gt_fundamental(T, K, K), tuple(int(v) for v in s.image_size), s.name, int(i), int(j)
+            x0,
+            x1,
+            scores,
+            K,
+            T,
+            fundamental_from_motion(T, K, K),
+            tuple(int(v) for v in s.image_size),
+            s.name,
+            int(i),
+            int(j),
         )
         if need_depth:
             if depth_of is None or depth_of[0] != (si, i):
