@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import ConfigError
 from .methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS, parse_method
 
-__all__ = ["EVAL_PARAMS", "SCALES", "TABLES", "check_eval_params", "check_int", "check_methods"]
+__all__ = ["EVAL_PARAMS", "SCALES", "TABLES", "check_eval_params", "check_methods", "parse_int"]
 
 #: Translation scales of the evaluation (:class:`epidiff.eval.pipeline.EvalConfig`).
 SCALES = ("stereo", "oracle")
@@ -53,7 +53,7 @@ EVAL_PARAMS = (
 )
 
 
-def check_int(value: Any, name: str, minimum: int | None = None, also: tuple[int, ...] = ()) -> int:
+def parse_int(value: Any, name: str, minimum: int | None = None, also: tuple[int, ...] = ()) -> int:
     """``value`` as an int, or ConfigError naming ``name``.
 
     Integers (Python or NumPy) and strings of digits (``"4"``, as papermill's ``-r`` passes
@@ -179,9 +179,9 @@ def check_eval_params(
         ("sgbm_block_size", 1),
     ):
         if name in given:
-            out[name] = check_int(given[name], name, minimum)
+            out[name] = parse_int(given[name], name, minimum)
     if "n_frames" in given:
-        out["n_frames"] = -1 if given["n_frames"] is None else check_int(given["n_frames"], "n_frames", 2, also=(-1,))
+        out["n_frames"] = -1 if given["n_frames"] is None else parse_int(given["n_frames"], "n_frames", 2, also=(-1,))
     if "scale" in given and given["scale"] not in SCALES:
         raise ConfigError(f"scale: expected one of {list(SCALES)}, got {given['scale']!r}")
     if "methods" in given:
@@ -199,7 +199,7 @@ def check_eval_params(
             f"stride + 1 = {stride + 1}, or -1 for the whole sequence"
         )
     if frames is not None:
-        frames = check_int(frames, "frames", 0)
+        frames = parse_int(frames, "frames", 0)
         if first >= frames:
             raise ConfigError(
                 f"first_frame: {first} is past the last frame; the sequence has {frames} frames (0..{frames - 1})"
