@@ -34,6 +34,7 @@ from epidiff.ablation import (
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
 from epidiff.eval.methods import TABLE_I_ROWS
+from epidiff.params import resolve
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reproduce  # noqa: E402  (the step runner and its stamps)
@@ -50,14 +51,10 @@ def _notebook(nb: str) -> Path:
 
 
 def base_parameters(profile: str) -> dict[str, dict[str, Any]]:
-    """``{NN: parameters}`` of stages 02-05 as a run of ``profile`` uses them (cell overlaid with the file)."""
-    pdir = reproduce.profile_dir(profile, reproduce.ROOT)
-    out = {}
-    for nb in ("02", "03", "04", EVAL_NB):
-        path = _notebook(nb)
-        values = reproduce.load_params(pdir / f"{nb}.yaml", reproduce.ROOT)
-        out[nb] = {**reproduce.notebook_defaults(path), **values}
-    return out
+    """``{NN: parameters}`` of stages 02-05 as a run of ``profile`` uses them (the profile chain
+    merged into the parameters cell, :func:`epidiff.params.resolve`)."""
+    reproduce.profile_dir(profile, reproduce.ROOT)
+    return {nb: resolve(profile, nb, reproduce.ROOT, defaults=True) for nb in ("02", "03", "04", EVAL_NB)}
 
 
 def real_evaluation(params: dict[str, Any], root: str, seq: str, n_frames: int, suffix: str = "_real") -> dict:

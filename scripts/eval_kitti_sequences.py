@@ -28,6 +28,7 @@ import yaml
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
 from epidiff.eval.params import check_eval_params
+from epidiff.params import resolve
 
 ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks" / "05_eval_kitti.ipynb"
@@ -57,19 +58,14 @@ def _yaml(text: str, what: str):
 
 
 def load_params(profile: str, overrides: list[list[str]]) -> dict:
-    """``params/<profile>/05.yaml`` with the ``-p NAME VALUE`` overrides, checked.
+    """What profile ``profile`` sets for notebook 05 (:func:`epidiff.params.resolve`) with the
+    ``-p NAME VALUE`` overrides, checked.
 
     Raises:
-        ConfigError: a missing or malformed profile file, a value that is not YAML, a name that
+        ConfigError: an unknown or malformed profile, a value that is not YAML, a name that
             is not a parameter of notebook 05, or a bad value (named).
     """
-    path = ROOT / "params" / profile / "05.yaml"
-    if not path.is_file():
-        known = sorted(d.name for d in (ROOT / "params").iterdir() if (d / "05.yaml").is_file())
-        raise ConfigError(f"--profile {profile}: {path} not found; profiles: {known}")
-    base = _yaml(path.read_text(), str(path)) or {}
-    if not isinstance(base, dict):
-        raise ConfigError(f"{path}: expected a mapping of notebook parameters, got {type(base).__name__}")
+    base = resolve(profile, "05", ROOT)
     params = dict(base, **{k: _yaml(v, f"-p {k} {v}") for k, v in overrides})
     known = list(pm.inspect_notebook(str(NB)))
     unknown = sorted(set(params) - set(known))
@@ -93,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seqs", nargs="+", required=True, help="sequence ids, e.g. 00 05 09")
     ap.add_argument("--workers", type=int, default=2, help="parallel processes")
-    ap.add_argument("--profile", default="default", help="params/<profile>/05.yaml as the base")
+    ap.add_argument("--profile", default="default", help="the profile whose notebook-05 parameters are the base")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "kitti_sequences")
     ap.add_argument(
         "-p",

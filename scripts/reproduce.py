@@ -1,10 +1,11 @@
 """Run the numbered notebooks in order with one parameter profile (``make reproduce``).
 
-Each notebook runs through papermill with ``params/<profile>/NN.yaml``; the executed copy is saved
-under ``outputs/<profile>/executed/``. Before anything runs, every profile file is read (a YAML
-error names the file and line) and checked against its notebook's parameters cell: a key the
-notebook does not declare, or a ``train`` / ``task`` mapping lacking a key of the cell's, stops
-the run naming the key and the file.
+Each notebook runs through papermill with what the profile sets for it: ``params/<profile>/NN.yaml``
+merged over the files of the profiles it extends (:mod:`epidiff.params`; the notebook merges that
+into its parameters cell); the executed copy is saved under ``outputs/<profile>/executed/``. Before
+anything runs, every file of the profile chain is read (a YAML error names the file and line) and
+checked against its notebook's parameters cell: a name the notebook does not declare stops the run
+naming it and the file.
 
 A step is skipped when what determines it is unchanged since its last successful run; its stamp
 (``<notebook>.done``, JSON) holds the hash of each of these parts:
@@ -29,7 +30,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import sys
 import time
 from collections.abc import Iterator
@@ -37,83 +37,38 @@ from pathlib import Path
 from typing import Any
 
 import papermill as pm
-import yaml
 
 import epidiff
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.config import check_parameters, declared_parameters
 from epidiff.errors import ConfigError
 from epidiff.io.atomic import atomic_write
+from epidiff.params import chain, load_file, profiles, resolve
+from epidiff.params import profile_dir as _profile_dir
 
 PROG = "scripts/reproduce.py"
 ROOT = Path(__file__).resolve().parents[1]
 #: The installed library whose source is part of every stamp.
 PACKAGE_DIR = Path(epidiff.__file__).resolve().parent
-_PROFILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 _CHUNK = 1 << 20
 
 
 # ----------------------------------------------------------------------------- profiles
 def known_profiles(root: Path) -> list[str]:
     """The profile names: the folders directly under ``root/params``."""
-    pdir = root / "params"
-    return sorted(p.name for p in pdir.iterdir() if p.is_dir()) if pdir.is_dir() else []
+    return profiles(root)
 
 
 def profile_dir(name: str, root: Path) -> Path:
-    """``root/params/<name>``, for a plain profile name only.
-
-    Raises:
-        ConfigError: ``name`` is a path (a separator, ``..``, absolute) or names no folder
-            under ``params/``; the message lists the known profiles.
-    """
-    known = known_profiles(root)
-    if not _PROFILE_NAME.fullmatch(name) or ".." in name:
-        raise ConfigError(f"--profile {name!r}: expected the name of a folder under params/ (one of {known})")
-    pdir = root / "params" / name
-    if name not in known:
-        raise ConfigError(f"--profile {name!r}: no folder params/{name}; known profiles: {known}")
+    """``root/params/<name>`` (:func:`epidiff.params.profile_dir`), every profile it extends checked."""
+    pdir = _profile_dir(name, root)
+    chain(name, root)
     return pdir
 
 
-def _at(mark: Any) -> str:
-    return f"line {mark.line + 1}, column {mark.column + 1}"
-
-
-def _yaml_message(shown: Path, exc: yaml.YAMLError) -> str:
-    """One line naming the file, the line and what is wrong."""
-    problem = " ".join(str(getattr(exc, "problem", None) or exc).split())
-    mark, context = getattr(exc, "problem_mark", None), getattr(exc, "context_mark", None)
-    where = f", {_at(mark)}" if mark is not None else ""
-    if isinstance(exc, yaml.constructor.ConstructorError):
-        return (
-            f"{shown}{where}: {problem}; a profile holds plain values only (text, numbers, true/false, "
-            "null, lists and mappings): remove the tag"
-        )
-    started = f"{exc.context} at {_at(context)}: " if getattr(exc, "context", None) and context is not None else ""
-    return f"{shown}{where}: not valid YAML ({started}{problem})"
-
-
 def load_params(path: Path, root: Path) -> dict[str, Any]:
-    """The parameter mapping of a profile file (``{}`` when the file is absent).
-
-    Raises:
-        ConfigError: naming the file (and, for a YAML error, the line and column): not
-            plain YAML (``!!python/...`` tags are refused), or not a mapping of names.
-    """
-    shown = path.relative_to(root) if path.is_relative_to(root) else path
-    if not path.is_file():
-        return {}
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ConfigError(_yaml_message(shown, exc)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{shown}: cannot be read ({exc})") from None
-    data = {} if data is None else data
-    if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
-        raise ConfigError(f"{shown}: expected a mapping of parameter names to values, got {type(data).__name__}")
-    return data
+    """The mapping of one profile file (:func:`epidiff.params.load_file`)."""
+    return load_file(path, root)
 
 
 # ----------------------------------------------------------------------------- stamps
@@ -275,17 +230,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="rerun steps even if unchanged")
     args = ap.parse_args(argv)
 
-    pdir = profile_dir(args.profile, ROOT)
+    profile_dir(args.profile, ROOT)  # a bad name or parent stops here, before any step
     all_notebooks = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     notebooks = all_notebooks
     if args.only:
         notebooks = [nb for nb in notebooks if nb.name[:2] in set(args.only)]
     profile = {}
-    for nb in notebooks:  # every file checked before any step runs
-        pfile = pdir / f"{nb.name[:2]}.yaml"
-        profile[nb] = load_params(pfile, ROOT)
-        if profile[nb]:
-            check_parameters(profile[nb], nb, str(pfile.relative_to(ROOT)))
+    for nb in notebooks:  # every file of the profile and of those it extends checked before any step runs
+        for prof in chain(args.profile, ROOT):
+            pfile = ROOT / "params" / prof / f"{nb.name[:2]}.yaml"
+            own = load_params(pfile, ROOT)
+            if own:
+                check_parameters(own, nb, str(pfile.relative_to(ROOT)))
+        # what the profile chain sets (the notebook merges it into its parameters cell)
+        profile[nb] = resolve(args.profile, nb.name[:2], ROOT)
     out = ROOT / "outputs" / args.profile / "executed"
     return run_steps(notebooks, profile, out, args.force, f"params/{args.profile}", all_notebooks)
 

@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 import pytest
 import torch
-import yaml
 
 import epidiff.data.depth as depth_mod
 from epidiff.data.depth import DepthCacheWarning, depth_cache_dir
@@ -277,10 +276,13 @@ def test_every_profile_passes_unchanged(nb, table):
         k: ast.literal_eval(v["default"])
         for k, v in pm.inspect_notebook(str(ROOT / "notebooks" / f"{nb}.ipynb")).items()
     }
-    for pfile in sorted((ROOT / "params").glob(f"*/{nb[:2]}.yaml")):
-        params = dict(defaults, **(yaml.safe_load(pfile.read_text()) or {}))
+    from epidiff.params import profiles, resolve
+
+    for prof in profiles():
+        params = resolve(prof, nb[:2], defaults=True)
+        assert set(params) == set(defaults), prof
         out = check_eval_params(params, table=table, frames=1000)
-        assert out == {k: params[k] for k in out}, pfile
+        assert out == {k: params[k] for k in out}, prof
 
 
 def test_eval_config_and_pipeline_name_stride():
@@ -453,7 +455,7 @@ SCRIPT_BAD = [
     (["-p", "stride", "0"], ["stride: expected an integer >= 1, got 0"]),
     (["-p", "n_frames", "4.5"], ["n_frames: ", "4.5"]),
     (["-p", "methods", "SIFT + MAGSAK++"], ["methods: ", "'MAGSAK++'", "'MAGSAC++'"]),
-    (["--profile", "nope"], ["--profile nope"]),
+    (["--profile", "nope"], ["--profile 'nope'", "known profiles"]),
     (["--seqs", "x9"], ["--seqs", "'x9'"]),
     (["-p", "stride"], ["-p"]),
 ]

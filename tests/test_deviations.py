@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from epidiff.config import from_dict
+from epidiff.params import resolve
 from epidiff.models.ddpm import DDPMConfig
 from epidiff.models.dfm import DFMConfig
 from epidiff.models.dsac import DSACConfig
@@ -105,7 +106,8 @@ def notebook_parameters(nb: str) -> dict:
 
 @cache
 def profile(name: str, nb: str) -> dict:
-    return yaml.safe_load((ROOT / "params" / name / f"{nb}.yaml").read_text()) or {}
+    """What profile ``name`` sets for notebook ``nb``: its file merged over those it extends."""
+    return resolve(name, nb)
 
 
 _MISSING = object()

@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from epidiff import paths
+from epidiff.params import resolve
 from epidiff.data.ranges import check_disjoint, parse_frame_range
 from epidiff.data.tartanair import load_tartanair_trajectory
 from epidiff.eval.methods import REFERENCE_ROWS, TABLE_I_ROWS, TABLE_II_ROWS
@@ -90,7 +91,7 @@ DEVICE_KEYS = {"device"}
 
 
 def _profile(name: str, nb: str) -> dict:
-    return yaml.safe_load((ROOT / "params" / name / f"{nb}.yaml").read_text()) or {}
+    return resolve(name, nb, defaults=True)
 
 
 def _flat(values: dict, prefix: str = "") -> dict:
@@ -110,6 +111,12 @@ def _flat(values: dict, prefix: str = "") -> dict:
 @pytest.mark.parametrize("nb", [f"0{k}" for k in range(1, 8)])
 def test_paper_mini_differs_from_paper_only_in_sizes_roots_and_device(nb):
     paper, mini = _flat(_profile("paper", nb)), _flat(_profile("paper-mini", nb))
+    # its own file states what differs from params/paper, which it extends (a list is replaced
+    # whole, so an item restates the paper's values beside those it changes) ...
+    own = _flat(yaml.safe_load((ROOT / "params" / "paper-mini" / f"{nb}.yaml").read_text()) or {})
+    stated = {k for k, v in own.items() if paper.get(k, "<unset>") != v}
+    assert stated <= SIZE_KEYS | ROOT_KEYS | DEVICE_KEYS, sorted(stated - SIZE_KEYS - ROOT_KEYS - DEVICE_KEYS)
+    # ... and what a run gets
     differ = {k for k in set(paper) | set(mini) if paper.get(k, "<unset>") != mini.get(k, "<unset>")}
     assert differ <= SIZE_KEYS | ROOT_KEYS | DEVICE_KEYS, sorted(differ - SIZE_KEYS - ROOT_KEYS - DEVICE_KEYS)
     assert paper.get("device") == "cuda" and mini.get("device") == "cpu"

@@ -94,11 +94,16 @@ def test_params_files_name_only_defined_parameters(nb_path, profile):
     defaults = parameters_of(nb_path)
     unknown = set(values) - set(defaults)
     assert not unknown, f"{pfile}: names parameters the notebook does not define: {sorted(unknown)}"
-    # papermill assigns a mapping parameter whole: a profile that gives one gives all its keys
-    for name, value in values.items():
+    # what a run gets (the profile chain merged into the cell): every parameter, and every key of
+    # each mapping of the cell
+    from epidiff.params import resolve
+
+    got = resolve(profile, nb_path.name[:2], defaults=True)
+    assert set(got) == set(defaults), f"{pfile}: resolves to other parameters than the notebook's"
+    for name, value in got.items():
         if isinstance(defaults[name], dict):
             missing = _missing_keys(defaults[name], value, name)
-            assert not missing, f"{pfile}: {name} lacks {missing} (the notebook default is replaced whole)"
+            assert not missing, f"{pfile}: {name} resolves without {missing}"
 
 
 def _missing_keys(default: dict, given: object, prefix: str) -> list[str]:

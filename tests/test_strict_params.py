@@ -1,7 +1,7 @@
-"""Strict notebook parameters: a name the parameters cell does not declare, a ``train`` / ``task``
-mapping lacking a key of the cell's, a bad ``--profile`` and a YAML error are refused with one
-line naming the parameter or the file, in a profile run by ``scripts/reproduce.py`` and in a
-notebook run by hand with papermill.
+"""Strict notebook parameters: a name the parameters cell does not declare, a bad ``--profile``
+(or ``extends``) and a YAML error are refused with one line naming the parameter or the file, in
+a profile run by ``scripts/reproduce.py`` and in a notebook run by hand with papermill; a partial
+``train`` / ``task`` mapping, or one of their keys by name, merges into the parameters cell.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from types import SimpleNamespace
 import pytest
 import yaml
 
-from epidiff.config import check_notebook_parameters, check_parameters, declared_parameters
+from epidiff.config import check_notebook_parameters, check_parameters, declared_parameters, merge_parameters
 from epidiff.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,29 +40,46 @@ def _without(nb: str, *dotted: str) -> dict:
 UNKNOWN = [(nb, {"strid": 2}, ["'strid'", f"the parameters of {nb}: ['out_dir', 'device', 'seed'"]) for nb in NOTEBOOKS]
 UNKNOWN += [
     ("05_eval_kitti", {"strid": 2}, ["'strid' (did you mean 'stride'?)", "'stride'", "'table_out'"]),
-    ("03_train_ddpm", {"epochs": 3}, ["'epochs'", "'train'", "'task'"]),  # a train field, not a parameter
+    ("03_train_ddpm", {"epoch": 3}, ["'epoch'", "'train'", "'task'"]),  # no parameter, no key of train / task
     ("06_eval_tartanair", {"seq": "09"}, ["'seq'"]),  # notebook 05's, not 06's
 ]
-MISSING = [
-    ("03_train_ddpm", ("train.lr",), ["train lacks the key(s) ['train.lr']", "train.lr = 0.0005"]),
-    ("03_train_ddpm", ("task.max_pairs",), ["task lacks the key(s) ['task.max_pairs']", "task.max_pairs = 400"]),
-    ("03_train_ddpm", ("task.model.target",), ["['task.model.target']", "task.model.target = 'half'"]),
-    ("02_train_matcher", ("train.ckpt_out",), ["['train.ckpt_out']", "02_train_matcher/matcher.pt"]),
-    ("04_train_graph_svd", ("task.model",), ["['task.model']", "'n_hyp': 5"]),
-    ("04_train_graph_svd", ("train.ckpt_out", "train.epochs"), ["['train.epochs', 'train.ckpt_out']"]),
+PARTIAL = [
+    ("03_train_ddpm", ("train.lr",)),
+    ("03_train_ddpm", ("task.max_pairs",)),
+    ("03_train_ddpm", ("task.model.target",)),
+    ("02_train_matcher", ("train.ckpt_out",)),
+    ("04_train_graph_svd", ("task.model",)),
+    ("04_train_graph_svd", ("train.ckpt_out", "train.epochs")),
 ]
 CASES = [(nb, given, needles) for nb, given, needles in UNKNOWN]
-CASES += [(nb, _without(nb, *keys), needles + ["give every key"]) for nb, keys, needles in MISSING]
 
 
 @pytest.mark.parametrize("nb, given, needles", CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(CASES)])
-def test_unknown_or_incomplete_parameters_are_named(nb, given, needles):
+def test_unknown_parameters_are_named(nb, given, needles):
     with pytest.raises(ConfigError) as info:
         check_parameters(given, nb, "params/x/NN.yaml")
     msg = str(info.value)
     assert msg.startswith("params/x/NN.yaml: ") and "\n" not in msg, msg
     for n in needles:
         assert n in msg, (n, msg)
+
+
+@pytest.mark.parametrize("nb, keys", PARTIAL)
+def test_a_partial_mapping_keeps_the_cell_values_of_the_keys_it_lacks(nb, keys):
+    given = _without(nb, *keys)
+    check_parameters(given, nb, "params/x/NN.yaml")
+    assert merge_parameters(given, nb) == declared_parameters(nb)
+
+
+def test_a_key_of_train_or_task_by_name_goes_to_its_place():
+    # papermill -p ddim_steps 4 -p epochs 2: task.model.ddim_steps and train.epochs, the rest kept
+    given = {"ddim_steps": 4, "epochs": 2, "task": {"max_pairs": 9}}
+    check_parameters(given, "03_train_ddpm", "papermill")
+    got, cell = merge_parameters(given, "03_train_ddpm"), declared_parameters("03_train_ddpm")
+    assert got["task"]["model"]["ddim_steps"] == 4 and got["train"]["epochs"] == 2 and got["task"]["max_pairs"] == 9
+    assert (
+        got["train"]["lr"] == cell["train"]["lr"] and got["task"]["model"]["target"] == cell["task"]["model"]["target"]
+    )
 
 
 @pytest.mark.parametrize("nb", NOTEBOOKS)
@@ -95,7 +112,6 @@ def _kernel(nb: str, injected: str | None, **later) -> dict:
 KERNEL_BAD = [
     ("05_eval_kitti", "# Parameters\nstrid = 2\n", "notebook 05_eval_kitti: unknown parameter 'strid'"),
     ("05_eval_kitti", '# Parameters\nseq = 9\nout = "x"\n', "unknown parameter 'out'"),  # a name bound later
-    ("03_train_ddpm", '# Parameters\ntrain = {"epochs": 2}\n', "train lacks the key(s) ['train.batch_size'"),
     ("07_figures", '# Parameters\nprofile = "ci"\nfigures = "f"\n', "'figures' (did you mean 'figures_dir'?)"),
 ]
 
@@ -117,6 +133,14 @@ KERNEL_OK = {
 def test_declared_parameters_pass_in_a_kernel(case):
     nb, injected, later = KERNEL_OK[case]
     check_notebook_parameters(_kernel(nb, injected, **later), nb)
+
+
+def test_a_kernel_gets_the_partial_mapping_merged_into_the_cell():
+    ns = _kernel("03_train_ddpm", '# Parameters\ntrain = {"epochs": 2}\nddim_steps = 3\n')
+    check_notebook_parameters(ns, "03_train_ddpm")
+    cell = declared_parameters("03_train_ddpm")
+    assert ns["train"] == {**cell["train"], "epochs": 2}
+    assert ns["task"]["model"] == {**cell["task"]["model"], "ddim_steps": 3}
 
 
 def test_without_ipython_a_stray_plain_global_is_refused():
@@ -173,10 +197,11 @@ def rep(tmp_path, monkeypatch):
     (root / "notebooks").mkdir(parents=True)
     for nb in ("03_train_ddpm", "05_eval_kitti"):
         shutil.copy(ROOT / "notebooks" / f"{nb}.ipynb", root / "notebooks")
-    shutil.copytree(ROOT / "params" / "ci", root / "params" / "ci")
-    for f in (root / "params" / "ci").glob("*.yaml"):
-        if f.stem not in ("03", "05"):
-            f.unlink()
+    for prof in ("ci", "default"):  # ci extends default
+        shutil.copytree(ROOT / "params" / prof, root / "params" / prof)
+        for f in (root / "params" / prof).glob("[0-9][0-9].yaml"):
+            if f.stem not in ("03", "05"):
+                f.unlink()
     never = lambda *a, **k: pytest.fail("no notebook runs after a bad profile")  # noqa: E731
     monkeypatch.setattr(mod, "ROOT", root)
     monkeypatch.setattr(mod, "pm", SimpleNamespace(execute_notebook=never, PapermillExecutionError=RuntimeError))
@@ -195,7 +220,7 @@ def _one_line(rep, capsys, argv, *needles):
 
 @pytest.mark.parametrize("name", ["../../x", "..", "/tmp", "ci/../ci", "ci/", "nope", "", ".hidden"])
 def test_profile_is_a_name_under_params_only(rep, capsys, name):
-    _one_line(rep, capsys, ["--profile", name], f"--profile {name!r}", "['ci']")
+    _one_line(rep, capsys, ["--profile", name], f"--profile {name!r}", "['ci', 'default']")
 
 
 PROFILE_BAD = {
@@ -214,14 +239,19 @@ def test_bad_profile_file_is_named_before_any_step(rep, capsys, case):
     _one_line(rep, capsys, ["--profile", "ci"], f"params/ci/{num}.yaml", *needles)
 
 
-@pytest.mark.parametrize("key", ["train.ckpt_out", "task.model", "task.model.target", "train.lr"])
-def test_profile_mapping_lacking_a_key_is_named(rep, capsys, key):
-    pfile = rep.root / "params" / "ci" / "03.yaml"
-    prof = yaml.safe_load(pfile.read_text())
-    head, *path = key.split(".")
-    node = prof[head]
-    for p in path[:-1]:
-        node = node[p]
-    del node[path[-1]]
-    pfile.write_text(yaml.safe_dump(prof))
-    _one_line(rep, capsys, ["--profile", "ci"], "params/ci/03.yaml", f"['{key}']", "give every key")
+@pytest.mark.parametrize(
+    "text, needles",
+    [
+        ("extends: nope\n", ["params/ci/profile.yaml: extends 'nope'", "no folder params/nope"]),
+        ("extends: ci\n", ["a cycle: ci -> ci"]),
+        ("extend: default\n", ["unknown key(s) ['extend']"]),
+    ],
+)
+def test_bad_extends_is_named_before_any_step(rep, capsys, text, needles):
+    (rep.root / "params" / "ci" / "profile.yaml").write_text(text)
+    _one_line(rep, capsys, ["--profile", "ci"], *needles)
+
+
+def test_a_bad_file_of_the_profile_extended_is_named(rep, capsys):
+    (rep.root / "params" / "default" / "05.yaml").write_text("strid: 2\n")
+    _one_line(rep, capsys, ["--profile", "ci"], "params/default/05.yaml", "unknown parameter 'strid'")

@@ -1,4 +1,5 @@
-# ci: tiny and fast (CI and tests). Rendered data, small images, few frames.
+# ci: what differs from params/default/01.yaml (sizes, the ci rendering and checkpoints);
+# `python -m epidiff.params show ci 01` prints every parameter.
 out_dir: outputs/ci/01_data_prep
 root: outputs/ci/data
 render_height: 160

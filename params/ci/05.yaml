@@ -1,3 +1,5 @@
+# ci: what differs from params/default/05.yaml (sizes, the ci rendering and checkpoints);
+# `python -m epidiff.params show ci 05` prints every parameter.
 out_dir: outputs/ci/05_eval_kitti
 kitti_root: outputs/ci/data/kitti
 n_frames: 7

@@ -1,3 +1,5 @@
+# ci: what differs from params/default/07.yaml (sizes, the ci rendering and checkpoints);
+# `python -m epidiff.params show ci 07` prints every parameter.
 out_dir: outputs/ci/07_figures
 profile: ci
 outputs_root: outputs/ci

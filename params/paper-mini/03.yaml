@@ -1,45 +1,19 @@
-# paper-mini: params/paper/03.yaml on the real excerpts (sizes, roots, device changed).
+# paper-mini: what differs from params/paper/03.yaml (sizes, roots, device);
+# `python -m epidiff.params show paper-mini 03` prints every parameter.
 out_dir: outputs/paper-mini/03_train_ddpm
 device: cpu
 train:
   epochs: 1
   batch_size: 4
-  lr: 0.0005
-  lr_schedule: cosine
   ckpt_out: outputs/paper-mini/03_train_ddpm/ddpm.pt
-  resume: false
   max_steps_per_epoch: 2
 task:
-  data: kitti
   root: ../shared/data/kitti_odometry_mini
-  matcher: Sparse Epi Matcher
   matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
-  frames: "0:31"
-  max_baseline: 3
+  frames: 0:31
   max_pairs: 8
-  max_corr: 512
   match_cache: outputs/paper-mini/cache/matches
-  sigma_px: 1.0
-  # no shift of the positions (the paper describes none; its extra perturbation is sigma_px)
-  pos_shift: 0.0
-  model:
-    num_steps: 50
-    ddim_steps: 10
-    d_model: 128
-    n_layers: 4
-    w1: 0.1
-    w2: 1.0
-    w3: 1.0
-    # the paper's DDPM (docs/DEVIATIONS.md): both projections of Sec. III-E, a chain ending at
-    # N(0, I), no consensus features, the plain Sampson L_samp
-    target: paper
-    prior: zero
-    geo_features: false
-    samp_robust: none
-    consensus_model: E
-    consensus_polish_evals: 0
 eval_root: ../shared/data/kitti_odometry_mini
-eval_seq: "06"
+eval_seq: '06'
 eval_first_frame: 31
 eval_pairs: 2
-other_matchers: ""  # the refiner on other matchers' matches is our extra, not the paper's: none here

@@ -1,10 +1,9 @@
-# paper-mini: params/paper/05.yaml on the real excerpts (sizes, roots, device changed).
+# paper-mini: what differs from params/paper/05.yaml (sizes, roots, device);
+# `python -m epidiff.params show paper-mini 05` prints every parameter.
 out_dir: outputs/paper-mini/05_eval_kitti
 kitti_root: ../shared/data/kitti_odometry_mini
-seq: "06"
+seq: '06'
 n_frames: 4
-scale: stereo
-methods: all
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
 ddpm_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
 graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph.pt

@@ -1,12 +1,8 @@
-# paper-mini: params/paper/06.yaml on the real excerpts (sizes, roots, device changed).
+# paper-mini: what differs from params/paper/06.yaml (sizes, roots, device);
+# `python -m epidiff.params show paper-mini 06` prints every parameter.
 out_dir: outputs/paper-mini/06_eval_tartanair
 tartanair_root: ../shared/data/tartanair_mini/P000
-env: neighborhood
-difficulty: Easy
-traj: P000
 n_frames: 5
-scale: stereo
-methods: all
 matcher_ckpt: outputs/paper-mini/02_train_matcher/matcher.pt
 ddpm_ckpt: outputs/paper-mini/03_train_ddpm/ddpm.pt
 graph_ckpt: outputs/paper-mini/04_train_graph_svd/graph_tartanair.pt

@@ -1,4 +1,5 @@
-# paper-mini: params/paper/07.yaml on the real excerpts (sizes, roots, device changed).
+# paper-mini: what differs from params/paper/07.yaml (sizes, roots, device);
+# `python -m epidiff.params show paper-mini 07` prints every parameter.
 out_dir: outputs/paper-mini/07_figures
 profile: paper-mini
 outputs_root: outputs/paper-mini

@@ -2,14 +2,16 @@
 
 :func:`from_dict` builds a configuration dataclass and refuses an unknown key. A notebook's
 parameters are the names its one cell tagged ``parameters`` assigns: :func:`check_parameters`
-refuses any other name (papermill only warns) and a ``train`` / ``task`` mapping that lacks a
-key of the cell's, in a profile file (``scripts/reproduce.py``) or, through
-:func:`check_notebook_parameters`, in a running notebook.
+refuses any other name (papermill only warns), in a profile file (``scripts/reproduce.py``) or,
+through :func:`check_notebook_parameters`, in a running notebook, which also merges a partial
+``train`` / ``task`` mapping, or one key of them given by name, into the cell's
+(:func:`merge_parameters`).
 """
 
 from __future__ import annotations
 
 import ast
+import copy
 import dataclasses
 import difflib
 import json
@@ -61,8 +63,8 @@ def config_or_default(cfg: Any, cls: type[C], owner: str) -> C:
 
 
 # ----------------------------------------------------------------------------- notebook parameters
-#: Parameters of notebooks 02-04 that are mappings papermill assigns whole: every key of the
-#: parameter cell's mapping (and of the mappings nested in it) must be given.
+#: Parameters of notebooks 02-04 that are mappings: papermill assigns them whole, the notebook
+#: merges what it was given into the parameter cell's mapping key by key (:func:`merge_parameters`).
 WHOLE_MAPPINGS = ("train", "task")
 
 #: Names IPython puts in a kernel's namespace that hold plain data.
@@ -172,28 +174,36 @@ def declared_parameters(notebook: str | os.PathLike[str]) -> dict[str, Any]:
     return out
 
 
-def _missing_keys(given: Any, declared: Any, prefix: str) -> list[str]:
-    """Dotted keys of the mapping ``declared`` (and of the mappings nested in it) that ``given`` lacks."""
-    if not isinstance(given, Mapping) or not isinstance(declared, Mapping):
-        return []
-    out = []
-    for k, v in declared.items():
-        if k not in given:
-            out.append(f"{prefix}.{k}")
-        else:
-            out += _missing_keys(given[k], v, f"{prefix}.{k}")
+def _nested_paths(declared: Mapping[str, Any]) -> dict[str, list[str]]:
+    """Every key inside the ``train`` / ``task`` mappings (at any depth): name -> its dotted paths."""
+    out: dict[str, list[str]] = {}
+
+    def walk(node: Mapping[str, Any], prefix: str) -> None:
+        for k, v in node.items():
+            out.setdefault(str(k), []).append(f"{prefix}.{k}")
+            if isinstance(v, Mapping):
+                walk(v, f"{prefix}.{k}")
+
+    for key in WHOLE_MAPPINGS:
+        if isinstance(declared.get(key), Mapping):
+            walk(declared[key], key)
     return out
 
 
-def _lookup(mapping: Mapping[str, Any], dotted: str) -> Any:
-    node: Any = mapping
-    for part in dotted.split(".")[1:]:
-        node = node[part]
-    return node
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` merged in: mappings key by key at any depth, other values replaced."""
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else copy.deepcopy(v)
+    return out
 
 
 def check_parameters(given: Mapping[str, Any], notebook: str | os.PathLike[str], source: str) -> None:
-    """Refuse a parameter ``notebook`` does not declare, and a ``train`` / ``task`` mapping lacking a key.
+    """Refuse a parameter ``notebook`` does not declare.
+
+    A name that is not a parameter but a key inside the ``train`` / ``task`` mapping of the
+    parameters cell (``-p ddim_steps 5``, ``task.model.ddim_steps`` of notebook 03) is accepted
+    when it is there once; :func:`merge_parameters` puts it in place.
 
     Args:
         given: the parameters passed (a profile file's mapping, or what papermill injected).
@@ -202,12 +212,13 @@ def check_parameters(given: Mapping[str, Any], notebook: str | os.PathLike[str],
 
     Raises:
         ConfigError: ``"<source>: unknown parameter 'strid' (did you mean 'stride'?); the
-            parameters of 05_eval_kitti: [...]"``, or ``"<source>: train lacks the key(s)
-            ['train.lr'] ..."`` with the parameter cell's value of each missing key.
+            parameters of 05_eval_kitti: [...]"``, or ``"<source>: 'lr' is a key of several
+            mappings (...): pass the mapping"``.
     """
     declared = declared_parameters(notebook)
     name = notebook_file(notebook).stem
-    unknown = [k for k in given if k not in declared]
+    nested = _nested_paths(declared)
+    unknown = [k for k in given if k not in declared and k not in nested]
     if unknown:
         hints = []
         for k in unknown:
@@ -217,16 +228,37 @@ def check_parameters(given: Mapping[str, Any], notebook: str | os.PathLike[str],
             f"{source}: unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}; "
             f"the parameters of {name}: {list(declared)}"
         )
-    for key in WHOLE_MAPPINGS:
-        if key not in given or not isinstance(declared.get(key), Mapping):
-            continue
-        missing = _missing_keys(given[key], declared[key], key)
-        if missing:
-            values = ", ".join(f"{m} = {_lookup(declared[key], m)!r}" for m in missing)
+    for k in given:
+        if k not in declared and len(nested[k]) > 1:
             raise ConfigError(
-                f"{source}: {key} lacks the key(s) {missing} of the parameter cell of {name} "
-                f"(there: {values}); papermill assigns a mapping whole: give every key"
+                f"{source}: {k!r} is a key of several mappings of {name} ({', '.join(nested[k])}): pass the "
+                f"mapping, e.g. -y '{nested[k][0].split('.')[0]}: {{...}}'"
             )
+
+
+def merge_parameters(given: Mapping[str, Any], notebook: str | os.PathLike[str]) -> dict[str, Any]:
+    """The parameters a run gets: the parameters cell with ``given`` merged in.
+
+    A ``train`` / ``task`` mapping is merged key by key (at any depth) into the cell's, so a
+    partial mapping (``-f partial.yaml``, a profile that extends another) keeps every other key's
+    value; a key of those mappings given by its own name (``ddim_steps``) is put at its place;
+    anything else replaces the cell's value. Call :func:`check_parameters` first.
+    """
+    declared = declared_parameters(notebook)
+    nested = _nested_paths(declared)
+    out = dict(declared)
+    for k, v in given.items():
+        if k in declared:
+            whole = k in WHOLE_MAPPINGS and isinstance(v, Mapping) and isinstance(declared[k], Mapping)
+            out[k] = _merge(out[k], v) if whole else v
+    for k, v in given.items():  # then a key by name, over its mapping's value
+        if k not in declared and k in nested:
+            head, *path = nested[k][0].split(".")
+            update: Any = v
+            for part in reversed(path):
+                update = {part: update}
+            out[head] = _merge(out[head], update)
+    return out
 
 
 def _injected_names(history: Sequence[Any], parameters_cell: str) -> list[str]:
@@ -239,8 +271,9 @@ def _injected_names(history: Sequence[Any], parameters_cell: str) -> list[str]:
     return out
 
 
-def check_notebook_parameters(namespace: Mapping[str, Any], notebook: str | os.PathLike[str]) -> None:
-    """Refuse, in a running notebook, a parameter its ``parameters`` cell does not declare.
+def check_notebook_parameters(namespace: dict[str, Any], notebook: str | os.PathLike[str]) -> None:
+    """Refuse, in a running notebook, a parameter its ``parameters`` cell does not declare, and
+    merge a partial ``train`` / ``task`` mapping (or a key of them given by name) into the cell's.
 
     papermill only warns about an unknown name (``-p strid 2``) and injects it anyway, in a cell
     after the parameters cell. Called first thing in the notebook with ``globals()``, this finds
@@ -249,8 +282,9 @@ def check_notebook_parameters(namespace: Mapping[str, Any], notebook: str | os.P
     boolean, None, list, dict) that the notebook neither declares nor binds anywhere counts as
     injected. Names papermill adds itself (``PAPERMILL_INPUT_PATH`` ...) and private or IPython
     names are not parameters. Then :func:`check_parameters` runs on what was injected plus the
-    declared names, so a ``train`` / ``task`` mapping lacking a key of the parameter cell is
-    refused too, before a bare ``KeyError``.
+    declared names, and ``namespace``'s ``train`` / ``task`` become :func:`merge_parameters`'
+    (papermill replaced the cell's mapping by the one given: the keys it lacks come back with
+    the cell's values).
 
     Args:
         namespace: the notebook's ``globals()``.
@@ -275,3 +309,7 @@ def check_notebook_parameters(namespace: Mapping[str, Any], notebook: str | os.P
     given = {k: namespace[k] for k in injected if k in namespace and not k.startswith("PAPERMILL_")}
     given.update({k: namespace[k] for k in declared if k in namespace})
     check_parameters(given, path, f"notebook {path.stem}")
+    merged = merge_parameters(given, path)
+    for key in WHOLE_MAPPINGS:  # partial mappings and nested keys merged into the cell's mappings
+        if key in merged and key in namespace:
+            namespace[key] = merged[key]

@@ -16,6 +16,13 @@ The same command runs under torchrun, on one node or several::
     torchrun --nnodes=2 --nproc_per_node=8 --rdzv_backend=c10d --rdzv_endpoint=HOST:29500 \\
         --rdzv_id=job1 -m epidiff.train toy --params p.yaml              # 2 nodes x 8 GPUs
 
+``--profile PROFILE`` (instead of ``--params``) trains a task with what its notebook gets under a
+parameter profile (:func:`epidiff.params.resolve`: ``matcher`` notebook 02, ``ddpm`` 03, ``graph``
+04), its ``seed`` and ``device`` included; run it from the repository root, where the profiles'
+relative paths point::
+
+    python -m epidiff.train ddpm --profile default --set ddim_steps=5
+
 Rank 0 prints a JSON summary (best/last checkpoint, best validation loss) on stdout. Exit
 status 2 on a bad argument or a configuration, data or checkpoint error (one line
 ``python -m epidiff.train: error: ...`` on stderr).
@@ -117,11 +124,31 @@ def apply_override(train_p: dict[str, Any], task_p: dict[str, Any], item: str) -
     node[parts[-1]] = parse_value(text, key.strip())
 
 
+#: The notebook whose ``train`` / ``task`` parameters a task takes under ``--profile``.
+PROFILE_NOTEBOOKS = {"matcher": "02", "ddpm": "03", "graph": "04"}
+
+
+def profile_params(profile: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(train, task)`` of task ``task`` as its notebook builds them under ``profile``: the
+    resolved mappings with the notebook's ``seed`` and ``device`` (``task`` also ``data_seed``)."""
+    from epidiff.params import resolve
+
+    if task not in PROFILE_NOTEBOOKS:
+        raise ConfigError(
+            f"--profile: task {task!r} has no notebook of its own; expected one of {sorted(PROFILE_NOTEBOOKS)}"
+        )
+    p = resolve(profile, PROFILE_NOTEBOOKS[task], defaults=True)
+    seed, device = int(p["seed"]), p["device"]
+    return {**p["train"], "seed": seed, "device": device}, {**p["task"], "device": device, "data_seed": seed}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     ap = ArgumentParser(prog="python -m epidiff.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="registered task name (matcher, ddpm, graph, toy, ...) or module:name")
-    ap.add_argument("--params", help="YAML file with 'train:' and 'task:' mappings")
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--params", help="YAML file with 'train:' and 'task:' mappings")
+    src.add_argument("--profile", help="a parameter profile: what the task's notebook gets under it")
     ap.add_argument(
         "--set",
         dest="overrides",
@@ -145,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for mod in args.imports:
             importlib.import_module(mod)
-        train_p, task_p = load_params(args.params)
+        train_p, task_p = profile_params(args.profile, args.task) if args.profile else load_params(args.params)
         for item in args.overrides:
             apply_override(train_p, task_p, item)
         cfg = from_dict(TrainConfig, train_p)

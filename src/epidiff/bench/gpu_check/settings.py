@@ -3,9 +3,9 @@
 The training notebooks 02-04 take two mappings beside their own keys (``out_dir``, ``device``,
 ``seed``, ``eval_*``, ...): ``train`` (the :class:`~epidiff.train.TrainConfig` fields) and
 ``task`` (the task's parameters, with nested ``model`` / ``loss`` / ``roots`` where the task has
-them), the ``train:`` and ``task:`` of ``python -m epidiff.train <task> --params p.yaml``. A
-profile gives each mapping whole, so :func:`stage_settings` replaces the notebook's mapping by
-the profile's; :func:`setting` reads one value by its dotted path (``"train.epochs"``).
+them), the ``train:`` and ``task:`` of ``python -m epidiff.train <task> --params p.yaml``.
+:func:`stage_settings` gives what a notebook gets under a profile (:func:`epidiff.params.resolve`);
+:func:`setting` reads one value by its dotted path (``"train.epochs"``).
 """
 
 from __future__ import annotations
@@ -51,17 +51,11 @@ def notebook_parameters(number: str) -> dict[str, Any]:
 
 
 def stage_settings(number: str, profile: str = "paper") -> dict[str, Any]:
-    """Notebook ``number``'s parameters under ``params/<profile>/<number>.yaml`` (profile wins).
+    """Notebook ``number``'s parameters under ``profile`` (:func:`epidiff.params.resolve`: the
+    profile chain merged into the parameters cell, as the notebook merges it)."""
+    from ...params import resolve
 
-    A key the profile gives replaces the notebook's whole, as papermill assigns it: a profile's
-    ``train`` or ``task`` mapping is the stage's whole mapping.
-    """
-    import yaml
-
-    from ...paths import repo_root
-
-    prof = yaml.safe_load((repo_root() / "params" / profile / f"{number}.yaml").read_text()) or {}
-    return {**notebook_parameters(number), **prof}
+    return resolve(profile, number, defaults=True)
 
 
 def setting(s: dict[str, Any], path: str) -> Any:

@@ -1,0 +1,2 @@
+# ci extends default: each of its files holds what differs.
+extends: default

@@ -1,0 +1,2 @@
+# paper-mini extends paper: each of its files holds what differs.
+extends: paper
