@@ -24,7 +24,6 @@ from typing import Any
 
 from ..errors import DatasetError
 from ..paths import repo_root
-from ..timing import stage_table
 
 __all__ = [
     "results_block",
@@ -97,14 +96,26 @@ def _machine(res: dict[str, Any]) -> str:
 
 
 def stages_block(res: dict[str, Any]) -> str:
-    """The per-stage milliseconds per pair of one ``python -m epidiff.bench`` run, per data set."""
+    """The per-stage milliseconds per pair of one ``python -m epidiff.bench`` run: one table, a
+    row per data set and pipeline row (the run's ``BENCH.md`` has a table per data set)."""
+    from ..timing import SECTIONS
+
     m = res["machine"]
+    sets = res["datasets"]
+    rows = [(label, name, r) for label, d in sets.items() for name, r in d["rows"].items()]
+    stages = [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for _, _, r in rows)]
+    head = ["data", "row", "ms / pair", "speed vs SIFT + MAGSAC++", *stages]
     lines = [
         f"Run: `{res['command']}` on {m['cpu']['model']} ({m['threads']} threads, torch {m['torch']}), "
-        f"checkpoints of `{res['checkpoints']}`, {res['pairs']} consecutive pairs per row."
+        f"checkpoints of `{res['checkpoints']}`, {res['pairs']} consecutive pairs per row; ms per pair:",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
     ]
-    for label, d in res["datasets"].items():
-        lines += ["", *stage_table(label, d["rows"])]
+    for label, name, r in rows:
+        ratio = r.get("ratio_to_baseline")
+        cells = [label, name, f"{r['ms_per_pair']:.0f}", "-" if ratio is None else f"{ratio:.2f}x"]
+        lines.append("| " + " | ".join(cells + [f"{r['stages_ms'][s]:.0f}" for s in stages]) + " |")
     p = res["profile"]
     lines += ["", f"Slowest stage of the full pipeline ({p['data']}): {p['slowest_stage']}."]
     return "\n".join(lines) + "\n"
