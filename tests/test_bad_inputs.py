@@ -410,7 +410,20 @@ def test_wrong_kind_checkpoint_names_parameter_path_and_content(checkpoints, par
 def test_right_kind_checkpoint_loads(checkpoints):
     from epidiff.eval.parts import Parts, PartsConfig
 
-    assert Parts(PartsConfig(ddpm_ckpt=str(checkpoints["ddpm"]))).refiner("DDPM") is not None
+    ref = Parts(PartsConfig(ddpm_ckpt=str(checkpoints["ddpm"]))).refiner("DDPM")
+    assert ref.steps is None and ref.n_samples == ref.model.cfg.refine_samples  # the checkpoint's
+    # the sampling of notebooks 05 / 06 (ddim_steps, refine_samples) reaches the refiner
+    ref = Parts(PartsConfig(ddpm_ckpt=str(checkpoints["ddpm"]), ddim_steps=3, refine_samples=1)).refiner("DDPM")
+    assert ref.steps == 3 and ref.n_samples == 1
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, True, "3"])
+@pytest.mark.parametrize("name", ["ddim_steps", "refine_samples"])
+def test_ddpm_sampling_parameters_are_checked(name, bad):
+    from epidiff.eval.parts import PartsConfig
+
+    with pytest.raises(ConfigError, match=f"^{name}: expected null"):
+        PartsConfig(**{name: bad})
 
 
 # ----------------------------------------------------------------------------- command lines

@@ -29,9 +29,11 @@ LEARNED = {
 
 @dataclass(frozen=True)
 class PartsConfig:
-    """Checkpoint paths (the notebook parameters of the same names), the device and the refiner
+    """Checkpoint paths (the notebook parameters of the same names), the device, the refiner
     guard (``refiner_guard``: :mod:`epidiff.refiners.guard`, the largest ratio of MSAC costs at
-    which a pair keeps its refined matches; None: every refiner output is used, as the paper)."""
+    which a pair keeps its refined matches; None: every refiner output is used, as the paper)
+    and the DDPM refiner's sampling (``ddim_steps``, ``refine_samples``: None, the checkpoint's
+    ``DDPMConfig`` values; sampling needs no retraining)."""
 
     matcher_ckpt: str | None = None
     ddpm_ckpt: str | None = None
@@ -40,9 +42,15 @@ class PartsConfig:
     dfm_ckpt: str | None = None
     device: str = "cpu"
     refiner_guard: float | None = None
+    ddim_steps: int | None = None
+    refine_samples: int | None = None
 
     def __post_init__(self) -> None:
         check_guard(self.refiner_guard)
+        for name in ("ddim_steps", "refine_samples"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"{name}: expected null (the DDPM checkpoint's) or an integer >= 1, got {v!r}")
 
     def checkpoint(self, part: str) -> Path:
         """The checkpoint of a learned part; ConfigError naming the notebook when it is missing."""
@@ -125,8 +133,9 @@ class Parts:
         if name not in REFINERS:
             raise ConfigError(f"methods: unknown refiner {name!r}; known: {sorted(REFINERS)}")
         if name in LEARNED:
+            sampling = {"steps": self.cfg.ddim_steps, "n_samples": self.cfg.refine_samples} if name == "DDPM" else {}
             refiner = _from_checkpoint(
-                name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device
+                name, REFINERS[name], checkpoint=str(self.cfg.checkpoint(name)), device=self.cfg.device, **sampling
             )
         else:
             refiner = REFINERS[name](device=self.cfg.device)

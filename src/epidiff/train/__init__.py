@@ -9,20 +9,11 @@ minimal example. Command line: ``python -m epidiff.train TASK --params file.yaml
 
 from .checkpoint import last_path_for, load_checkpoint, load_model_from_checkpoint, save_checkpoint
 from .distributed import DistInfo, dist_info_from_env, resolve_device
-from .trainer import (
-    Task,
-    TaskBase,
-    TrainConfig,
-    TrainResult,
-    epoch_lr,
-    history_without_timing,
-    make_task,
-    register_task,
-    registered_tasks,
-    seed_everything,
-    to_device,
-    train,
-)
+from ..seeding import seed_everything
+from .batches import to_device
+from .config import TrainConfig, TrainResult, epoch_lr, history_without_timing
+from .loop import train
+from .task_registry import Task, TaskBase, make_task, register_task, registered_tasks
 from . import toy  # noqa: E402,F401  (registers the "toy" task)
 
 __all__ = [

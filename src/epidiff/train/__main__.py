@@ -46,7 +46,9 @@ from epidiff.config import from_dict
 from epidiff.errors import ConfigError, EpidiffError
 
 from .distributed import dist_info_from_env
-from .trainer import TrainConfig, make_task, train
+from .config import TrainConfig
+from .loop import train
+from .task_registry import make_task
 
 _TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 

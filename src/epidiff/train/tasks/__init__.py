@@ -1,5 +1,5 @@
 """Training tasks of the three stages; importing this package registers them with
-:func:`epidiff.train.trainer.register_task`.
+:func:`epidiff.train.task_registry.register_task`.
 
 - ``"matcher"``: Stage 1, the Sparse Epi Matcher (:mod:`epidiff.train.tasks.matcher_task`).
 """

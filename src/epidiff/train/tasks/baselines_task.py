@@ -32,7 +32,7 @@ from epidiff.geometry.epipolar import essential_from_Rt
 from epidiff.models.dfm import DeepFundamentalMatrix, DFMConfig
 from epidiff.models.dsac import DSAC, DSACConfig
 
-from ..trainer import register_task
+from ..task_registry import register_task
 from .corruption import corrupt, item_rng
 from .matched_pairs import MatchedPairsConfig, build_matched_pairs
 from .pair_task import MatchedPairsTask

@@ -39,7 +39,7 @@ from epidiff.models.ddpm import (
     pair_condition,
 )
 
-from ..trainer import register_task
+from ..task_registry import register_task
 from .corruption import add_noise, item_rng
 from .matched_pairs import MatchedPairsConfig, build_matched_pairs
 from .pair_task import MatchedPairsTask, length_mask, pad_stack

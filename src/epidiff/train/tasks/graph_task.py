@@ -43,7 +43,7 @@ from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essent
 from epidiff.models.graph_batch import pad_masks, sample_graph_masks
 from epidiff.models.graph_svd import GraphDiffSVD, GraphSVDConfig, graph_svd_losses
 
-from ..trainer import register_task
+from ..task_registry import register_task
 from . import corruption
 from .corruption import item_rng
 from .matched_pairs import MatchedPairsConfig, build_matched_pairs, depth_sequences

@@ -45,7 +45,7 @@ from epidiff.errors import ConfigError, DatasetError
 from epidiff.paths import resolve
 
 from ..pair_data import PairDataset, RootSpec, load_roots, split_pairs, subsample_pairs
-from ..trainer import TaskBase, register_task
+from ..task_registry import TaskBase, register_task
 
 __all__ = ["MatcherTaskConfig", "MatcherTask", "make_matcher_task"]
 
@@ -150,7 +150,7 @@ class MatcherTaskConfig:
 
 
 class MatcherTask(TaskBase):
-    """The ``"matcher"`` :class:`~epidiff.train.trainer.Task` (module docstring).
+    """The ``"matcher"`` :class:`~epidiff.train.task_registry.Task` (module docstring).
 
     Args:
         params: :class:`MatcherTaskConfig` fields.

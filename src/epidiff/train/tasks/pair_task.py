@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 from epidiff.config import from_dict, to_dict
 from epidiff.models.registry import build_network
 
-from ..trainer import TaskBase
+from ..task_registry import TaskBase
 from .matched_pairs import MatchedPairsConfig, matches_sha256, split_records
 
 __all__ = ["MatchedPairsTask", "pad_stack", "length_mask"]
