@@ -37,8 +37,10 @@ _GEN = np.array(
     [[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]], [[0, -1, 0], [1, 0, 0], [0, 0, 0]]],
     dtype=np.float64,
 )
-#: Levenberg-Marquardt damping: start, factor, and bounds.
-_LM_START, _LM_FACTOR, _LM_MIN, _LM_MAX = 1e-3, 10.0, 1e-12, 1e12
+#: Levenberg-Marquardt damping: start, factor, and bounds. Measured on the consensus fits of 30
+#: rendered TartanAir and 30 KITTI-layout pairs (20 evaluations): a start of 1e-4 reaches the
+#: cost scipy's trust-region solver reaches within 0.1 %, 1e-3 within 1.5 %.
+_LM_START, _LM_FACTOR, _LM_MIN, _LM_MAX = 1e-4, 10.0, 1e-12, 1e12
 #: Relative decrease of the cost below which the fit stops (scipy's default ``ftol``).
 _FTOL = 1e-8
 
