@@ -241,8 +241,9 @@ def plot(res: dict[str, Any], path: Path) -> None:
         ax.set_xlabel("ms per pair")
         ax.set_title(label)
         ax.invert_yaxis()
-    axes[0][-1].legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(stages), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))  # the legend below the bars
     save_figure(fig, path)
 
 
