@@ -255,3 +255,17 @@ def test_bad_extends_is_named_before_any_step(rep, capsys, text, needles):
 def test_a_bad_file_of_the_profile_extended_is_named(rep, capsys):
     (rep.root / "params" / "default" / "05.yaml").write_text("strid: 2\n")
     _one_line(rep, capsys, ["--profile", "ci"], "params/default/05.yaml", "unknown parameter 'strid'")
+
+
+def test_a_key_of_several_mappings_by_name_is_refused(tmp_path):
+    import nbformat
+
+    nb = nbformat.v4.new_notebook()
+    params = nbformat.v4.new_code_cell('# Parameters\nseed = 0\ntrain = {"lr": 0.1}\ntask = {"model": {"lr": 0.2}}\n')
+    params.metadata["tags"] = ["parameters"]
+    nb.cells = [params]
+    path = tmp_path / "nb.ipynb"
+    nbformat.write(nb, path)
+    with pytest.raises(ConfigError, match=r"'lr' is a key of several mappings of nb \(train.lr, task.model.lr\)"):
+        check_parameters({"lr": 0.3}, path, "papermill")
+    assert merge_parameters({"train": {"lr": 0.3}}, path)["task"] == {"model": {"lr": 0.2}}
