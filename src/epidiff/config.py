@@ -190,11 +190,13 @@ def _nested_paths(declared: Mapping[str, Any]) -> dict[str, list[str]]:
     return out
 
 
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """``base`` with ``over`` merged in: mappings key by key at any depth, other values replaced."""
+def merge_mappings(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` merged in: mappings key by key at any depth, other values (a list
+    too) replaced whole; neither argument is changed."""
     out = copy.deepcopy(dict(base))
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else copy.deepcopy(v)
+        both = isinstance(v, Mapping) and isinstance(out.get(k), Mapping)
+        out[k] = merge_mappings(out[k], v) if both else copy.deepcopy(v)
     return out
 
 
@@ -250,14 +252,14 @@ def merge_parameters(given: Mapping[str, Any], notebook: str | os.PathLike[str])
     for k, v in given.items():
         if k in declared:
             whole = k in WHOLE_MAPPINGS and isinstance(v, Mapping) and isinstance(declared[k], Mapping)
-            out[k] = _merge(out[k], v) if whole else v
+            out[k] = merge_mappings(out[k], v) if whole else v
     for k, v in given.items():  # then a key by name, over its mapping's value
         if k not in declared and k in nested:
             head, *path = nested[k][0].split(".")
             update: Any = v
             for part in reversed(path):
                 update = {part: update}
-            out[head] = _merge(out[head], update)
+            out[head] = merge_mappings(out[head], update)
     return out
 
 

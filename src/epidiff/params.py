@@ -14,17 +14,15 @@ is ``paper`` with its sizes, roots and device, and ``ci`` is ``default`` with it
 
 from __future__ import annotations
 
-import copy
 import re
 import sys
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from .cli import ArgumentParser, reports_errors
-from .config import declared_parameters
+from .config import declared_parameters, merge_mappings
 from .errors import ConfigError
 from .paths import repo_root
 
@@ -133,15 +131,9 @@ def chain(name: str, root: Path | None = None) -> list[str]:
         out.append(parent)
 
 
-def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """``base`` with ``over`` merged in: mappings key by key at any depth, other values replaced."""
-    out = copy.deepcopy(dict(base))
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+#: ``base`` with ``over`` merged in (:func:`epidiff.config.merge_mappings`): how a profile's file
+#: merges over its parent's.
+merge = merge_mappings
 
 
 def notebook_path(nb: str, root: Path | None = None) -> Path:
