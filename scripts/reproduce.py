@@ -43,7 +43,7 @@ from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.config import check_parameters, declared_parameters
 from epidiff.errors import ConfigError
 from epidiff.io.atomic import atomic_write
-from epidiff.params import chain, load_file, profiles, resolve
+from epidiff.params import chain, load_file, merge, profiles
 from epidiff.params import profile_dir as _profile_dir
 
 PROG = "scripts/reproduce.py"
@@ -230,20 +230,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="rerun steps even if unchanged")
     args = ap.parse_args(argv)
 
-    profile_dir(args.profile, ROOT)  # a bad name or parent stops here, before any step
+    extended = chain(args.profile, ROOT)  # a bad name or parent stops here, before any step
     all_notebooks = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     notebooks = all_notebooks
     if args.only:
         notebooks = [nb for nb in notebooks if nb.name[:2] in set(args.only)]
     profile = {}
     for nb in notebooks:  # every file of the profile and of those it extends checked before any step runs
-        for prof in chain(args.profile, ROOT):
+        # what the profile chain sets, as epidiff.params.resolve merges it (the notebook merges
+        # that into its parameters cell): each file over its parent's
+        profile[nb] = {}
+        for prof in reversed(extended):
             pfile = ROOT / "params" / prof / f"{nb.name[:2]}.yaml"
             own = load_params(pfile, ROOT)
             if own:
                 check_parameters(own, nb, str(pfile.relative_to(ROOT)))
-        # what the profile chain sets (the notebook merges it into its parameters cell)
-        profile[nb] = resolve(args.profile, nb.name[:2], ROOT)
+            profile[nb] = merge(profile[nb], own)
     out = ROOT / "outputs" / args.profile / "executed"
     return run_steps(notebooks, profile, out, args.force, f"params/{args.profile}", all_notebooks)
 
