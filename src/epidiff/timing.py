@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-__all__ = ["SECTIONS", "Section", "recording", "section", "stage_table", "timed"]
+__all__ = ["SECTIONS", "Section", "recording", "section", "stage_table", "stages_spent", "timed"]
 
 _F = TypeVar("_F", bound=Callable)
 
@@ -86,10 +86,17 @@ def recording() -> Iterator[dict[str, Section]]:
         _active = outer
 
 
+def stages_spent(rows: Iterable[dict[str, Any]]) -> list[str]:
+    """The stages (:data:`SECTIONS` and ``other``, in that order) that any of the benchmark's
+    ``rows`` spends time in (0.05 ms a pair or more, what a table rounds to a visible figure)."""
+    rows = list(rows)
+    return [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for r in rows)]
+
+
 def stage_table(label: str, rows: dict[str, Any]) -> list[str]:
     """Markdown lines of one data set of ``python -m epidiff.bench``: a row per pipeline row, a
-    column per stage that any row spends time in (ms / pair, :data:`SECTIONS` and ``other``)."""
-    stages = [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for r in rows.values())]
+    column per stage that any row spends time in (ms / pair, :func:`stages_spent`)."""
+    stages = stages_spent(rows.values())
     head = ["row", "ms / pair", "pairs / s", "speed vs SIFT + MAGSAC++", *stages]
     lines = [f"**{label}** (ms per pair)", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():

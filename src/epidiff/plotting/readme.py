@@ -98,12 +98,12 @@ def _machine(res: dict[str, Any]) -> str:
 def stages_block(res: dict[str, Any]) -> str:
     """The per-stage milliseconds per pair of one ``python -m epidiff.bench`` run: one table, a
     row per data set and pipeline row (the run's ``BENCH.md`` has a table per data set)."""
-    from ..timing import SECTIONS
+    from ..timing import stages_spent
 
     m = res["machine"]
     sets = res["datasets"]
     rows = [(label, name, r) for label, d in sets.items() for name, r in d["rows"].items()]
-    stages = [s for s in (*SECTIONS, "other") if any(r["stages_ms"].get(s, 0.0) >= 0.05 for _, _, r in rows)]
+    stages = stages_spent(r for _, _, r in rows)
     head = ["data", "row", "ms / pair", "speed vs SIFT + MAGSAC++", *stages]
     lines = [
         f"Run: `{res['command']}` on {m['cpu']['model']} ({m['threads']} threads, torch {m['torch']}), "
