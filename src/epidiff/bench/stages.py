@@ -168,7 +168,8 @@ def _datasets(out: Path, pairs: int, kitti_root: Path | None, seq_id: str, first
 
 
 def run(out: Path, outputs: Path, pairs: int, threads: int, kitti_root: Path | None, seq_id: str, first: int) -> dict:
-    """The benchmark (module docstring); returns what ``bench.json`` holds."""
+    """The benchmark (module docstring); returns what ``bench.json`` holds but the command and
+    the checkpoints' folder as given, which :func:`main` adds."""
     import cv2
     import torch
 
@@ -185,7 +186,6 @@ def run(out: Path, outputs: Path, pairs: int, threads: int, kitti_root: Path | N
             "torch": torch.__version__,
             "python": platform.python_version(),
         },
-        "checkpoints": str(outputs),
         "pairs": pairs,
         "datasets": {},
     }
