@@ -27,13 +27,17 @@ def _check_dataset(dataset: str) -> None:
         raise ConfigError(f"dataset: expected one of {DATASETS}, got {dataset!r}")
 
 
-def _render_job(job: tuple) -> str:
-    """One sequence of :func:`render_default_dataset` in a worker process (one thread)."""
+def _one_thread() -> None:
+    """Initializer of a render worker process: OpenCV on one thread (the workers fill the cores)."""
     import cv2
 
+    cv2.setNumThreads(1)
+
+
+def _render_job(job: tuple) -> str:
+    """One sequence of :func:`render_default_dataset` (in a worker process, or in this one)."""
     from .render import render_kitti_layout, render_tartanair_layout
 
-    cv2.setNumThreads(1)
     kind, root, cfg, args = job
     if kind == "kitti":
         render_kitti_layout(root, seqs=args, cfg=cfg, progress=False)
@@ -85,7 +89,7 @@ def render_default_dataset(
             bar.set_postfix_str(_render_job(job))
             bar.update()
     else:  # spawned, not forked: the parent may hold torch / OpenMP threads
-        with ProcessPoolExecutor(n, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(n, mp_context=get_context("spawn"), initializer=_one_thread) as pool:
             for done in pool.map(_render_job, jobs):
                 bar.set_postfix_str(done)
                 bar.update()
