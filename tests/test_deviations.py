@@ -106,8 +106,8 @@ def notebook_parameters(nb: str) -> dict:
 
 @cache
 def profile(name: str, nb: str) -> dict:
-    """What profile ``name`` sets for notebook ``nb``: its file merged over those it extends."""
-    return resolve(name, nb)
+    """The parameters profile ``name`` gives notebook ``nb``: its files merged over the cell."""
+    return resolve(name, nb, defaults=True)
 
 
 _MISSING = object()
@@ -123,23 +123,16 @@ def field_default(nb: str, parent: list[str], key: str):
     return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
 
 
-def value_at(name: str, nb: str, path: list[str], explicit: bool):
-    """What profile ``name`` gives parameter ``path`` of notebook ``nb``: its file's value, else
-    (``explicit`` False) the notebook's default for a whole parameter it leaves out, or the
-    configuration field's default for a key of a mapping it gives without that key."""
-    values = profile(name, nb)
-    top = path[0]
-    assert top in notebook_parameters(nb), f"{nb}:{'.'.join(path)}: notebook {nb} has no parameter {top!r}"
-    if top in values:
-        node = values[top]
-    elif explicit:
-        return _MISSING
-    else:
-        node = notebook_parameters(nb)[top]
+def value_at(name: str, nb: str, path: list[str]):
+    """What profile ``name`` gives parameter ``path`` of notebook ``nb``: the profile chain merged
+    over the notebook's parameters cell, and for a key of a mapping that neither gives, the
+    default of the configuration field it sets."""
+    assert path[0] in notebook_parameters(nb), f"{nb}:{'.'.join(path)}: notebook {nb} has no parameter {path[0]!r}"
+    node = profile(name, nb)[path[0]]
     for k, key in enumerate(path[1:], 1):
         assert isinstance(node, dict), f"{name}/{nb}.yaml: {'.'.join(path[:k])} is not a mapping"
         if key not in node:
-            return _MISSING if explicit else field_default(nb, path[:k], key)
+            return field_default(nb, path[:k], key)
         node = node[key]
     return node
 
@@ -194,8 +187,7 @@ def test_paper_profiles_set_the_paper_value(row):
     nb, path = _param(row)
     want = _value(row["paper value"])
     for name in PAPER_PROFILES:
-        got = value_at(name, nb, path, explicit=True)
-        assert got is not _MISSING, f"params/{name}/{nb}.yaml does not set {'.'.join(path)} (paper: {want!r})"
+        got = value_at(name, nb, path)
         if name == "paper-mini" and _code(row["parameter"]) in MINI_SIZES:
             continue  # a size of the excerpt (MINI_SIZES)
         assert _same(got, want), f"params/{name}/{nb}.yaml: {'.'.join(path)} = {got!r}, the paper's is {want!r}"
@@ -205,7 +197,7 @@ def test_paper_profiles_set_the_paper_value(row):
 def test_default_profile_keeps_the_default_value(row):
     nb, path = _param(row)
     want = _value(row["default value"])
-    got = value_at("default", nb, path, explicit=False)
+    got = value_at("default", nb, path)
     assert _same(got, want), f"params/default/{nb}.yaml: {'.'.join(path)} = {got!r}, the table says {want!r}"
 
 
@@ -216,8 +208,7 @@ def test_profiles_build_every_model_configuration_the_table_names(name):
         if cls in (MatcherTaskConfig, DDPMTaskConfig, GraphTaskConfig):
             continue  # task configurations need their data; their model mappings are built here
         path = mapping.split(".")
-        values = profile(name, nb)
-        node = values.get(path[0], notebook_parameters(nb).get(path[0], _MISSING))
+        node = profile(name, nb).get(path[0], _MISSING)
         for key in path[1:]:
             node = node.get(key, {}) if isinstance(node, dict) else _MISSING
         if node is _MISSING:

@@ -89,8 +89,8 @@ def test_parameters_cell_and_common_contract(nb_path):
 @pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=lambda p: p.name)
 def test_params_files_name_only_defined_parameters(nb_path, profile):
     pfile = ROOT / "params" / profile / f"{nb_path.name[:2]}.yaml"
-    assert pfile.is_file(), f"{pfile} missing"
-    values = yaml.safe_load(pfile.read_text()) or {}
+    # a profile without a file for a notebook gives it its parent's (or the cell's) parameters
+    values = (yaml.safe_load(pfile.read_text()) if pfile.is_file() else None) or {}
     defaults = parameters_of(nb_path)
     unknown = set(values) - set(defaults)
     assert not unknown, f"{pfile}: names parameters the notebook does not define: {sorted(unknown)}"

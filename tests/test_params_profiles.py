@@ -11,7 +11,7 @@ import yaml
 
 from epidiff.config import declared_parameters
 from epidiff.errors import ConfigError
-from epidiff.params import chain, merge, notebook_path, profiles, resolve
+from epidiff.params import chain, merge, notebook_path, profiles, resolve, restated
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +31,7 @@ def test_merge_is_key_by_key_for_mappings_and_whole_otherwise():
 
 
 def test_a_child_file_states_only_what_differs_and_gets_the_rest_from_its_parent():
-    paper, mini = resolve("paper", "03"), resolve("paper-mini", "03")
+    paper, mini = resolve("paper", "03", defaults=True), resolve("paper-mini", "03", defaults=True)
     own = yaml.safe_load((ROOT / "params" / "paper-mini" / "03.yaml").read_text())
     assert "lr" not in own["train"] and mini["train"]["lr"] == paper["train"]["lr"]
     assert mini["train"]["epochs"] == own["train"]["epochs"] != paper["train"]["epochs"]
@@ -84,6 +84,31 @@ def test_bad_profiles_are_named(tmp_path, files, needle):
     with pytest.raises(ConfigError) as info:
         resolve("a", "05", root)
     assert needle in str(info.value)
+
+
+@pytest.mark.parametrize("name", profiles())
+def test_no_profile_file_restates_its_base(name):
+    """Every key a profile file sets differs from its parent's value, or the cell's (one place)."""
+    found = {f.name: restated(name, f.stem) for f in sorted((ROOT / "params" / name).glob("[0-9][0-9].yaml"))}
+    assert not {k: v for k, v in found.items() if v}, f"params/{name}: restates its base"
+
+
+def test_restated_names_what_a_file_repeats(tmp_path):
+    root = _tree(
+        tmp_path,
+        {
+            "a/05.yaml": "stride: 2\nseq: '05'\n",
+            "b/profile.yaml": "extends: a\n",
+            "b/05.yaml": "seq: '05'\nstride: 3\n",
+        },
+    )
+    cell_seq = declared_parameters(notebook_path("05"))["seq"]
+    (root / "params" / "c").mkdir()
+    (root / "params" / "c" / "05.yaml").write_text(f"seq: '{cell_seq}'\nstride: 4\n")
+    assert restated("a", "05", root) == [] and restated("b", "05", root) == ["seq"]
+    assert restated("c", "05", root) == ["seq"]  # a root profile against the parameters cell
+    ok = subprocess.run([sys.executable, "-m", "epidiff.params", "check"], capture_output=True, text=True, cwd=ROOT)
+    assert ok.returncode == 0 and "states only what differs" in ok.stdout
 
 
 def test_show_prints_what_a_notebook_gets():

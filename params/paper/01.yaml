@@ -4,8 +4,6 @@
 out_dir: outputs/paper/01_data_prep
 dataset: kitti
 root: /data/kitti
-seq: "09"
-max_baseline: 3
 check_pairs: 20
 device: cuda
 depth_cache: outputs/paper/cache/sgbm

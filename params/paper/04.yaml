@@ -3,34 +3,19 @@ out_dir: outputs/paper/04_train_graph_svd
 device: cuda
 train:
   epochs: 100
-  batch_size: 8
-  lr: 0.001
   ckpt_out: outputs/paper/04_train_graph_svd/graph.pt
-  resume: false
-  max_steps_per_epoch: null
 task:
   data: kitti
   root: /data/kitti
-  matcher: Sparse Epi Matcher
   matcher_ckpt: outputs/paper/02_train_matcher/matcher.pt
   refiner_ckpt: outputs/paper/03_train_ddpm/ddpm.pt
-  frames: null
-  max_baseline: 3
   max_pairs: 100000
   match_cache: outputs/paper/cache/matches
-  max_corr: 256
   # no synthetic corruption of the training matches (the paper describes none)
   sigma_px: 0.0
   outlier_ratio: 0.0
   depth_cache: outputs/paper/cache/sgbm
   model:
-    n_hyp: 5
-    k_knn: 8
-    d_model: 64
-    n_layers: 2
-    w_align: 1.0
-    w_epi: 1.0
-    w_svd: 1.0
     # one pass of the graph transformer, L_epi the epipolar residual, the single weighted SVD
     n_iters: 1
     epi_mode: residual
@@ -52,6 +37,5 @@ eval_seq: "09"
 # 0-99). The paper gives no epoch count, 20 is ours.
 finetune_root: /data/tartanair/neighborhood/Easy/P000
 finetune_frames: "-250:"
-finetune_test_frames: "0:100"
 finetune_epochs: 20
 finetune_ckpt_out: outputs/paper/04_train_graph_svd/graph_tartanair.pt

@@ -9,7 +9,8 @@ notebook's parameters cell, the one place of every default (``defaults=True``). 
 is ``paper`` with its sizes, roots and device, and ``ci`` is ``default`` with its sizes.
 
 ``python -m epidiff.params show PROFILE NN`` prints what notebook ``NN`` gets under ``PROFILE``;
-``python -m epidiff.params chain PROFILE`` the profiles it extends.
+``python -m epidiff.params chain PROFILE`` the profiles it extends; ``python -m epidiff.params
+check [PROFILE]`` the keys of a profile's files that restate what they would be without them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,17 @@ from .config import declared_parameters, merge_mappings
 from .errors import ConfigError
 from .paths import repo_root
 
-__all__ = ["PROFILE_FILE", "chain", "load_file", "merge", "notebook_path", "profile_dir", "profiles", "resolve"]
+__all__ = [
+    "PROFILE_FILE",
+    "chain",
+    "load_file",
+    "merge",
+    "notebook_path",
+    "profile_dir",
+    "profiles",
+    "resolve",
+    "restated",
+]
 
 #: The file of a profile folder that names the profile it extends.
 PROFILE_FILE = "profile.yaml"
@@ -163,6 +174,42 @@ def resolve(name: str, nb: str, root: Path | None = None, defaults: bool = False
     return out
 
 
+def _leaves(values: dict[str, Any], prefix: tuple[str, ...] = ()):
+    for key, value in values.items():
+        if isinstance(value, dict) and value:
+            yield from _leaves(value, (*prefix, key))
+        else:
+            yield (*prefix, key), value
+
+
+_ABSENT = object()
+
+
+def _at_path(values: Any, path: tuple[str, ...]) -> Any:
+    for key in path:
+        if not isinstance(values, dict) or key not in values:
+            return _ABSENT
+        values = values[key]
+    return values
+
+
+def restated(name: str, nb: str, root: Path | None = None) -> list[str]:
+    """The keys of ``params/<name>/NN.yaml`` that set the value they would have without it.
+
+    The base is the parent profile's resolved parameters (cell included) or, for a profile that
+    extends nothing, the notebook's parameters cell: a profile states only what differs from it.
+    A mapping is compared key by key, any other value (a list too) whole.
+
+    Returns:
+        The dotted key paths (``"train.lr"``), in file order; empty when the file is absent.
+    """
+    root = _root(root)
+    own = load_file(root / "params" / name / f"{nb[:2]}.yaml", root)
+    parents = chain(name, root)[1:]
+    base = resolve(parents[0], nb, root, defaults=True) if parents else declared_parameters(notebook_path(nb, root))
+    return [".".join(path) for path, value in _leaves(own) if _at_path(base, path) == value]
+
+
 @reports_errors("python -m epidiff.params")
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m epidiff.params", description=__doc__.splitlines()[0])
@@ -173,10 +220,21 @@ def main(argv: list[str] | None = None) -> int:
     show.add_argument("--own", action="store_true", help="only what the profile chain sets (no cell defaults)")
     ch = sub.add_parser("chain", help="the profiles a profile extends")
     ch.add_argument("profile")
+    chk = sub.add_parser("check", help="the keys of a profile's files that restate their base's value (exit 1)")
+    chk.add_argument("profile", nargs="?", help="one profile (default: every profile)")
     args = ap.parse_args(argv)
     if args.cmd == "chain":
         print(" -> ".join(chain(args.profile)))
         return 0
+    if args.cmd == "check":
+        found = [
+            f"params/{name}/{f.name}: {key}"
+            for name in ([args.profile] if args.profile else profiles())
+            for f in sorted(profile_dir(name).glob("[0-9][0-9].yaml"))
+            for key in restated(name, f.stem)
+        ]
+        print("\n".join(found) if found else "every profile states only what differs from its base")
+        return 1 if found else 0
     values = resolve(args.profile, args.notebook, defaults=not args.own)
     sys.stdout.write(yaml.safe_dump(values, sort_keys=False, default_flow_style=False))
     return 0
