@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 PROFILE ?= default
 
-.PHONY: reproduce test lab bench speed ablation lock clean-outputs
+.PHONY: reproduce test lab bench speed ablation seeds lock clean-outputs
 
 $(VENV)/.installed: environment.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
@@ -50,6 +50,10 @@ speed: $(VENV)/.installed  ## where the time of a pair goes, per row and stage (
 ABLATION_ARGS ?=
 ablation: $(VENV)/.installed  ## each departure of docs/DEVIATIONS.md switched back alone (after make reproduce) -> figures/ablation.*
 	$(PY) scripts/ablation.py --profile $(PROFILE) $(ABLATION_ARGS)
+
+SEEDS_ARGS ?=
+seeds: $(VENV)/.installed  ## stages 02-04 retrained from other seeds, Tables I and II again (after make reproduce) -> figures/seeds.*
+	$(PY) scripts/seeds.py --profile $(PROFILE) $(SEEDS_ARGS)
 
 lock:  ## regenerate environment.lock from the current .venv
 	$(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//' > environment.lock
