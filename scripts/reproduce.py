@@ -291,7 +291,8 @@ def run_steps(
         for later in all_notebooks[all_notebooks.index(nb) :]:  # a killed run must not leave stamps behind
             (out / f"{later.stem}.done").unlink(missing_ok=True)
         t0 = time.perf_counter()
-        print(f"[run ] {nb.name} with {label}/{nb.name[:2]}.yaml ({why})", flush=True)
+        given = f"{label}/{nb.name[:2]}.yaml" if params else f"its own defaults ({label} sets nothing for it)"
+        print(f"[run ] {nb.name} with {given} ({why})", flush=True)
         try:
             pm.execute_notebook(
                 str(nb), str(out / nb.name), parameters=params, cwd=str(ROOT), progress_bar=False, log_output=False
