@@ -36,7 +36,8 @@ from epidiff.geometry.solvers import project_to_essential, weighted_eight_point
 from epidiff.models.dfm import essential_distance, pixel_sampson, virtual_loss
 from epidiff.models.graph_svd import GraphSVDConfig, graph_svd_losses, weighted_svd_hypotheses
 from epidiff.models.matcher_loss import SparseEpiMatcherLoss, gt_geometry
-from epidiff.train.pair_data import PairDataset, load_root_sequences, root_spec
+from epidiff.data.roots import open_root, root_spec
+from epidiff.train.pair_data import PairDataset
 from epidiff.train.tasks import MatcherTask
 from epidiff.train.tasks.baselines_task import make_dfm_task, make_dsac_task
 from epidiff.train.tasks.ddpm_task import make_ddpm_task
@@ -267,7 +268,7 @@ def _matcher_task_and_batch(root, **model):
             precise_bn_pairs=0,
         )
     )
-    seqs, depth = load_root_sequences(root_spec("render", str(root), "00"))
+    seqs, depth = open_root(root_spec("render", str(root), "00"))
     ds = PairDataset(seqs, np.array([[0, 0, 1], [0, 1, 0]]), (96, 128), depth)
     return task, default_collate([ds[0], ds[1]])
 

@@ -18,7 +18,8 @@ from epidiff.geometry.epipolar import sampson_distance
 from epidiff.geometry.se3 import point_transform
 from epidiff.matchers import Correspondences, make_matcher
 from epidiff.train import TrainConfig, load_model_from_checkpoint, train
-from epidiff.train.pair_data import PairDataset, load_root_sequences, load_roots, root_spec, split_pairs
+from epidiff.data.roots import open_root, open_roots, root_spec
+from epidiff.train.pair_data import PairDataset, split_pairs
 from epidiff.train.tasks import MatcherTask
 
 RENDER_HW = (120, 200)  # original (rendered) size; the network runs at NET_HW
@@ -68,7 +69,7 @@ def _depth_projection(seq, i, j, n=40, seed=0):
 
 class TestPairData:
     def test_item_geometry_against_depth_projection(self, tiny_root):
-        seqs, depth = load_root_sequences(root_spec("render", str(tiny_root), "00"))
+        seqs, depth = open_root(root_spec("render", str(tiny_root), "00"))
         ds = PairDataset(seqs, np.array([[0, 0, 2]]), NET_HW, depth)
         item = ds[0]
         assert item["image0"].shape == (1, *NET_HW) and item["image0"].dtype == torch.float32
@@ -87,7 +88,7 @@ class TestPairData:
         assert item["depth0"].shape == NET_HW and np.isfinite(item["depth0"].numpy()).mean() > 0.9
 
     def test_real_tartanair_item(self, tartanair_root):
-        seqs, depth = load_root_sequences(root_spec("tartanair", str(tartanair_root)))
+        seqs, depth = open_root(root_spec("tartanair", str(tartanair_root)))
         assert depth[0] is not None
         item = PairDataset(seqs, np.array([[0, 0, 1]]), (240, 320), depth)[0]
         x0, x1 = _depth_projection(seqs[0], 0, 1)
@@ -99,7 +100,7 @@ class TestPairData:
         assert np.median(d) < 1e-6 and bool(item["has_depth"])
 
     def test_real_kitti_has_no_depth(self, kitti_root):
-        seqs, depth = load_root_sequences(root_spec("kitti", str(kitti_root), "06", n_frames=3))
+        seqs, depth = open_root(root_spec("kitti", str(kitti_root), "06", n_frames=3))
         item = PairDataset(seqs, np.array([[0, 0, 1]]), NET_HW, depth)[0]
         assert depth == [None] and not bool(item["has_depth"]) and torch.isnan(item["depth0"]).all()
 
@@ -123,7 +124,7 @@ class TestPairData:
         with pytest.raises(ConfigError, match="layout"):
             root_spec("euroc", str(tiny_root))
         with pytest.raises(DatasetError, match="depth_0"):
-            load_root_sequences({"layout": "render", "root": str(tiny_root / "missing"), "seqs": ["00"]})
+            open_root({"layout": "render", "root": str(tiny_root / "missing"), "seqs": ["00"]})
 
 
 class TestMatcherTask:
@@ -143,7 +144,7 @@ class TestMatcherTask:
     def test_mixed_depth_batch_equals_separate_losses(self, tiny_root):
         roots = [root_spec("render", str(tiny_root), "00;01"), root_spec("kitti", str(tiny_root), "02", depth="none")]
         task = MatcherTask(self._params(tiny_root, roots=roots, loss={}))
-        seqs, depth = load_roots(task.cfg.roots)
+        seqs, depth = open_roots(task.cfg.roots)
         assert [d is not None for d in depth] == [True, True, False]
         ds = PairDataset(seqs, np.array([[0, 0, 1], [2, 0, 1]]), NET_HW, depth)
         torch.manual_seed(0)
@@ -183,7 +184,7 @@ class TestMatcherTask:
         for k, v in model.state_dict().items():
             torch.testing.assert_close(v, ckpt["model"][k])
 
-        seq = load_root_sequences(root_spec("render", str(tiny_root), "02"))[0][0]
+        seq = open_root(root_spec("render", str(tiny_root), "02"))[0][0]
         img0, img1 = seq.load_left(0), seq.load_left(1)
         matcher = make_matcher("Sparse Epi Matcher", checkpoint=str(result.best_path))
         corr = matcher.match(img0, img1)

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from ..errors import DatasetError
 from ..geometry.stereo import SGBMConfig, depth_from_disparity, sgbm_disparity
 from ..io.atomic import atomic_save_npy
+from .readers import READERS
 from .reading import file_sha256
 from .types import StereoSequence
 
@@ -50,12 +51,11 @@ _CACHE_VERSION = 2
 #: Hex digits of the key and of the array checksum in an entry's name ``STEM-KEY-SUM.npy``.
 _KEY_HEX, _SUM_HEX = 16, 12
 
-#: Per layout, where a sequence's dataset depth and its right images live (for error messages).
-_FOLDERS = {"tartanair": ("depth_left/", "image_right/"), "kitti": ("depth_0/", "a right image folder")}
-
 
 def _missing(seq: StereoSequence, what: str) -> str:
-    depth_dir, right_dir = _FOLDERS.get(seq.layout, ("depth files", "right images"))
+    """Where ``seq``'s layout keeps its dataset depth / right images (its reader's ``missing``)."""
+    reader = READERS.get(seq.layout)
+    depth_dir, right_dir = reader.missing if reader is not None else ("depth files", "right images")
     return {"depth": depth_dir, "right": right_dir}[what]
 
 

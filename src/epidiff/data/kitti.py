@@ -47,8 +47,10 @@ from epidiff.data.reading import (
     parse_numbers,
     pose_rows,
 )
+from epidiff.data.readers import register_reader
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
+from epidiff.paths import resolve
 
 __all__ = [
     "read_kitti_calib",
@@ -56,12 +58,18 @@ __all__ = [
     "read_kitti_times",
     "normalize_seq_id",
     "load_kitti_sequence",
+    "present_kitti_seqs",
+    "open_kitti_root",
+    "open_render_root",
+    "KITTI_TRAIN_SEQS",
     "KITTI_FRAME_RATE_HZ",
     "FIRST_TEST_SEQUENCE",
 ]
 
 KITTI_FRAME_RATE_HZ = 10.0  # nominal rate used when times.txt is absent
 FIRST_TEST_SEQUENCE = 11  # sequences >= 11 have no public ground-truth poses
+#: KITTI sequences used for training when a root names none (the paper: 00-08; 09 is the test).
+KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
 _MATRIX_KEYS = ("P0", "P1", "P2", "P3", "Tr")
 _ORTHO_TOL = 1e-3  # KITTI poses are printed with 7 significant digits
 
@@ -293,3 +301,67 @@ def load_kitti_sequence(
         image_size=image_size,
         layout="kitti",
     )
+
+
+def present_kitti_seqs(root: Path, seqs: tuple[str, ...] = KITTI_TRAIN_SEQS) -> tuple[str, ...]:
+    """The sequences of ``seqs`` that a KITTI-layout ``root`` holds (``sequences/SS/`` with
+    ``poses/SS.txt``), in order."""
+    return tuple(s for s in seqs if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file())
+
+
+#: Where a KITTI-layout sequence keeps its dataset depth and its right images (error messages).
+_KITTI_MISSING = ("depth_0/", "a right image folder")
+
+
+def _normalize_kitti(spec) -> dict:
+    """KITTI-layout specs: sequence ids as two digits; no TartanAir fields."""
+    if any(v is not None for v in (spec.env, spec.difficulty, spec.traj)):
+        raise ConfigError(f"RootSpec: env / difficulty / traj apply to layout 'tartanair', not {spec.layout!r}")
+    return {} if spec.seqs is None else {"seqs": tuple(normalize_seq_id(s) for s in spec.seqs)}
+
+
+def _normalize_render(spec) -> dict:
+    """Rendered KITTI-layout specs: as :func:`_normalize_kitti`, and the exact depth only."""
+    if spec.depth not in ("auto", "dataset"):
+        raise ConfigError(
+            f"RootSpec.depth: layout 'render' uses its exact depth ('auto' or 'dataset'), "
+            f"got {spec.depth!r} (use layout 'kitti' for other depth sources)"
+        )
+    return _normalize_kitti(spec)
+
+
+def _open_kitti_layout(root: Path, spec, render: bool) -> list[StereoSequence]:
+    """The sequences ``spec.seqs`` (None: those of 00-08 present) of a KITTI-layout ``root``; their
+    ``depth_0/`` exposed where present and the spec's depth can use it (required for ``render``)."""
+    ids = spec.seqs
+    if ids is None:
+        ids = present_kitti_seqs(root)
+        if not ids:
+            raise DatasetError(
+                f"{root}: no KITTI-layout sequence among {list(KITTI_TRAIN_SEQS)} (sequences/SS with poses/SS.txt)"
+            )
+    want_depth = render or spec.depth in ("auto", "dataset", "dataset_or_sgbm")
+    out = []
+    for s in ids:
+        has_d = (root / "sequences" / s / "depth_0").is_dir()
+        if render and not has_d:
+            raise DatasetError(f"{root / 'sequences' / s}: layout 'render' needs the rendered depth_0/ folder")
+        out.append(load_kitti_sequence(root, s, depth=want_depth and has_d))
+    return out
+
+
+@register_reader("kitti", normalize=_normalize_kitti, missing=_KITTI_MISSING)
+def open_kitti_root(spec) -> list[StereoSequence]:
+    """Reader of layout ``"kitti"``: the KITTI odometry sequences of ``spec.root``
+    (:func:`load_kitti_sequence`, grey pair)."""
+    return _open_kitti_layout(resolve(spec.root), spec, render=False)
+
+
+@register_reader("render", normalize=_normalize_render, missing=_KITTI_MISSING)
+def open_render_root(spec) -> list[StereoSequence]:
+    """Reader of layout ``"render"``: the rendered KITTI-layout sequences of ``spec.root`` (or of
+    ``spec.root/kitti``, a notebook-01 root) with their exact ``depth_0/``."""
+    root = resolve(spec.root)
+    if not (root / "sequences").is_dir() and (root / "kitti" / "sequences").is_dir():
+        root = root / "kitti"
+    return _open_kitti_layout(root, spec, render=True)

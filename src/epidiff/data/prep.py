@@ -1,4 +1,5 @@
-"""Dataset preparation of notebook 01: render the embedded default, open and index roots.
+"""Dataset preparation of notebook 01: render the embedded default, describe its roots as
+:class:`epidiff.data.roots.RootSpec` (opened by :func:`epidiff.data.roots.open_root`) and index them.
 
 ``dataset`` is one of ``"render"`` (the embedded default: ``root/kitti`` in KITTI layout with
 sequences 00-10 and ``root/tartanair`` in TartanAir layout), ``"kitti"`` or ``"tartanair"`` (a real
@@ -7,19 +8,30 @@ root in the original layout).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
-from ..errors import ConfigError, DatasetError
+from ..config import from_dict
+from ..errors import ConfigError
+from ..geometry.stereo import SGBMConfig
 from ..io.atomic import atomic_save_json
-from .kitti import load_kitti_sequence, normalize_seq_id
+from .kitti import KITTI_TRAIN_SEQS, normalize_seq_id
 from .pairs import build_pair_index
-from .tartanair import load_tartanair_trajectory
+from .roots import RootSpec, open_root
 from .types import StereoSequence
 
 DATASETS = ("render", "kitti", "tartanair")
 KITTI_SEQS = tuple(f"{i:02d}" for i in range(11))
-#: KITTI sequences used for training (the paper: 00-08; 09 is the test sequence).
-KITTI_TRAIN_SEQS = tuple(f"{i:02d}" for i in range(9))
+__all__ = [
+    "DATASETS",
+    "KITTI_SEQS",
+    "KITTI_TRAIN_SEQS",
+    "render_default_dataset",
+    "check_spec",
+    "training_spec",
+    "training_sequences",
+    "save_pair_index",
+]
 
 
 def _check_dataset(dataset: str) -> None:
@@ -97,46 +109,59 @@ def render_default_dataset(
     return {"kitti": root / "kitti", "tartanair": root / "tartanair" / env / difficulty / traj}
 
 
-def open_sequence(
+def _check_layout_root(dataset: str, root: str | Path) -> tuple[str, Path]:
+    """``(layout, root)`` of ``dataset``'s KITTI-layout or TartanAir-layout data."""
+    _check_dataset(dataset)
+    root = Path(root)
+    if dataset == "tartanair":
+        return "tartanair", root
+    return "kitti", root / "kitti" if dataset == "render" else root
+
+
+def check_spec(
     dataset: str,
     root: str | Path,
     seq: str | int = "09",
     env: str = "neighborhood",
     difficulty: str = "Easy",
     traj: str | int = "P000",
-    n_frames: int | None = None,
-) -> StereoSequence:
-    """The sequence notebook 01 checks: KITTI ``seq`` for "render" and "kitti", else the trajectory."""
-    _check_dataset(dataset)
-    root = Path(root)
-    if dataset == "tartanair":
-        return load_tartanair_trajectory(root, env, difficulty, traj, n_frames=n_frames)
-    return load_kitti_sequence(root / "kitti" if dataset == "render" else root, seq, n_frames=n_frames)
+    depth_cache: str | Path | None = None,
+    sgbm: SGBMConfig | dict | None = None,
+) -> RootSpec:
+    """The :class:`RootSpec` of the sequence notebook 01 checks: KITTI ``seq`` for "render" (under
+    ``root/kitti``) and "kitti", else the trajectory; its depth StereoSGBM for the KITTI layout
+    (the rendered ``depth_0/`` is not used), the dataset's depth else SGBM for TartanAir, cached
+    under ``depth_cache`` with the ``sgbm`` settings (an :class:`epidiff.geometry.stereo.SGBMConfig`
+    or its fields)."""
+    layout, root = _check_layout_root(dataset, root)
+    sgbm_fields = dataclasses.asdict(sgbm) if isinstance(sgbm, SGBMConfig) else dict(sgbm or {})
+    fields: dict = {"layout": layout, "root": str(root), "sgbm": sgbm_fields}
+    if depth_cache is not None:
+        fields["depth_cache"] = str(depth_cache)
+    if layout == "tartanair":
+        fields.update(env=env, difficulty=difficulty, traj=str(traj), depth="dataset_or_sgbm")
+    else:
+        fields.update(seqs=[normalize_seq_id(seq)], depth="sgbm")
+    return from_dict(RootSpec, fields)
 
 
-def kitti_training_sequences(root: str | Path, seqs=KITTI_TRAIN_SEQS) -> list[StereoSequence]:
-    """The KITTI-layout training sequences present under ``root`` (with poses)."""
-    root = Path(root)
-    out = []
-    for s in seqs:
-        if (root / "sequences" / s).is_dir() and (root / "poses" / f"{s}.txt").is_file():
-            out.append(load_kitti_sequence(root, s))
-    if not out:
-        raise DatasetError(
-            f"{root}: no KITTI-layout training sequence among {list(seqs)} (sequences/SS with poses/SS.txt)"
-        )
-    return out
+def training_spec(
+    dataset: str, root: str | Path, env: str = "neighborhood", difficulty: str = "Easy", traj: str | int = "P000"
+) -> RootSpec:
+    """The :class:`RootSpec` of the training sequences (no depth): KITTI layouts 00-08 (those
+    present; under ``root/kitti`` for "render"), or the one TartanAir trajectory."""
+    layout, root = _check_layout_root(dataset, root)
+    fields: dict = {"layout": layout, "root": str(root), "depth": "none"}
+    if layout == "tartanair":
+        fields.update(env=env, difficulty=difficulty, traj=str(traj))
+    return from_dict(RootSpec, fields)
 
 
 def training_sequences(
     dataset: str, root: str | Path, env: str = "neighborhood", difficulty: str = "Easy", traj: str | int = "P000"
 ) -> list[StereoSequence]:
-    """Training sequences: KITTI layouts 00-08 (those present), or the one TartanAir trajectory."""
-    _check_dataset(dataset)
-    root = Path(root)
-    if dataset == "tartanair":
-        return [load_tartanair_trajectory(root, env, difficulty, traj)]
-    return kitti_training_sequences(root / "kitti" if dataset == "render" else root)
+    """The sequences of :func:`training_spec` (:func:`epidiff.data.roots.open_root`)."""
+    return open_root(training_spec(dataset, root, env, difficulty, traj)).sequences
 
 
 def save_pair_index(seqs: list[StereoSequence], max_baseline: int, out_path: str | Path) -> dict:

@@ -36,17 +36,20 @@ import numpy as np
 
 from epidiff.checks import is_int
 from epidiff.data.depth import DepthProvider
+from epidiff.data.readers import register_reader
 from epidiff.data.reading import check_listed_file, first_poses, frame_count, link_problem, pose_rows
 from epidiff.data.types import StereoSequence, read_image
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.stereo import SGBMConfig
 from epidiff.geometry.se3 import quat_xyzw_to_R
+from epidiff.paths import resolve
 
 __all__ = [
     "read_tartanair_poses",
     "load_tartanair_trajectory",
     "resolve_tartanair_trajectory",
     "tartanair_depth",
+    "open_tartanair_root",
     "NED_TO_CAM_COLUMNS",
     "TARTANAIR_K",
     "TARTANAIR_BASELINE_M",
@@ -268,3 +271,17 @@ def tartanair_depth(
             f"tartanair_depth: expected a TartanAir StereoSequence, got {getattr(seq, 'layout', type(seq).__name__)!r}"
         )
     return DepthProvider(seq, source, cache_dir, sgbm)
+
+
+def _normalize_tartanair(spec) -> dict:
+    """TartanAir specs name one trajectory with ``env``, ``difficulty``, ``traj``, not ``seqs``."""
+    if spec.seqs is not None:
+        raise ConfigError("RootSpec.seqs: TartanAir roots name one trajectory with env, difficulty, traj")
+    return {}
+
+
+@register_reader("tartanair", normalize=_normalize_tartanair, missing=("depth_left/", "image_right/"))
+def open_tartanair_root(spec) -> list[StereoSequence]:
+    """Reader of layout ``"tartanair"``: the one trajectory of ``spec.root``
+    (:func:`load_tartanair_trajectory` with ``spec.env``, ``difficulty``, ``traj``)."""
+    return [load_tartanair_trajectory(resolve(spec.root), spec.env, spec.difficulty, spec.traj)]

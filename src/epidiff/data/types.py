@@ -16,9 +16,7 @@ import numpy as np
 
 from epidiff.errors import ConfigError, DatasetError
 
-__all__ = ["StereoSequence", "read_image", "LAYOUTS", "MIN_VALID_DEPTH_FRACTION"]
-
-LAYOUTS = ("kitti", "tartanair")
+__all__ = ["StereoSequence", "read_image", "MIN_VALID_DEPTH_FRACTION"]
 
 #: A dataset depth map with fewer finite, positive values than this fraction is refused.
 MIN_VALID_DEPTH_FRACTION = 0.01
@@ -70,7 +68,8 @@ class StereoSequence:
             when the dataset has no ground truth (KITTI test sequences 11-21).
         times: ``(N,)`` float64 timestamps in seconds.
         image_size: ``(H, W)`` of every image in the sequence.
-        layout: ``"kitti"`` or ``"tartanair"``.
+        layout: the layout it was read in (``"kitti"``, ``"tartanair"``, or another
+            :mod:`epidiff.data.readers` layout; error messages name its folders).
     """
 
     name: str
@@ -117,8 +116,10 @@ class StereoSequence:
         if len(self.image_size) != 2:
             raise DatasetError(f"{where}: image_size must be (H, W), got {self.image_size!r}")
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
-        if self.layout not in LAYOUTS:
-            raise DatasetError(f"{where}: layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if not isinstance(self.layout, str) or not self.layout:
+            raise DatasetError(
+                f"{where}: layout must be a reader layout name (epidiff.data.readers), got {self.layout!r}"
+            )
         self._n = n
 
     def __len__(self) -> int:

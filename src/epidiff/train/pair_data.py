@@ -1,6 +1,6 @@
 """Training pairs for the Sparse Epi Matcher (Stage 1, the paper's Sec. III): the held-out split of a pair index and the network-ready pair dataset.
 
-The roots are opened by :mod:`epidiff.train.data_roots` (re-exported here);
+The roots are opened by :func:`epidiff.data.roots.open_roots` (:class:`RootSpec` re-exported here);
 ``epidiff.data.pairs.build_pair_index`` indexes frame pairs ``(seq_idx, i, j)`` over temporal
 baselines ``1..B``, :func:`split_pairs` holds out whole sequences (or the last frames of a
 single sequence) for validation, and :class:`PairDataset` turns each row into network-ready
@@ -28,27 +28,16 @@ from ..data.types import StereoSequence
 from ..errors import ConfigError, DatasetError
 from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential
 from ..geometry.se3 import point_transform
-from .data_roots import (
-    DEPTH_SOURCES,
-    KITTI_TRAIN_SEQS,
-    LAYOUTS,
-    DepthFn,
-    RootSpec,
-    load_root_sequences,
-    load_roots,
-    root_spec,
-)
+from ..data.kitti import KITTI_TRAIN_SEQS
+from ..data.roots import DEPTH_SOURCES, DepthFn, RootSpec, root_spec
 
 __all__ = [
     "RootSpec",
     "root_spec",
     "PairDataset",
     "DepthFn",
-    "load_root_sequences",
-    "load_roots",
     "split_pairs",
     "subsample_pairs",
-    "LAYOUTS",
     "DEPTH_SOURCES",
     "KITTI_TRAIN_SEQS",
 ]

@@ -1,8 +1,8 @@
 """Matched training pairs shared by the ``"ddpm"``, ``"graph"``, ``"dsac"`` and ``"dfm"`` tasks: their data configuration and the records built from the sequences.
 
 Data: frame pairs ``(i, j)``, ``1 <= j - i <= max_baseline`` (anchor stride ``stride``), of the
-training sequences (``epidiff.data.prep.training_sequences``; with depth:
-:func:`depth_sequences`), optionally a seeded random subset of ``max_pairs`` of them. Every pair
+training sequences (:func:`data_spec`, opened by :func:`epidiff.data.roots.open_root`; with
+depth: :func:`depth_sequences`), optionally a seeded random subset of ``max_pairs`` of them. Every pair
 is matched ONCE, when a task first builds its datasets, by the configured matcher
 (:mod:`epidiff.train.tasks.pair_matching`, which also runs the optional DDPM refiner,
 ``refiner_ckpt``, before the matches are cached); pairs with fewer than ``min_corr`` matches are
@@ -21,21 +21,21 @@ scenes :mod:`epidiff.train.tasks.synthetic` (both re-exported here).
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, ClassVar, Sequence, TypeVar
 
 import numpy as np
 
 from epidiff.checks import require_ints
-from epidiff.data.ranges import apply_frame_range, parse_frame_range
+from epidiff.config import from_dict
+from epidiff.data.ranges import parse_frame_range
+from epidiff.data.roots import RootSpec, open_root
 from epidiff.devices import check_device_name
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.epipolar import fundamental_from_motion
 from epidiff.geometry.se3 import point_transform
 from epidiff.geometry.stereo import lift_keypoints
 
-from ..data_roots import KITTI_TRAIN_SEQS, present_kitti_seqs
 from .corruption import corrupt, item_rng
 from .match_cache import cached, match_cache_key, refined_cache_key
 from .pair_matching import frame_loader, match_pairs, refine_pairs
@@ -43,10 +43,10 @@ from .synthetic import synthetic_two_view
 
 __all__ = [
     "DATA",
-    "KITTI_TRAIN_SEQS",
     "MatchedPairsConfig",
     "MatchedPair",
     "build_matched_pairs",
+    "data_spec",
     "depth_sequences",
     "split_records",
     "item_rng",
@@ -199,42 +199,37 @@ class MatchedPair:
         return point_transform(self.T_i_j)
 
 
+def data_spec(
+    cfg: MatchedPairsConfig, need_depth: bool = True, seqs: Sequence | None = None, depth_cache: str | None = None
+) -> RootSpec:
+    """The :class:`epidiff.data.roots.RootSpec` of the configured training data, ``cfg.frames`` of
+    every sequence.
+
+    With ``need_depth``: ``"render"``: KITTI-layout sequences with their exact depth (``root`` or
+    ``root/kitti``); ``"tartanair"``: the trajectory's depth (``depth_left/``, else SGBM of the
+    stereo pair); ``"kitti"``: StereoSGBM depth, cached under ``depth_cache`` when given. ``seqs``:
+    KITTI / render sequence ids (None: those of 00-08 present). Without: the sequences of
+    :func:`epidiff.data.prep.training_spec`, no depth.
+    """
+    from epidiff.data.prep import training_spec
+
+    if not need_depth:
+        return replace(training_spec(cfg.data, cfg.root, cfg.env, cfg.difficulty, cfg.traj), frames=cfg.frames)
+    fields: dict[str, Any] = {"layout": cfg.data, "root": str(cfg.root), "frames": cfg.frames}
+    if cfg.data == "tartanair":
+        fields.update(env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj, depth="dataset_or_sgbm")
+    else:
+        fields.update(depth="dataset" if cfg.data == "render" else "sgbm", seqs=list(seqs) if seqs else None)
+        if cfg.data == "kitti" and depth_cache:
+            fields["depth_cache"] = str(depth_cache)
+    return from_dict(RootSpec, fields)
+
+
 def depth_sequences(
     cfg: MatchedPairsConfig, seqs: Sequence | None = None, depth_cache: str | None = None
 ) -> list[tuple[Any, Any]]:
-    """``[(StereoSequence, depth_fn)]`` of the configured training data, ``depth_fn(k) -> (H, W)`` m.
-
-    ``"render"``: KITTI-layout sequences with their exact depth (``root`` or ``root/kitti``);
-    ``"tartanair"``: the trajectory's depth; ``"kitti"``: StereoSGBM depth, cached under
-    ``depth_cache`` when given. ``seqs``: KITTI / render sequence ids (None: those of 00-08 present).
-    """
-    from epidiff.data.depth import DepthProvider, depth_cache_dir
-    from epidiff.data.kitti import load_kitti_sequence, normalize_seq_id
-    from epidiff.data.tartanair import load_tartanair_trajectory
-
-    root = Path(cfg.root)  # type: ignore[arg-type]
-
-    def frames(s: Any) -> Any:
-        return apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
-
-    if cfg.data == "tartanair":
-        s = frames(load_tartanair_trajectory(root, cfg.env, cfg.difficulty, cfg.traj))
-        return [(s, DepthProvider(s, "auto"))]  # depth_left/ when present, else SGBM on the stereo pair
-    if cfg.data == "render" and (root / "kitti" / "sequences").is_dir():
-        root = root / "kitti"
-    ids = [normalize_seq_id(s) for s in seqs] if seqs else list(present_kitti_seqs(root))
-    if not ids:
-        raise DatasetError(f"{root}: no KITTI-layout training sequence among {list(KITTI_TRAIN_SEQS)}")
-    out = []
-    for sid in ids:
-        if cfg.data == "render":
-            s = frames(load_kitti_sequence(root, sid, depth=True))
-            out.append((s, DepthProvider(s, "dataset")))
-        else:
-            s = frames(load_kitti_sequence(root, sid))
-            cache = depth_cache_dir(depth_cache, s) if depth_cache else None
-            out.append((s, DepthProvider(s, "sgbm", cache_dir=cache)))
-    return out
+    """``[(StereoSequence, depth_fn)]`` of :func:`data_spec` with depth, ``depth_fn(k) -> (H, W)`` m."""
+    return list(zip(*open_root(data_spec(cfg, True, seqs, depth_cache))))
 
 
 def build_matched_pairs(
@@ -264,15 +259,8 @@ def build_matched_pairs(
     if cfg.data == "synthetic":
         raise ConfigError(f"{cfg.label}: build_matched_pairs needs real data, got data='synthetic'")
     if sequences is None:
-        if need_depth:
-            sequences = depth_sequences(cfg)
-        else:
-            from epidiff.data.prep import training_sequences
-
-            sequences = [
-                (apply_frame_range(s, cfg.frames, f"{cfg.label} frames"), None)
-                for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)
-            ]
+        opened = open_root(data_spec(cfg, need_depth))
+        sequences = list(zip(opened.sequences, opened.depth if need_depth else [None] * len(opened.sequences)))
     index = build_pair_index([len(s) for s, _ in sequences], cfg.max_baseline, cfg.stride)
     if cfg.max_pairs is not None and len(index) > cfg.max_pairs:
         rows = np.sort(np.random.default_rng(cfg.data_seed).choice(len(index), cfg.max_pairs, replace=False))
@@ -358,13 +346,8 @@ def matches_sha256(records: Sequence[Any]) -> str:
 def check_eval_held_out(cfg: MatchedPairsConfig, eval_seq: Any, what: str = "eval_seq") -> None:
     """Refuse an evaluation sequence that shares frames with the task's training sequences
     (after ``cfg.frames``); :func:`epidiff.data.ranges.check_held_out`. Synthetic data: no check."""
-    from epidiff.data.prep import training_sequences
     from epidiff.data.ranges import check_held_out
 
     if cfg.data == "synthetic":
         return
-    seqs = [
-        apply_frame_range(s, cfg.frames, f"{cfg.label} frames")
-        for s in training_sequences(cfg.data, cfg.root, env=cfg.env, difficulty=cfg.difficulty, traj=cfg.traj)
-    ]
-    check_held_out(seqs, eval_seq, what)
+    check_held_out(open_root(data_spec(cfg, need_depth=False)).sequences, eval_seq, what)

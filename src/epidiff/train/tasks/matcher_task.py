@@ -41,10 +41,11 @@ from torch.utils.data import Dataset
 
 from epidiff.config import from_dict
 from epidiff.data.pairs import build_pair_index
+from epidiff.data.roots import RootSpec, open_roots
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.paths import resolve
 
-from ..pair_data import PairDataset, RootSpec, load_roots, split_pairs, subsample_pairs
+from ..pair_data import PairDataset, split_pairs, subsample_pairs
 from ..task_registry import TaskBase, register_task
 
 __all__ = ["MatcherTaskConfig", "MatcherTask", "make_matcher_task"]
@@ -62,7 +63,7 @@ class MatcherTaskConfig:
     """Parameters of the ``"matcher"`` task (stored in checkpoints; unknown keys raise).
 
     Attributes:
-        roots: training roots, each a mapping of :class:`epidiff.train.pair_data.RootSpec`
+        roots: training roots, each a mapping of :class:`epidiff.data.roots.RootSpec`
             fields, e.g. ``{"layout": "kitti", "root": "data/rendered/kitti", "seqs": ["00"]}``.
         image_hw: network resolution ``(H, W)``; also the model's ``image_hw``.
         max_baseline: B, pairs ``(i, j)`` with ``1 <= j - i <= B`` frames.
@@ -193,7 +194,7 @@ class MatcherTask(TaskBase):
         c = self.cfg
         if not c.roots:
             raise ConfigError("MatcherTaskConfig.roots: no training root given")
-        seqs, depth = load_roots(c.roots)
+        seqs, depth = open_roots(c.roots)
         lc = self.loss_fn.cfg
         if lc.mask_mode == "radius" or lc.supervised_weight > 0:
             missing = [s.name for s, d in zip(seqs, depth) if d is None]
