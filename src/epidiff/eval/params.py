@@ -31,8 +31,8 @@ CHECKPOINT_PARAMS = ("matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "df
 _PATH_PARAMS = ("out_dir", "kitti_root", "tartanair_root", "depth_cache", "table_out")
 
 #: Parameters checked where they are used (``epidiff.devices.check_device``, ``epidiff.paths.seq_id``,
-#: ``epidiff.data.tartanair.resolve_tartanair_trajectory``).
-_OTHER_PARAMS = ("device", "seq", "env", "difficulty", "traj")
+#: ``epidiff.data.tartanair.resolve_tartanair_trajectory``, ``epidiff.data.readers``).
+_OTHER_PARAMS = ("device", "seq", "env", "difficulty", "traj", "layout", "readers")
 
 #: Every parameter of notebooks 05 and 06 (each notebook has a subset).
 EVAL_PARAMS = (
