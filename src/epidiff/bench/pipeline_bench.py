@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cli import ArgumentParser, reports_errors
+from ..matchers.frames import frame_describer
 
 FULL = "Sparse Epi Matcher + DDPM + GraphDiffSVD"
 BASELINE = "SIFT + MAGSAC++"
@@ -104,10 +105,10 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
         m = build("matcher", name)
         if m is None:
             continue
-        extract = getattr(m, "detect", None) or getattr(m, "extract", None)
+        describe = frame_describer(m, batched=False)
         t0 = time.perf_counter()
-        if extract is not None and hasattr(m, "match_features"):  # features of a frame reused
-            feats = [extract(im) for im in imgs]
+        if describe is not None:  # features of a frame reused
+            feats = describe(imgs)
             cs = [m.match_features(feats[i], feats[i + 1]) for i in range(pairs)]
         else:
             cs = [m.match(imgs[i], imgs[i + 1]) for i in range(pairs)]

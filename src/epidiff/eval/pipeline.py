@@ -29,6 +29,7 @@ from ..geometry.se3 import invert_T, make_T, point_transform
 from ..geometry.stereo import lift_keypoints
 from ..io.poses import write_kitti_poses, write_tum_poses
 from ..matchers.base import Correspondences
+from ..matchers.frames import frame_describer
 from ..timing import section
 from . import metrics
 from .kitti_odometry import kitti_relative_metrics
@@ -245,16 +246,17 @@ def _match(matcher, name: str, images: dict, features: dict, i: int, j: int) -> 
     """Match frames i and j, reusing frame features when the matcher can split the two steps.
 
     A matcher exposing ``detect(img)`` (or ``extract(img)``) and ``match_features(f0, f1)``
-    computes each frame's features once per sequence; otherwise ``match(img0, img1)`` is called.
+    computes each frame's features once per sequence (:func:`epidiff.matchers.frames.frame_describer`,
+    image by image); otherwise ``match(img0, img1)`` is called.
     """
-    extract = getattr(matcher, "detect", None) or getattr(matcher, "extract", None)
-    if extract is None or not hasattr(matcher, "match_features"):
+    describe = frame_describer(matcher, batched=False)
+    if describe is None:
         with section("matching"):
             return matcher.match(images[i], images[j])
     for k in (i, j):
         if (name, k) not in features:
             with section("features"):
-                features[(name, k)] = extract(images[k])
+                (features[(name, k)],) = describe([images[k]])
     with section("matching"):  # the fine stage of a learned matcher included
         return matcher.match_features(features[(name, i)], features[(name, j)])
 

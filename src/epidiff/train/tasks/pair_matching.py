@@ -4,8 +4,8 @@ Every pair of the index is matched ONCE (tqdm progress bar) by a matcher of
 ``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT), on ``device`` when the matcher has a
 ``device`` parameter (a ``device`` of ``matcher_params`` takes precedence).
 
-Frames are described once: a matcher offering ``match_features`` and a way to describe one frame
-(``extract_batch``, ``extract`` or ``detect``) describes every frame of the pair index exactly once,
+Frames are described once (:func:`epidiff.matchers.frames.frame_describer`): a matcher offering
+``match_features`` and a way to describe one frame (``extract_batch``, ``extract`` or ``detect``) describes every frame of the pair index exactly once,
 in the order the pairs first use them, ``match_batch`` frames per call (one forward pass of a
 batched network, e.g. the Sparse Epi Matcher), and keeps the features of a frame only until the
 last pair using it is matched: at most about ``match_batch + max_baseline + 1`` frames' features
@@ -25,6 +25,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
+
+from epidiff.matchers.frames import frame_describer
 
 from .match_cache import Kept
 
@@ -49,17 +51,6 @@ def build_matcher(cfg: Any) -> Any:
     ):
         kw.setdefault("device", cfg.device)
     return make_matcher(cfg.matcher, **kw)
-
-
-def frame_describer(matcher: Any) -> Callable[[list[np.ndarray]], list[Any]] | None:
-    """``describe(images) -> [features]`` for ``matcher.match_features`` (batched when the matcher
-    offers ``extract_batch``), or None when the matcher only matches image pairs."""
-    if not hasattr(matcher, "match_features"):
-        return None
-    if hasattr(matcher, "extract_batch"):
-        return matcher.extract_batch
-    one = getattr(matcher, "detect", None) or getattr(matcher, "extract", None)
-    return None if one is None else (lambda images: [one(im) for im in images])
 
 
 def match_pairs(cfg: Any, sequences: Sequence[tuple[Any, Any]], index: np.ndarray, desc: str) -> Kept:
