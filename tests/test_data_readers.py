@@ -104,3 +104,28 @@ def test_notebook_05_evaluates_a_layout_registered_outside_the_package(kitti_roo
     # the same frames, depth and numbers in both layouts (the run time aside)
     assert [_untimed(r) for r in png["table"]] == [_untimed(r) for r in kitti["table"]]
     assert [p["RRE_deg"] for p in png["per_pair"]] == [p["RRE_deg"] for p in kitti["per_pair"]]
+
+
+def test_built_in_layouts_open_what_their_loaders_read(kitti_root, tartanair_root):
+    from epidiff.data.kitti import load_kitti_sequence
+    from epidiff.data.prep import check_spec, training_spec
+    from epidiff.data.tartanair import load_tartanair_trajectory
+
+    (seq,), (depth,) = open_root(root_spec("kitti", str(kitti_root), "6", depth="none", n_frames=9, frames="2:7"))
+    ref = load_kitti_sequence(kitti_root, "06").subset(2, 5)
+    assert depth is None and seq.name == ref.name and seq.left_paths == ref.left_paths
+    np.testing.assert_array_equal(seq.T_w_c, ref.T_w_c)
+    np.testing.assert_array_equal(seq.times, ref.times)
+    # notebook 01's TartanAir check: the dataset's depth_left/ (the excerpt has no right images)
+    (ta,), (ta_depth,) = open_root(check_spec("tartanair", tartanair_root))
+    ref = load_tartanair_trajectory(tartanair_root)
+    assert ta.left_paths == ref.left_paths and ta_depth.source == "dataset"
+    np.testing.assert_array_equal(ta_depth(0), ref.load_depth(0))
+    assert training_spec("kitti", kitti_root).seqs is None  # those of 00-08 present
+    n_all = len(load_kitti_sequence(kitti_root, "06"))
+    with pytest.raises(ConfigError, match=rf"^RootSpec.n_frames: expected at most the {n_all} frames"):
+        open_root(root_spec("kitti", str(kitti_root), "06", n_frames=n_all + 1))
+    with pytest.raises(ConfigError, match="^RootSpec.depth: layout 'render' uses its exact depth"):
+        RootSpec("render", str(kitti_root), depth="sgbm")
+    with pytest.raises(ConfigError, match="^RootSpec.seqs: TartanAir roots name one trajectory"):
+        RootSpec("tartanair", str(tartanair_root), seqs=["00"])

@@ -109,7 +109,7 @@ def render_default_dataset(
     return {"kitti": root / "kitti", "tartanair": root / "tartanair" / env / difficulty / traj}
 
 
-def _check_layout_root(dataset: str, root: str | Path) -> tuple[str, Path]:
+def _layout_root(dataset: str, root: str | Path) -> tuple[str, Path]:
     """``(layout, root)`` of ``dataset``'s KITTI-layout or TartanAir-layout data."""
     _check_dataset(dataset)
     root = Path(root)
@@ -133,13 +133,13 @@ def check_spec(
     (the rendered ``depth_0/`` is not used), the dataset's depth else SGBM for TartanAir, cached
     under ``depth_cache`` with the ``sgbm`` settings (an :class:`epidiff.geometry.stereo.SGBMConfig`
     or its fields)."""
-    layout, root = _check_layout_root(dataset, root)
+    layout, root = _layout_root(dataset, root)
     sgbm_fields = dataclasses.asdict(sgbm) if isinstance(sgbm, SGBMConfig) else dict(sgbm or {})
     fields: dict = {"layout": layout, "root": str(root), "sgbm": sgbm_fields}
     if depth_cache is not None:
         fields["depth_cache"] = str(depth_cache)
     if layout == "tartanair":
-        fields.update(env=env, difficulty=difficulty, traj=str(traj), depth="dataset_or_sgbm")
+        fields.update(env=env, difficulty=difficulty, traj=traj, depth="dataset_or_sgbm")
     else:
         fields.update(seqs=[normalize_seq_id(seq)], depth="sgbm")
     return from_dict(RootSpec, fields)
@@ -150,10 +150,10 @@ def training_spec(
 ) -> RootSpec:
     """The :class:`RootSpec` of the training sequences (no depth): KITTI layouts 00-08 (those
     present; under ``root/kitti`` for "render"), or the one TartanAir trajectory."""
-    layout, root = _check_layout_root(dataset, root)
+    layout, root = _layout_root(dataset, root)
     fields: dict = {"layout": layout, "root": str(root), "depth": "none"}
     if layout == "tartanair":
-        fields.update(env=env, difficulty=difficulty, traj=str(traj))
+        fields.update(env=env, difficulty=difficulty, traj=traj)
     return from_dict(RootSpec, fields)
 
 

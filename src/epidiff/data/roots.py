@@ -84,7 +84,7 @@ class RootSpec:
     seqs: tuple[str, ...] | None = None
     env: str | None = None
     difficulty: str | None = None
-    traj: str | None = None
+    traj: str | int | None = None
     n_frames: int | None = None
     frames: Any = None
     depth: str = "auto"
