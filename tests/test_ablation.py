@@ -104,7 +104,7 @@ def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_scrip
             if nb.name.startswith("05"):
                 rows = [r.strip() for r in p["methods"].split(";")] if p["methods"] != "all" else list(TABLE_I_ROWS)
                 metrics = {"table": [{"method": r, "RRE_deg": 0.5, "RTE_m": 0.1, "ATE_m": 1.0,
-                                      "Sampson_px2": 9.0, "failures": 1} for r in rows]}  # fmt: skip
+                                      "Sampson_px2": 9.0, "pairs": 9, "failures": 1} for r in rows]}  # fmt: skip
                 d = tmp_path / "repo" / p["out_dir"]
                 d.mkdir(parents=True, exist_ok=True)
                 (d / "metrics.json").write_text(json.dumps(metrics))
@@ -112,8 +112,8 @@ def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_scrip
 
     base_dir = tmp_path / "repo" / "outputs" / "ci" / "05_eval_kitti"
     base_dir.mkdir(parents=True)
-    base_rows = [{"method": r, "RRE_deg": 1.0, "RTE_m": 0.2, "ATE_m": 2.0, "Sampson_px2": 3.0, "failures": 0}
-                 for r in TABLE_I_ROWS]  # fmt: skip
+    base_rows = [{"method": r, "RRE_deg": 1.0, "RTE_m": 0.2, "ATE_m": 2.0, "Sampson_px2": 3.0, "pairs": 9,
+                  "failures": 0} for r in TABLE_I_ROWS]  # fmt: skip
     (base_dir / "metrics.json").write_text(json.dumps({"table": base_rows}))
     monkeypatch.setattr(ablation_script, "ROOT", tmp_path / "repo")
     monkeypatch.setattr(ablation_script.reproduce, "run_steps", fake_run_steps)

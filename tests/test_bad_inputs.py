@@ -661,15 +661,16 @@ def test_row_without_a_solved_pair_shows_dash_in_every_column(tmp_path, failures
     """Before: a row whose 9 pairs all failed printed APE 2.5000 and APE-R 3.5000."""
     import csv
 
-    from epidiff.eval.tables import METRIC_KEYS, blank_unsolved, write_table
+    from epidiff.eval.results import METRICS, ResultRow
+    from epidiff.eval.tables import write_table
 
     paper = {
         "SIFT + RANSAC": {"RRE_deg": 1.0, "RTE_m": 1.0, "Sampson": 1.0, "ATE_m": 1.0, "APE_m": 1.0, "APE_R_deg": 1}
     }
     paths = write_table([_row(failures)], paper, tmp_path / "t", "caption")
-    rec = blank_unsolved(_row(failures))
-    assert all((rec[k] is None) == blank for k in METRIC_KEYS)
-    assert (rec["pairs"], rec["failures"]) == (9, failures)
+    rec = ResultRow.from_json(_row(failures)).blanked()
+    assert all((rec[m.key] is None) == blank for m in METRICS)
+    assert (rec.pairs, rec.failures) == (9, failures)
     md_row = paths[".md"].read_text().splitlines()[-1].split("|")[2:-1]
     ours = [cell.split(" / ")[0].strip() for cell in md_row[:-2]]
     assert (ours == ["-"] * len(ours)) == blank, md_row

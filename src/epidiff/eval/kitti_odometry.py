@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .results import R_REL, T_REL
+
 LENGTHS_M = (100, 200, 300, 400, 500, 600, 700, 800)
 STEP_FRAMES = 10
 
@@ -47,12 +49,13 @@ def segment_errors(T_gt: np.ndarray, T_est: np.ndarray, lengths=LENGTHS_M, step:
 
 
 def kitti_relative_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float | int | None]:
-    """``{"t_rel_pct", "r_rel_deg_per_100m", "segments"}``; ``None`` values when the path is < 100 m."""
+    """The KITTI drifts :data:`~epidiff.eval.results.T_REL` and :data:`~epidiff.eval.results.R_REL`
+    (by key) and ``"segments"``; ``None`` values when the path is < 100 m."""
     err = segment_errors(T_gt, T_est)
     if len(err) == 0:
-        return {"t_rel_pct": None, "r_rel_deg_per_100m": None, "segments": 0}
+        return {T_REL.key: None, R_REL.key: None, "segments": 0}
     return {
-        "t_rel_pct": float(100.0 * err[:, 2].mean()),
-        "r_rel_deg_per_100m": float(np.degrees(err[:, 1].mean()) * 100.0),
+        T_REL.key: float(100.0 * err[:, 2].mean()),
+        R_REL.key: float(np.degrees(err[:, 1].mean()) * 100.0),
         "segments": int(len(err)),
     }

@@ -15,6 +15,7 @@ import numpy as np
 from ..checks import check_int
 from ..geometry.epipolar import essential_from_Rt, fundamental_from_essential, sampson_distance
 from ..geometry.se3 import invert_T, make_T, rotation_angle_deg
+from .results import APE, APE_R, ATE
 
 __all__ = [
     "rre_deg",
@@ -215,11 +216,14 @@ def scale_translation(t_unit: np.ndarray, scale: float) -> np.ndarray:
 def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
     """ATE, APE and APE-R of an estimated trajectory, computed by evo (docs/CONVENTIONS.md).
 
-    - ``ATE_m``: evo APE translation RMSE after SE(3) Umeyama alignment (no scale correction),
-      what ``evo_ape kitti gt.txt est.txt -a`` prints as rmse.
+    - :data:`~epidiff.eval.results.ATE`: evo APE translation RMSE after SE(3) Umeyama alignment
+      (no scale correction), what ``evo_ape kitti gt.txt est.txt -a`` prints as rmse.
       NaN when evo cannot align (a stationary or exactly collinear estimate).
-    - ``APE_m``: evo APE translation RMSE without alignment.
-    - ``APE_R_deg``: evo APE rotation angle (deg) mean without alignment.
+    - :data:`~epidiff.eval.results.APE`: evo APE translation RMSE without alignment.
+    - :data:`~epidiff.eval.results.APE_R`: evo APE rotation angle (deg) mean without alignment.
+
+    Returns:
+        ``{metric key: value}`` of those three metrics.
 
     Args:
         T_gt: ``(N, 4, 4)`` ground-truth camera-to-world poses.
@@ -251,9 +255,9 @@ def absolute_metrics(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
         # (e.g. every pair failed) cannot be aligned; evo_ape -a fails on it too.
         ate = float("nan")
     return {
-        "ATE_m": ate,
-        "APE_m": stat(ref, est, PR.translation_part, ST.rmse),
-        "APE_R_deg": stat(ref, est, PR.rotation_angle_deg, ST.mean),
+        ATE.key: ate,
+        APE.key: stat(ref, est, PR.translation_part, ST.rmse),
+        APE_R.key: stat(ref, est, PR.rotation_angle_deg, ST.mean),
     }
 
 

@@ -33,6 +33,7 @@ from ..timing import section
 from . import metrics
 from .kitti_odometry import kitti_relative_metrics
 from .methods import MethodSpec, parse_method
+from .results import APE, APE_R, ATE, R_REL, RRE, RTE, SAMPSON, SAMPSON_GT, SAMPSON_INLIERS, T_REL, Metric, ResultRow
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,16 @@ class PairRecord:
     T_i_j: np.ndarray | None = None  #: estimated relative pose (camera j in camera i), scaled
 
 
+#: The metrics of a row that are means over its solved pairs: metric -> :class:`PairRecord` attribute.
+PAIR_METRICS: dict[Metric, str] = {
+    RRE: "rre_deg",
+    RTE: "rte_m",
+    SAMPSON: "sampson_px2",
+    SAMPSON_INLIERS: "sampson_inliers_px2",
+    SAMPSON_GT: "sampson_gt_px2",
+}
+
+
 @dataclass
 class RowResult:
     """A row over the whole sequence."""
@@ -83,37 +94,25 @@ class RowResult:
     pairs: list[PairRecord] = field(default_factory=list)
     T_w_c: np.ndarray | None = None  #: accumulated trajectory (N, 4, 4), starts at identity
     seconds: float = 0.0  #: matching (+ refinement) and estimation time, as if the row ran alone
-    row: dict | None = None  #: the metrics.json table row, set by :func:`evaluate_sequence`
+    row: ResultRow | None = None  #: the metrics.json table row, set by :func:`evaluate_sequence`
     #: runs 1 .. repeats - 1 of a non-deterministic estimator, each over every pair (else empty)
     reruns: list[list[PairRecord]] = field(default_factory=list)
 
-    def summarise(self, T_gt: np.ndarray) -> dict:
+    def summarise(self, T_gt: np.ndarray) -> ResultRow:
         """The metrics.json table row (docs/CONVENTIONS.md); ``T_gt`` starts at identity."""
         ok = [p for p in self.pairs if p.ok]
 
-        def mean(key: str) -> float:
-            vals = np.array([getattr(p, key) for p in ok], float)
+        def mean(attr: str) -> float:
+            vals = np.array([getattr(p, attr) for p in ok], float)
             vals = vals[np.isfinite(vals)]
             return float(vals.mean()) if len(vals) else float("nan")
 
         absm = metrics.absolute_metrics(T_gt, self.T_w_c)
         kitti = kitti_relative_metrics(T_gt, self.T_w_c)  # None where the path is shorter than 100 m
-        return {
-            "method": self.spec.name,
-            "RRE_deg": mean("rre_deg"),
-            "RTE_m": mean("rte_m"),
-            "Sampson_px2": mean("sampson_px2"),
-            "Sampson_inliers_px2": mean("sampson_inliers_px2"),
-            "Sampson_gt_px2": mean("sampson_gt_px2"),
-            "ATE_m": absm["ATE_m"],
-            "APE_m": absm["APE_m"],
-            "APE_R_deg": absm["APE_R_deg"],
-            "t_rel_pct": kitti["t_rel_pct"],
-            "r_rel_deg_per_100m": kitti["r_rel_deg_per_100m"],
-            "pairs": len(self.pairs),
-            "failures": len(self.pairs) - len(ok),
-            "seconds": self.seconds,
-        }
+        values = {m.key: mean(attr) for m, attr in PAIR_METRICS.items()}
+        values |= {m.key: absm[m.key] for m in (ATE, APE, APE_R)}
+        values |= {m.key: kitti[m.key] for m in (T_REL, R_REL)}
+        return ResultRow(self.spec.name, len(self.pairs), len(self.pairs) - len(ok), values, self.seconds)
 
 
 PartFactory = Callable[[str], object]
@@ -356,18 +355,14 @@ def per_pair_table(results: Sequence[RowResult]) -> list[dict]:
                     "status": p.status,
                     "n_corr": p.n_corr,
                     "n_used": p.n_used,
-                    "RRE_deg": p.rre_deg,
-                    "RTE_m": p.rte_m,
-                    "Sampson_px2": p.sampson_px2,
-                    "Sampson_inliers_px2": p.sampson_inliers_px2,
-                    "Sampson_gt_px2": p.sampson_gt_px2,
+                    **{m.key: getattr(p, attr) for m, attr in PAIR_METRICS.items()},
                     "scale": p.scale,
                 }
             )
     return rows
 
 
-def table_rows(results: Sequence[RowResult]) -> list[dict]:
+def table_rows(results: Sequence[RowResult]) -> list[ResultRow]:
     """The metrics.json ``table`` (computed once in :func:`evaluate_sequence`)."""
     return [r.row for r in results]
 

@@ -16,13 +16,13 @@ import numpy as np
 from ..data.types import StereoSequence
 from ..devices import cpu_description
 from ..errors import ConfigError
-from ..io.atomic import atomic_save_json
 from . import parts as parts_mod
 from .compare import refiner_effect, repeated_runs
 from .methods import REFERENCE_ROWS, REFINERS
 from .params import TABLES
 from .pipeline import EvalConfig, evaluate_sequence, per_pair_table, table_rows, write_trajectories
-from .tables import blank_unsolved, read_paper_table, write_table
+from .results import write_metrics_json
+from .tables import read_paper_table, write_table
 
 
 def resolve_methods(methods: str | Sequence[str], table: str) -> tuple[list[str], list[str]]:
@@ -84,7 +84,8 @@ def run_evaluation(
             metrics.json that lie under ``out_dir`` name that final location. None: ``out_dir``.
 
     Returns:
-        The metrics.json content (plus ``"results"``: the :class:`RowResult` objects, not saved).
+        The metrics.json content, its ``"table"`` as :class:`~epidiff.eval.results.ResultRow`
+        objects (plus ``"results"``: the :class:`RowResult` objects, and ``"T_gt"``, not saved).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,12 +97,11 @@ def run_evaluation(
     frames = [0] + [pr.j for pr in results[0].pairs] if results else [0]
     T_gt = seq.T_w_c[frames]
     write_trajectories(results, T_gt, seq.times[frames], out / "trajectories")
-    table_recs = [blank_unsolved(r) for r in table_rows(results)]  # no solved pair: '-' throughout
+    table_recs = [r.blanked() for r in table_rows(results)]  # no solved pair: '-' throughout
     paper = read_paper_table(paper_csv, table)
     table_paths = write_table(table_recs, paper, table_out, caption)
     n_pairs = len(results[0].pairs) if results else 0
-    metrics = {
-        "table": [{k: _finite_or_none(v) for k, v in r.items()} for r in table_recs],
+    sections = {
         "not_implemented": missing,
         "dataset": dataset_info
         | {"frames": len(frames), "pairs": n_pairs, "stride": eval_cfg.stride, "scale": eval_cfg.scale},
@@ -123,7 +123,7 @@ def run_evaluation(
         # raw matches (epidiff.refiners.guard; empty without a guard)
         "refiner_guard": {name: g.report() for name, g in p.guarded.items()},
     }
-    atomic_save_json(out / "metrics.json", metrics)
-    metrics["results"] = results
+    write_metrics_json(out / "metrics.json", table_recs, **sections)
+    metrics = {"table": table_recs, **sections, "results": results}
     metrics["T_gt"] = np.linalg.inv(T_gt[0]) @ T_gt
     return metrics

@@ -1,65 +1,36 @@
-"""Tables I and II as CSV, Markdown and LaTeX, our values beside the paper's (docs/CONVENTIONS.md)."""
+"""Tables I and II as CSV, Markdown, LaTeX and JSON, our values beside the paper's (docs/CONVENTIONS.md).
+
+The columns are the metrics of :mod:`epidiff.eval.results`; the ``.json`` file holds the rows
+(:func:`~epidiff.eval.results.write_metrics_json`), the caption and the paper's values, and is
+what the report and the README are written from (:func:`read_table_json`, :func:`table_markdown`).
+"""
 
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 from ..errors import DatasetError
 from ..io.atomic import atomic_write
-
-#: The table's columns: (metrics.json key, paper CSV column, header).
-COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("RRE_deg", "RRE_deg", "RRE (deg)"),
-    ("RTE_m", "RTE_m", "RTE (m)"),
-    ("Sampson_px2", "Sampson", "Sampson (px^2)"),
-    ("ATE_m", "ATE_m", "ATE (m)"),
-    ("APE_m", "APE_m", "APE (m)"),
-    ("APE_R_deg", "APE_R_deg", "APE-R (deg)"),
-)
-EXTRA_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("Sampson_inliers_px2", "Sampson inliers (px^2)"),
-    ("Sampson_gt_px2", "Sampson GT-F (px^2)"),
-    ("t_rel_pct", "KITTI t_rel (%)"),
-    ("r_rel_deg_per_100m", "KITTI r_rel (deg/100 m)"),
-    ("pairs", "pairs"),
-    ("failures", "failures"),
-)
+from .results import COUNTS, METRICS, PAPER_METRICS, ResultRow, fmt_value, read_metrics_json, write_metrics_json
 
 TABLE_IDS = {"I": "I_kitti_seq09_first100", "II": "II_tartanair_neighbourhood_100"}
 
-#: The keys of a table row measured on solved pairs: ``None`` (shown ``-``) in a row that solved none.
-METRIC_KEYS: tuple[str, ...] = tuple(c[0] for c in COLUMNS) + (
-    "Sampson_inliers_px2",
-    "Sampson_gt_px2",
-    "t_rel_pct",
-    "r_rel_deg_per_100m",
-)
+Paper = Mapping[str, Mapping[str, float]]
 
 
-def blank_unsolved(row: Mapping) -> dict:
-    """``row`` with every metric of :data:`METRIC_KEYS` set to ``None`` when it solved no pair.
-
-    A row whose every pair failed has a trajectory that stands still; its APE and APE-R would
-    measure only the ground truth's motion, not the method. ``pairs`` and ``failures`` stay.
-
-    Args:
-        row: a metrics.json table row (``pairs``, ``failures`` and the metric keys).
-    """
-    out = dict(row)
-    pairs, failures = row.get("pairs"), row.get("failures")
-    if isinstance(pairs, int) and pairs > 0 and failures == pairs:
-        out.update({k: None for k in METRIC_KEYS if k in out})
-    return out
+def as_row(row: ResultRow | Mapping[str, Any]) -> ResultRow:
+    """``row`` as a :class:`~epidiff.eval.results.ResultRow` (a mapping read as a metrics.json row)."""
+    return row if isinstance(row, ResultRow) else ResultRow.from_json(row, "table row")
 
 
 def read_paper_table(path: str | Path, table: str) -> dict[str, dict[str, float]]:
     """The paper's rows of one table from ``paper_tables.csv``.
 
     Args:
-        path: the CSV (columns ``table, method, RRE_deg, RTE_m, Sampson, ATE_m, APE_m, APE_R_deg``).
+        path: the CSV (columns ``table``, ``method`` and the ``paper`` column of each metric of
+            :data:`~epidiff.eval.results.PAPER_METRICS`).
         table: ``"I"``, ``"II"`` or the full table id.
 
     Returns:
@@ -79,99 +50,122 @@ def read_paper_table(path: str | Path, table: str) -> dict[str, dict[str, float]
     return rows
 
 
-def _fmt(v: float | int | None, digits: int = 4) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "-"
-    if isinstance(v, int):
-        return str(v)
-    return f"{v:.{digits}f}"
-
-
-def merge_with_paper(rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]]) -> list[dict]:
-    """One record per row: our columns, ``paper_<col>`` and ``diff_<col>`` (ours - paper).
+def merge_with_paper(rows: Sequence[ResultRow | Mapping], paper: Paper) -> list[dict]:
+    """One record per row: our columns, ``paper_<key>`` and ``diff_<key>`` (ours - paper).
 
     Rows the paper does not have (reference rows) get ``None`` in the paper and diff columns; a
-    row that solved no pair gets ``None`` in every metric (:func:`blank_unsolved`).
+    row that solved no pair gets ``None`` in every metric (:meth:`ResultRow.blanked`).
     """
     out = []
     for r in rows:
-        rec = blank_unsolved(r)
-        p = paper.get(r["method"])
-        for key, pkey, _ in COLUMNS:
-            pv = None if p is None else p[pkey]
-            rec[f"paper_{key}"] = pv
-            ours = rec.get(key)
-            rec[f"diff_{key}"] = None if pv is None or ours is None else ours - pv
+        row = as_row(r).blanked()
+        rec: dict[str, Any] = row.to_json()
+        p = paper.get(row.method)
+        for m in PAPER_METRICS:
+            pv = None if p is None else p[m.paper]
+            ours = rec[m.key]
+            rec[f"paper_{m.key}"] = pv
+            rec[f"diff_{m.key}"] = None if pv is None or ours is None else ours - pv
         out.append(rec)
     return out
 
 
-def write_table(
-    rows: Sequence[Mapping], paper: Mapping[str, Mapping[str, float]], out_prefix: str | Path, caption: str
-) -> dict[str, Path]:
-    """Write ``<out_prefix>.csv``, ``.md`` and ``.tex`` (atomically).
-
-    Args:
-        rows: metrics.json table rows (``method`` plus the keys of :data:`COLUMNS` and
-            :data:`EXTRA_COLUMNS`).
-        paper: :func:`read_paper_table` output.
-        out_prefix: e.g. ``<out_dir>/table1_kitti``.
-        caption: the table caption (dataset, frames, scale mode).
-
-    Returns:
-        The three written paths by suffix.
-    """
-    merged = merge_with_paper(rows, paper)
-    prefix = Path(out_prefix)
-    prefix.parent.mkdir(parents=True, exist_ok=True)
-    keys = ["method"] + [c[0] for c in COLUMNS] + [c[0] for c in EXTRA_COLUMNS]
-    keys += [f"paper_{c[0]}" for c in COLUMNS] + [f"diff_{c[0]}" for c in COLUMNS]
-    paths = {s: prefix.with_suffix(s) for s in (".csv", ".md", ".tex")}
-
-    with atomic_write(paths[".csv"]) as fh:
-        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        for rec in merged:
-            w.writerow({k: ("" if rec.get(k) is None else rec.get(k)) for k in keys})
-
-    head = ["Method"] + [h for _, _, h in COLUMNS] + [h for _, h in EXTRA_COLUMNS]
+def table_markdown(rows: Sequence[ResultRow | Mapping], paper: Paper, caption: str) -> str:
+    """The Markdown table: caption, then per row each metric as ``ours / paper (ours - paper)``."""
+    head = ["Method", *[m.header for m in METRICS], *COUNTS]
     md = [
         f"**{caption}** Each cell: ours / paper (ours - paper).",
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
     ]
-    for rec in merged:
+    for rec in merge_with_paper(rows, paper):
         cells = [rec["method"]]
-        for key, _, _ in COLUMNS:
-            cell = _fmt(rec.get(key))
-            if rec[f"paper_{key}"] is not None:
-                cell += f" / {_fmt(rec[f'paper_{key}'])} ({_fmt(rec[f'diff_{key}'])})"
+        for m in METRICS:
+            cell = fmt_value(rec[m.key])
+            if rec.get(f"paper_{m.key}") is not None:
+                cell += f" / {fmt_value(rec[f'paper_{m.key}'])} ({fmt_value(rec[f'diff_{m.key}'])})"
             cells.append(cell)
-        cells += [_fmt(rec.get(k)) for k, _ in EXTRA_COLUMNS]
+        cells += [fmt_value(rec[k]) for k in COUNTS]
         md.append("| " + " | ".join(cells) + " |")
-    with atomic_write(paths[".md"]) as fh:
-        fh.write("\n".join(md) + "\n")
+    return "\n".join(md) + "\n"
 
+
+def table_latex(rows: Sequence[ResultRow | Mapping], paper: Paper, caption: str) -> str:
+    """The LaTeX table: ours and the paper's value of each paper metric."""
     tex = [
         "\\begin{table}[t]",
         "\\centering",
         f"\\caption{{{_tex_escape(caption)}}}",
-        "\\begin{tabular}{l" + "r" * (2 * len(COLUMNS)) + "}",
+        "\\begin{tabular}{l" + "r" * (2 * len(PAPER_METRICS)) + "}",
         "\\toprule",
-        "Method & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex_escape(h)}}}" for _, _, h in COLUMNS) + " \\\\",
-        " & " + " & ".join(["ours & paper"] * len(COLUMNS)) + " \\\\",
+        "Method & "
+        + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex_escape(m.header)}}}" for m in PAPER_METRICS)
+        + " \\\\",
+        " & " + " & ".join(["ours & paper"] * len(PAPER_METRICS)) + " \\\\",
         "\\midrule",
     ]
-    for rec in merged:
+    for rec in merge_with_paper(rows, paper):
         vals = []
-        for key, _, _ in COLUMNS:
-            vals += [_fmt(rec.get(key)), _fmt(rec[f"paper_{key}"])]
+        for m in PAPER_METRICS:
+            vals += [fmt_value(rec[m.key]), fmt_value(rec[f"paper_{m.key}"])]
         tex.append(_tex_escape(rec["method"]) + " & " + " & ".join(vals) + " \\\\")
     tex += ["\\bottomrule", "\\end{tabular}", "\\end{table}"]
+    return "\n".join(tex) + "\n"
+
+
+def write_table(
+    rows: Sequence[ResultRow | Mapping], paper: Paper, out_prefix: str | Path, caption: str
+) -> dict[str, Path]:
+    """Write ``<out_prefix>.json``, then ``.csv``, ``.md`` and ``.tex`` from it (atomically).
+
+    Args:
+        rows: the table rows (:class:`~epidiff.eval.results.ResultRow`, or metrics.json rows).
+        paper: :func:`read_paper_table` output.
+        out_prefix: e.g. ``<out_dir>/table1_kitti``.
+        caption: the table caption (dataset, frames, scale mode).
+
+    Returns:
+        The four written paths by suffix.
+    """
+    prefix = Path(out_prefix)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    paths = {s: prefix.with_suffix(s) for s in (".json", ".csv", ".md", ".tex")}
+    table = [as_row(r) for r in rows]
+    write_metrics_json(
+        paths[".json"],
+        table,
+        caption=caption,
+        paper={r.method: dict(paper[r.method]) for r in table if r.method in paper},
+    )
+    table, paper, caption = read_table_json(paths[".json"])  # every file below from what the JSON holds
+
+    keys = ["method", *[m.key for m in METRICS], *COUNTS]
+    keys += [f"paper_{m.key}" for m in PAPER_METRICS] + [f"diff_{m.key}" for m in PAPER_METRICS]
+    with atomic_write(paths[".csv"]) as fh:
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for rec in merge_with_paper(table, paper):
+            w.writerow({k: ("" if rec.get(k) is None else rec.get(k)) for k in keys})
+    with atomic_write(paths[".md"]) as fh:
+        fh.write(table_markdown(table, paper, caption))
     with atomic_write(paths[".tex"]) as fh:
-        fh.write("\n".join(tex) + "\n")
+        fh.write(table_latex(table, paper, caption))
     return paths
+
+
+def read_table_json(path: str | Path) -> tuple[list[ResultRow], dict[str, dict[str, float]], str]:
+    """``(rows, paper, caption)`` of a table's ``.json`` written by :func:`write_table`.
+
+    Raises:
+        DatasetError: naming the file: not such a file (:func:`~epidiff.eval.results.read_metrics_json`),
+            or no ``caption`` string / ``paper`` mapping.
+    """
+    rows, rest = read_metrics_json(path)
+    caption, paper = rest.get("caption"), rest.get("paper")
+    if not isinstance(caption, str) or not isinstance(paper, dict):
+        raise DatasetError(f"{path}: a table's JSON needs a 'caption' string and a 'paper' mapping")
+    return rows, paper, caption
 
 
 def _tex_escape(s: str) -> str:

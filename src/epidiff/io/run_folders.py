@@ -263,7 +263,10 @@ class RunFolder:
         return target
 
     def place(
-        self, p: str | os.PathLike[str], param: str = "table_out", suffixes: tuple[str, ...] = (".csv", ".md", ".tex")
+        self,
+        p: str | os.PathLike[str],
+        param: str = "table_out",
+        suffixes: tuple[str, ...] = (".json", ".csv", ".md", ".tex"),
     ) -> Path:
         """Where the run writes the files of prefix ``p`` (``p.with_suffix(s)`` for ``suffixes``).
 
