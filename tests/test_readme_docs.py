@@ -34,10 +34,35 @@ def test_readme_generated_blocks_match_their_sources():
 
 
 def test_results_block_reads_every_row_of_both_tables():
-    report = (ROOT / "figures" / "REPORT.md").read_text()
-    block = results_block(report)
+    from epidiff.eval.tables import read_table_json
+
+    block = results_block(ROOT / "figures")
     assert "**Table I (KITTI)**" in block and "**Table II (TartanAir)**" in block
-    assert "| Sparse Epi Matcher + DDPM + GraphDiffSVD |" in block and "| Deep Fundamental Matrix |" in block
+    for stem in ("table1_kitti", "table2_tartanair"):
+        rows, _, _ = read_table_json(ROOT / "figures" / f"{stem}.json")
+        for r in rows:
+            assert f"| {r.method} |" in block and f"| {r.failures} / {r.pairs} |" in block
+
+
+def test_results_block_needs_no_markdown(tmp_path):
+    """The README's results come from the tables' JSON alone: no REPORT.md, no table .md beside it."""
+    import shutil
+
+    for stem in ("table1_kitti", "table2_tartanair"):
+        shutil.copy(ROOT / "figures" / f"{stem}.json", tmp_path)
+    assert results_block(tmp_path) == results_block(ROOT / "figures")
+
+
+def test_committed_tables_are_what_their_json_makes(tmp_path):
+    """figures/table*.{csv,md,tex} are written from figures/table*.json: rewriting them from the
+    JSON gives the committed files byte for byte."""
+    from epidiff.eval.tables import read_table_json, write_table
+
+    for stem in ("table1_kitti", "table2_tartanair"):
+        rows, paper, caption = read_table_json(ROOT / "figures" / f"{stem}.json")
+        paths = write_table(rows, paper, tmp_path / stem, caption)
+        for suffix, p in paths.items():
+            assert p.read_bytes() == (ROOT / "figures" / f"{stem}{suffix}").read_bytes(), p.name
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)

@@ -3,7 +3,9 @@
 ``python -m epidiff.plotting.readme`` rewrites every block between
 ``<!-- BEGIN generated: NAME ... -->`` and ``<!-- END generated: NAME -->`` of ``README.md``:
 
-- ``results``: Tables I and II of ``figures/REPORT.md`` (written by notebook 07), our values only;
+- ``results``: Tables I and II, our values only, from the tables' rows in ``figures/table1_kitti.json``
+  and ``figures/table2_tartanair.json`` (:func:`epidiff.eval.tables.write_table`, copied there by
+  notebook 07);
 - ``stages``: the per-stage time of a pair, ``figures/bench/stages/bench.json``
   (``python -m epidiff.bench``, ``make speed``);
 - ``speed`` and ``epoch-times``: the GPU-check benchmark's ``results.json`` in ``figures/bench/``
@@ -23,7 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import DatasetError
+from ..eval.results import summary_markdown
+from ..eval.tables import read_table_json
 from ..paths import repo_root
+from .report import TABLE_STEMS, TABLE_TITLES
 
 __all__ = [
     "results_block",
@@ -42,40 +47,16 @@ _BLOCK = re.compile(
 )
 
 
-def _section_table(report: str, heading: str) -> list[list[str]]:
-    """The first markdown table after ``## heading`` as rows of cells (header first)."""
-    m = re.search(rf"^## {re.escape(heading)}\s*$(.*?)(?=^## |\Z)", report, re.M | re.S)
-    if m is None:
-        raise DatasetError(f"REPORT.md: no section '## {heading}'")
-    rows: list[str] = []
-    for ln in m.group(1).splitlines():
-        if ln.startswith("|"):
-            rows.append(ln)
-        elif rows:
-            break  # the first table ends at its first non-table line
-    if len(rows) < 3:
-        raise DatasetError(f"REPORT.md: section '## {heading}' holds no table")
-    return [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in rows if not set(ln) <= set("|-: ")]
+def results_block(figures: Path) -> str:
+    """Tables I and II of the tables' JSON files in ``figures``: RRE, RTE, ATE and failures of every row (ours).
 
-
-def _ours(cell: str) -> str:
-    return cell.split(" / ")[0].strip()
-
-
-def results_block(report: str) -> str:
-    """Tables I and II of a ``REPORT.md`` text: RRE, RTE, ATE and failures of every row (ours)."""
+    Raises:
+        DatasetError: a table's JSON is missing or malformed (naming the file).
+    """
     out = []
-    for heading in ("Table I (KITTI)", "Table II (TartanAir)"):
-        rows = _section_table(report, heading)
-        head = rows[0]
-        col = {name: head.index(name) for name in ("Method", "RRE (deg)", "RTE (m)", "ATE (m)", "pairs", "failures")}
-        out += [f"**{heading}**", "", "| row | RRE (deg) | RTE (m) | ATE (m) | failures |", "|---|---|---|---|---|"]
-        for r in rows[1:]:
-            out.append(
-                f"| {r[col['Method']]} | {_ours(r[col['RRE (deg)']])} | {_ours(r[col['RTE (m)']])} | "
-                f"{_ours(r[col['ATE (m)']])} | {r[col['failures']]} / {r[col['pairs']]} |"
-            )
-        out.append("")
+    for key, heading in TABLE_TITLES.items():
+        rows, _, _ = read_table_json(Path(figures) / f"{TABLE_STEMS[key]}.json")
+        out += [f"**{heading}**", "", *summary_markdown(rows), ""]
     return "\n".join(out)
 
 
@@ -162,7 +143,7 @@ def epoch_times_block(res: dict[str, Any]) -> str:
 def render_blocks(root: Path | None = None) -> dict[str, str]:
     """Every generated block, from the files under ``root`` (default: the repository)."""
     root = root or repo_root()
-    blocks = {"results": results_block((root / "figures" / "REPORT.md").read_text())}
+    blocks = {"results": results_block(root / "figures")}
     stages = root / STAGES_RESULTS
     if stages.is_file():
         blocks["stages"] = stages_block(_bench(stages))

@@ -17,6 +17,8 @@ import numpy as np
 
 from ..data.kitti import read_kitti_poses
 from ..eval.compare import refiner_effect_markdown, repeats_markdown
+from ..eval.results import ResultRow, summary_markdown
+from ..eval.tables import read_table_json, table_markdown
 from ..paths import repo_root
 from ..eval.methods import slugify
 from ..io.atomic import atomic_write, remove_stale_temps
@@ -92,6 +94,8 @@ def copy_figure(src_stem: Path, dst_dir: Path, name: str) -> list[Path]:
 
 #: The table files notebook 07 copies into ``figures_dir``: notebook -> file stem there.
 TABLE_STEMS = {"05": "table1_kitti", "06": "table2_tartanair"}
+#: The report's section of each table (and the README's heading of it): notebook -> title.
+TABLE_TITLES = {"05": "Table I (KITTI)", "06": "Table II (TartanAir)"}
 
 
 def copy_tables(metrics: Mapping[str, dict | None], figures_dir: Path) -> dict[str, list[Path]]:
@@ -167,18 +171,12 @@ def _training_summary(key: str, m: dict) -> list[str]:
             f"px^2 ({_fmt(held.get('reduction_pct'))} %), {held.get('pairs_improved')} pairs improved; training "
             f"{_fmt(m.get('train_seconds'))} s."
         ]
-    out = [
+    rows = [ResultRow.from_json(r, "04_train_graph_svd metrics.json held_out") for r in held.get("rows", [])]
+    return [
         f"Held-out `{held.get('sequence')}`, {held.get('frames')} frames, scale {held.get('scale')}.",
         "",
-        "| row | RRE (deg) | RTE (m) | ATE (m) | failures / pairs |",
-        "|---|---|---|---|---|",
+        *summary_markdown(rows, spec=".4g", failures_header="failures / pairs"),
     ]
-    for r in held.get("rows", []):
-        out.append(
-            f"| {r['method']} | {_fmt(r['RRE_deg'])} | {_fmt(r['RTE_m'])} | {_fmt(r['ATE_m'])} | "
-            f"{r['failures']} / {r['pairs']} |"
-        )
-    return out
 
 
 def _shown(path: object) -> str:
@@ -223,14 +221,18 @@ def write_report(
         ]
     else:
         lines += [_missing("01"), ""]
-    for key, title in (("05", "Table I (KITTI)"), ("06", "Table II (TartanAir)")):
+    for key, title in TABLE_TITLES.items():
         lines += [f"## {title}", ""]
         m = metrics.get(key)
         if not m:
             lines += [_missing(key), ""]
             continue
-        md = Path(m["files"][".md"])
-        lines += [md.read_text().strip() if md.is_file() else f"_table file {md} missing_", ""]
+        tj = (m.get("files") or {}).get(".json")  # the table's rows: absent from a run of an older version
+        if tj is None:
+            lines += [_missing(key), ""]
+            continue
+        tj = Path(tj)
+        lines += [table_markdown(*read_table_json(tj)).strip() if tj.is_file() else f"_table file {tj} missing_", ""]
         d = m["dataset"]
         lines += [
             f"Data: `{_shown(d.get('root'))}`, {d['frames']} frames, {d['pairs']} pairs, scale `{d['scale']}`. "
