@@ -15,7 +15,6 @@ Each step is skipped when nothing that determines it changed (the stamps of
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from epidiff.ablation import (
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
 from epidiff.eval.methods import TABLE_I_ROWS
+from epidiff.eval.results import RRE, ResultRow, read_metrics_json
 from epidiff.params import resolve
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -66,10 +66,10 @@ def real_evaluation(params: dict[str, Any], root: str, seq: str, n_frames: int, 
     return out
 
 
-def _rows(metrics_json: Path) -> dict[str, dict]:
+def _rows(metrics_json: Path) -> dict[str, ResultRow]:
     if not metrics_json.is_file():
         raise ConfigError(f"{metrics_json}: not found (the evaluation of this variant has not run)")
-    return {r["method"]: r for r in json.loads(metrics_json.read_text())["table"]}
+    return {r.method: r for r in read_metrics_json(metrics_json)[0]}
 
 
 def _run(nb: str, params: dict, executed: Path, label: str) -> None:
@@ -98,7 +98,7 @@ def plot(records: list[dict], path: Path) -> Path:
     fig, axes = plt.subplots(1, len(evals), figsize=(6 * len(evals), 0.35 * len(variants) + 1.5), squeeze=False)
     for ax, ev in zip(axes[0], evals):
         y = np.arange(len(variants))
-        for k, (key, label) in enumerate((("RRE_deg_base", "the suite"), ("RRE_deg", "switched to the paper"))):
+        for k, (key, label) in enumerate(((f"{RRE.key}_base", "the suite"), (RRE.key, "switched to the paper"))):
             vals = [
                 np.nanmean([r[key] for r in records if r["variant"] == v and r["evaluation"] == ev] or [np.nan])
                 for v in variants

@@ -28,6 +28,7 @@ import yaml
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
 from epidiff.eval.params import check_eval_params
+from epidiff.eval.results import APE, APE_R, ATE, R_REL, RRE, RTE, T_REL, fmt_value, read_metrics_json
 from epidiff.params import resolve
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,19 +114,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{'FAIL' if err else 'done'}] seq {seq}" + (f": {err}" if err else ""), flush=True)
             if err:
                 failures[seq] = err
-    summary = {s: json.loads((out / s / "metrics.json").read_text())["table"] for s in seqs if s not in failures}
-    (out / "summary.json").write_text(json.dumps({"tables": summary, "failures": failures}, indent=1))
-    keys = ("RRE_deg", "RTE_m", "ATE_m", "APE_m", "APE_R_deg", "t_rel_pct", "r_rel_deg_per_100m", "failures")
+    summary = {s: read_metrics_json(out / s / "metrics.json")[0] for s in seqs if s not in failures}
+    tables = {s: [r.to_json() for r in rows] for s, rows in summary.items()}
+    (out / "summary.json").write_text(json.dumps({"tables": tables, "failures": failures}, indent=1))
+    keys = (*(m.key for m in (RRE, RTE, ATE, APE, APE_R, T_REL, R_REL)), "failures")
     lines = ["| seq | method | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
     for s, rows in summary.items():
         for r in rows:
-            lines.append(
-                f"| {s} | {r['method']} | "
-                + " | ".join(
-                    "-" if r[k] is None else (f"{r[k]:.4f}" if isinstance(r[k], float) else str(r[k])) for k in keys
-                )
-                + " |"
-            )
+            lines.append(f"| {s} | {r.method} | " + " | ".join(fmt_value(r[k]) for k in keys) + " |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'summary.md'}")
     return 1 if failures else 0

@@ -31,6 +31,7 @@ import yaml
 
 from .errors import ConfigError
 from .eval.methods import TABLE_I_ROWS
+from .eval.results import ATE, RRE, RTE, SAMPSON
 from .io.atomic import atomic_write
 
 __all__ = [
@@ -53,7 +54,7 @@ STAGES = ("02", "03", "04", "05")
 #: The name of the variant that switches every departure.
 ALL_OF_THEM = "all of them"
 #: The table's metrics (metrics.json keys of a notebook-05 row).
-METRICS = ("RRE_deg", "RTE_m", "ATE_m", "Sampson_px2", "failures")
+METRICS = (RRE.key, RTE.key, ATE.key, SAMPSON.key, "failures")
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..cli import ArgumentParser, reports_errors
+from ..eval.results import RRE
 from ..timing import SECTIONS, recording, stage_table
 
 __all__ = ["BASELINE", "FULL", "ROWS", "bench_rows", "markdown", "run", "stage_table"]
@@ -107,9 +108,9 @@ def bench_rows(seq, parts, depth_factory, rows=ROWS) -> dict[str, Any]:
             "ms_per_pair": 1e3 * total / pairs,
             "pairs_per_s": pairs / total,
             "stages_ms": _stage_ms(times, pairs, total),
-            "failures": res.row["failures"],
+            "failures": res.row.failures,
             "pairs": pairs,
-            "RRE_deg": res.row["RRE_deg"],
+            RRE.key: res.row[RRE.key],
         }
     base = out.get(BASELINE)
     for r in out.values():

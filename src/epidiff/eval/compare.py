@@ -29,6 +29,7 @@ from ..geometry.se3 import invert_T, relative_pose
 from .methods import REFINERS, MethodSpec
 from .metrics import rre_deg, rte_m
 from .pipeline import RowResult, gt_relative, n_runs, rerun_results
+from .results import ATE, RRE, RTE, SUMMARY
 
 __all__ = [
     "trajectory_relative_errors",
@@ -80,8 +81,9 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
 
     Returns:
         Records ``{"estimator", "base", "refined", "pairs", "common_pairs", "failures",
-        "RRE_deg", "RRE_common_deg", "RRE_all_deg", "RTE_m", "RTE_common_m", "RTE_all_m",
-        "ATE_m"}``; each metric is ``[base, refined]`` (None where undefined, e.g. no common pair).
+        RRE, "RRE_common_deg", "RRE_all_deg", RTE, "RTE_common_m", "RTE_all_m", ATE}`` (the
+        metrics by their :mod:`epidiff.eval.results` keys); each metric is ``[base, refined]``
+        (None where undefined, e.g. no common pair).
     """
     by_parts = {(r.spec.matcher, r.spec.refiner, r.spec.estimator): r for r in results}
     gt = gt_relative(np.asarray(T_gt, np.float64))
@@ -104,18 +106,18 @@ def refiner_effect(results: Sequence[RowResult], T_gt: np.ndarray, refiner: str 
             "common_pairs": int(both.sum()),
             "failures": [int((~ok_b).sum()), int((~ok_r).sum())],
         }
-        for key, attr, unit in (("RRE", "rre_deg", "deg"), ("RTE", "rte_m", "m")):
+        for m, attr, common in ((RRE, "rre_deg", "RRE_common_deg"), (RTE, "rte_m", "RTE_common_m")):
             vb = np.array([getattr(p, attr) for p in base.pairs], float)
             vr = np.array([getattr(p, attr) for p in r.pairs], float)
-            rec[f"{key}_{unit}"] = [_mean(vb[ok_b]), _mean(vr[ok_r])]
-            rec[f"{key}_common_{unit}"] = [_mean(vb[both]), _mean(vr[both])]
+            rec[m.key] = [_mean(vb[ok_b]), _mean(vr[ok_r])]
+            rec[common] = [_mean(vb[both]), _mean(vr[both])]
         for row in (base, r):
             if row.T_w_c is None or len(row.T_w_c) != len(gt):
                 raise ValueError(f"refiner_effect: row {row.spec.name!r} has no trajectory of {len(gt)} poses")
         errs = [trajectory_relative_errors(gt, row.T_w_c) for row in (base, r)]
         rec["RRE_all_deg"] = [_mean(e[0]) for e in errs]
         rec["RTE_all_m"] = [_mean(e[1]) for e in errs]
-        rec["ATE_m"] = [_finite((row.row or {}).get("ATE_m")) for row in (base, r)]  # NaN: not alignable
+        rec[ATE.key] = [_finite((row.row or {}).get(ATE.key)) for row in (base, r)]  # None: not alignable
         out.append(rec)
     return out
 
@@ -146,8 +148,8 @@ def repeated_runs(results: Sequence[RowResult], T_gt: np.ndarray) -> dict | None
         T_gt: ``(N, 4, 4)`` ground-truth poses of the evaluated frames (any origin).
 
     Returns:
-        None when nothing was repeated; else ``{"runs": R, "rows": {row: {"RRE_deg", "RTE_m",
-        "ATE_m", "failures": [one value per run]}}, "refiner_effect": {refiner: [records]}}`` where
+        None when nothing was repeated; else ``{"runs": R, "rows": {row: {the keys of the
+        SUMMARY metrics and "failures": [one value per run]}}, "refiner_effect": {refiner: [records]}}`` where
         each record is the mean over the R runs of the :func:`refiner_effect` record of a row pair
         with a repeated row in it (plus ``runs`` and ``refined_lower``).
     """
@@ -158,7 +160,7 @@ def repeated_runs(results: Sequence[RowResult], T_gt: np.ndarray) -> dict | None
     repeated = {r.spec.name for r in results if r.reruns}
     rows = {
         r.spec.name: {
-            key: [_finite(run[idx].row[key]) for run in runs] for key in ("RRE_deg", "RTE_m", "ATE_m", "failures")
+            key: [_finite(run[idx].row[key]) for run in runs] for key in (*(m.key for m in SUMMARY), "failures")
         }
         for idx, r in enumerate(results)
         if r.reruns
@@ -182,16 +184,16 @@ def refiner_effect_markdown(records: Sequence[dict]) -> str:
     """A markdown table of :func:`refiner_effect` records (``base -> refined`` per cell)."""
     head = (
         "| estimator | failures | RRE own (deg) | RRE common (deg) | RRE all (deg) | RTE own (m) "
-        "| RTE common (m) | RTE all (m) | ATE (m) | common pairs |"
+        f"| RTE common (m) | RTE all (m) | {ATE.header} | common pairs |"
     )
     lines = [head, "|" + "---|" * 10]
     for r in records:
         f = r["failures"]  # counts, or their mean over runs (repeats)
         lines.append(
-            f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r['RRE_deg'], 3)} "
+            f"| {r['estimator']} | {_pair(f, 0 if isinstance(f[0], int) else 1)} | {_pair(r[RRE.key], 3)} "
             f"| {_pair(r['RRE_common_deg'], 3)} "
-            f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r['RTE_m'], 3)} | {_pair(r['RTE_common_m'], 3)} "
-            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r['ATE_m'], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |"
+            f"| {_pair(r['RRE_all_deg'], 3)} | {_pair(r[RTE.key], 3)} | {_pair(r['RTE_common_m'], 3)} "
+            f"| {_pair(r['RTE_all_m'], 3)} | {_pair(r[ATE.key], 2)} | {r['common_pairs']:.4g} / {r['pairs']} |"
         )
     return "\n".join(lines)
 
@@ -208,15 +210,16 @@ def repeats_markdown(rep: dict | None) -> str:
         return "-" if not len(x) else f"{x.mean():.{digits}f} ({x.min():.{digits}f} .. {x.max():.{digits}f})"
 
     n = rep["runs"]
+    digits = {RRE: 3, RTE: 3, ATE: 2}  # per SUMMARY metric (3 for one not named here)
+    head = ["row", *(m.header for m in SUMMARY), "failures"]
     lines = [
         f"Rows of an estimator that cannot be seeded, over {n} runs on the same correspondences: mean (min .. max).",
         "",
-        "| row | RRE (deg) | RTE (m) | ATE (m) | failures |",
-        "|---|---|---|---|---|",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
     ]
     lines += [
-        f"| {name} | {stat(v['RRE_deg'], 3)} | {stat(v['RTE_m'], 3)} | {stat(v['ATE_m'], 2)} "
-        f"| {stat(v['failures'], 1)} |"
+        "| " + " | ".join([name, *(stat(v[m.key], digits.get(m, 3)) for m in SUMMARY), stat(v["failures"], 1)]) + " |"
         for name, v in rep["rows"].items()
     ]
     for ref, recs in rep["refiner_effect"].items():

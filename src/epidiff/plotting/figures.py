@@ -11,6 +11,7 @@ matplotlib.use("Agg", force=False)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..eval.results import RRE, RTE, SAMPSON_GT  # noqa: E402
 from ..io.atomic import atomic_write  # noqa: E402
 
 
@@ -98,9 +99,9 @@ def row_colors(names: Sequence[str]) -> dict[str, tuple]:
 
 
 def plot_per_pair_errors(
-    per_pair: Sequence[Mapping], keys: Sequence[str] = ("RRE_deg", "RTE_m", "Sampson_gt_px2"), title: str = ""
+    per_pair: Sequence[Mapping], keys: Sequence[str] = (RRE.key, RTE.key, SAMPSON_GT.key), title: str = ""
 ) -> plt.Figure:
-    """Per-pair error of every row (one panel per metric; failures marked with x)."""
+    """Per-pair error of every row (one panel per metric key; failures marked with x)."""
     methods = list(dict.fromkeys(r["method"] for r in per_pair))
     colors = row_colors(methods)
     fig, ax = plt.subplots(len(keys), 1, figsize=(11, 2.6 * len(keys)), sharex=True, squeeze=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from ...eval.results import RRE, RTE
 from .settings import EVAL_SEQ, WARMUP_STEPS
 
 __all__ = ["fmt", "portable", "report_markdown"]
@@ -86,13 +87,13 @@ def report_markdown(res: dict) -> str:
         "## Evaluation (Table I rows and reference rows, sequence "
         f"{EVAL_SEQ}, {res['eval']['pairs']} pairs, scale {res['eval']['scale']})",
         "",
-        "| row | s/pair | failures | RRE (deg) | RTE (m) | error |",
+        f"| row | s/pair | failures | {RRE.header} | {RTE.header} | error |",
         "|---|---|---|---|---|---|",
     ]
     for row, r in res["eval"]["rows"].items():
         lines.append(
             f"| {row} | {fmt(r['seconds_per_pair'], '.4f')} | {r['failures']}/{r['pairs']} | "
-            f"{fmt(r.get('RRE_deg'), '.3f')} | {fmt(r.get('RTE_m'), '.4f')} | {r['error'] or ''} |"
+            f"{fmt(r.get(RRE.key), '.3f')} | {fmt(r.get(RTE.key), '.4f')} | {r['error'] or ''} |"
         )
     lines += [
         "",

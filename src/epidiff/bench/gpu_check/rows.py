@@ -18,6 +18,7 @@ def evaluate_rows(data: dict, ckpts: dict[str, str], device: str, s05: dict) -> 
     from ...eval.parts import Parts, PartsConfig
     from ...eval.pipeline import EvalConfig, evaluate_sequence
     from ...eval.report import resolve_methods
+    from ...eval.results import SUMMARY
 
     rows, missing = resolve_methods("all", "I")
     seq = load_kitti_sequence(data["root"], EVAL_SEQ, depth=True)
@@ -54,9 +55,9 @@ def evaluate_rows(data: dict, ckpts: dict[str, str], device: str, s05: dict) -> 
         out[row] = {
             "seconds_per_pair": r.seconds / max(len(r.pairs), 1),
             "pairs": len(r.pairs),
-            "failures": int(m["failures"]),
+            "failures": m.failures,
             "error": None,
-            **{k: m[k] for k in ("RRE_deg", "RTE_m", "ATE_m")},
+            **m.subset(SUMMARY),
         }
     return {
         "sequence": EVAL_SEQ,
