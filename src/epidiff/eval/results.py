@@ -167,9 +167,8 @@ class ResultRow:
 
     def to_json(self) -> dict[str, Any]:
         """The row as ``metrics.json`` holds it: ``method``, each metric key, the counts, ``seconds``."""
-        return {"method": self.method, **self.values, "pairs": self.pairs, "failures": self.failures} | {
-            "seconds": self.seconds
-        }
+        counts = {k: getattr(self, k) for k in COUNTS}
+        return {"method": self.method, **self.values, **counts, "seconds": self.seconds}
 
     @classmethod
     def from_json(cls, rec: Mapping[str, Any], where: str = "metrics.json") -> ResultRow:
