@@ -21,6 +21,7 @@ import numpy as np
 
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
+from epidiff.eval.results import RRE
 from epidiff.eval.seeds import seed_parameters, spread, write_spread
 from epidiff.params import resolve
 
@@ -57,7 +58,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> Path:
 
     fig, axes = plt.subplots(1, len(tables), figsize=(6 * len(tables), 4.5), squeeze=False)
     for ax, (ev, recs) in zip(axes[0], tables.items()):
-        rre = [r for r in recs if r["metric"] == "RRE_deg"]
+        rre = [r for r in recs if r["metric"] == RRE.key]
         y = np.arange(len(rre))
         ax.barh(y, [r["mean"] for r in rre], color="0.85", label="mean")
         for k, r in enumerate(rre):
@@ -65,7 +66,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> Path:
         ax.set_yticks(y, [r["row"] for r in rre], fontsize=7)
         ax.invert_yaxis()
         ax.set_xscale("log")
-        ax.set_xlabel("RRE (deg)")
+        ax.set_xlabel(RRE.header)
         ax.set_title(ev, fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()

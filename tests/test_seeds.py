@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from epidiff.errors import ConfigError
+from epidiff.eval.results import ATE, RRE, RTE
 from epidiff.eval.seeds import SEED_METRICS, seed_parameters, spread, write_spread
 from epidiff.params import resolve
 
@@ -41,8 +42,8 @@ def test_a_seed_run_retrains_into_its_own_folder_with_only_the_training_seed_cha
 
 def _row(rre, failures=0):
     if rre is None:  # a row that solved no pair (blank_unsolved)
-        return {"RRE_deg": None, "RTE_m": None, "ATE_m": None, "failures": failures}
-    return {"RRE_deg": rre, "RTE_m": 2 * rre, "ATE_m": 3 * rre, "failures": failures}
+        return {RRE.key: None, RTE.key: None, ATE.key: None, "failures": failures}
+    return {RRE.key: rre, RTE.key: 2 * rre, ATE.key: 3 * rre, "failures": failures}
 
 
 def test_spread_is_mean_sample_sd_and_range_per_row_and_metric():
@@ -53,11 +54,11 @@ def test_spread_is_mean_sample_sd_and_range_per_row_and_metric():
     }
     recs = {(r["row"], r["metric"]): r for r in spread(by_seed)}
     assert {m for _, m in recs} == set(SEED_METRICS) and [r for r, _ in recs][:1] == ["a"]
-    a = recs["a", "RRE_deg"]
+    a = recs["a", RRE.key]
     assert a["seeds"] == [0, 1, 2] and a["values"] == [0.1, 0.2, 0.3]
     assert math.isclose(a["mean"], 0.2) and math.isclose(a["sd"], np.std([0.1, 0.2, 0.3], ddof=1))
     assert (a["min"], a["max"]) == (0.1, 0.3)
-    assert recs["b", "RTE_m"]["sd"] == 0.0  # a row no seed changes
+    assert recs["b", RTE.key]["sd"] == 0.0  # a row no seed changes
     assert recs["a", "failures"]["values"] == [1.0, 0.0, 0.0]
     one = spread({0: {"a": _row(None)}})  # a row that solved nothing: NaN, left out
     assert all(math.isnan(r["mean"]) and math.isnan(r["sd"]) for r in one if r["metric"] != "failures")

@@ -27,13 +27,16 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..io.atomic import atomic_write
+from .results import SUMMARY
 
 __all__ = ["SEED_METRICS", "TRAINING_STAGES", "seed_parameters", "spread", "write_spread"]
 
 #: The notebooks whose ``seed`` a seed's run changes (the training stages).
 TRAINING_STAGES = ("02", "03", "04")
-#: The metrics whose spread is reported (metrics.json keys of a table row).
-SEED_METRICS = ("RRE_deg", "RTE_m", "ATE_m", "failures")
+#: The metrics whose spread is reported (metrics.json keys of a table row): the summary metrics and
+#: the failures.
+SEED_METRICS: tuple[str, ...] = (*(m.key for m in SUMMARY), "failures")
+_HEADERS = (*(m.header for m in SUMMARY), "failures")
 
 
 def _moved(value: Any, old: str, new: str) -> Any:
@@ -166,7 +169,7 @@ def write_spread(tables: Mapping[str, Sequence[Mapping[str, Any]]], stem: str | 
     for ev, recs in tables.items():
         seeds = recs[0]["seeds"] if recs else []
         lines += [f"**{ev}** (seeds {', '.join(map(str, seeds))}: mean ± sd (min-max))", ""]
-        lines += ["| row | " + " | ".join(SEED_METRICS) + " |", "|---|" + "---|" * len(SEED_METRICS)]
+        lines += ["| row | " + " | ".join(_HEADERS) + " |", "|---|" + "---|" * len(SEED_METRICS)]
         by_row: dict[str, dict[str, Mapping[str, Any]]] = {}
         for r in recs:
             by_row.setdefault(r["row"], {})[r["metric"]] = r
