@@ -52,8 +52,10 @@ ablation: $(VENV)/.installed  ## each departure of docs/DEVIATIONS.md switched b
 	$(PY) scripts/ablation.py --profile $(PROFILE) $(ABLATION_ARGS)
 
 SEEDS_ARGS ?=
-seeds: $(VENV)/.installed  ## stages 02-04 retrained from other seeds, Tables I and II again (after make reproduce) -> figures/seeds.*
+seeds: $(VENV)/.installed  ## stages 02-04 retrained from other seeds, Tables I and II again (after make reproduce) -> figures/seeds.*, REPORT.md
 	$(PY) scripts/seeds.py --profile $(PROFILE) $(SEEDS_ARGS)
+	$(PY) scripts/reproduce.py --profile $(PROFILE)
+	$(PY) -m epidiff.plotting.readme
 
 lock:  ## regenerate environment.lock from the current .venv
 	$(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//' > environment.lock

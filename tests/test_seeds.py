@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from epidiff.errors import ConfigError
+from epidiff.errors import ConfigError, DatasetError
 from epidiff.eval.results import ATE, RRE, RTE
 from epidiff.eval.seeds import SEED_METRICS, seed_parameters, spread, write_spread
 from epidiff.params import resolve
@@ -84,3 +84,18 @@ def test_the_command_checks_its_seeds():
     assert bad.returncode == 2 and "the first seed must be the profile's training seed 0" in bad.stderr
     ok = subprocess.run([*run, "--seeds", "0 5", "--dry-run"], capture_output=True, text=True, cwd=ROOT)
     assert ok.returncode == 0 and "seed 5: notebooks" in ok.stdout and "outputs/seeds/default/seed5" in ok.stdout
+
+
+def test_the_report_shows_the_spread_or_says_how_to_measure_it(tmp_path):
+    from epidiff.plotting.report import write_report
+
+    deviations = ROOT / "docs" / "DEVIATIONS.md"
+    paths = write_spread({"Table I": spread({0: {"a": _row(0.1)}, 1: {"a": _row(0.3)}})}, tmp_path / "seeds", "Cap.")
+    with_seeds = write_report(tmp_path / "R1.md", "x", {}, {}, deviations, [], seeds=paths[".json"]).read_text()
+    section = with_seeds.split("## Spread over training seeds")[1].split("\n## ")[0]
+    assert "Cap." in section and "| a | 0.2 ± 0.141 (0.1-0.3) |" in section
+    without = write_report(tmp_path / "R2.md", "x", {}, {}, deviations, [], seeds=tmp_path / "none.json").read_text()
+    assert "_Not measured for this run: `make seeds`" in without.split("## Spread over training seeds")[1]
+    (tmp_path / "bad.json").write_text("[1]")
+    with pytest.raises(DatasetError, match="bad.json: expected the JSON of make seeds"):
+        write_report(tmp_path / "R3.md", "x", {}, {}, deviations, [], seeds=tmp_path / "bad.json")

@@ -4,3 +4,4 @@ out_dir: outputs/ci/07_figures
 profile: ci
 outputs_root: outputs/ci
 figures_dir: outputs/ci/figures
+seeds_json: outputs/ci/figures/seeds.json

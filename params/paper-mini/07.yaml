@@ -5,3 +5,4 @@ profile: paper-mini
 outputs_root: outputs/paper-mini
 figures_dir: outputs/paper-mini/figures
 device: cpu
+seeds_json: outputs/paper-mini/figures/seeds.json

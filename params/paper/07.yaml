@@ -3,3 +3,4 @@ profile: paper
 outputs_root: outputs/paper
 figures_dir: figures/paper_profile
 device: cuda
+seeds_json: figures/paper_profile/seeds.json

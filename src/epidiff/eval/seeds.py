@@ -25,11 +25,19 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DatasetError
 from ..io.atomic import atomic_write
 from .results import SUMMARY
 
-__all__ = ["SEED_METRICS", "TRAINING_STAGES", "seed_parameters", "spread", "write_spread"]
+__all__ = [
+    "SEED_METRICS",
+    "TRAINING_STAGES",
+    "read_spread",
+    "seed_parameters",
+    "spread",
+    "spread_markdown",
+    "write_spread",
+]
 
 #: The notebooks whose ``seed`` a seed's run changes (the training stages).
 TRAINING_STAGES = ("02", "03", "04")
@@ -140,8 +148,44 @@ def _cell(rec: Mapping[str, Any]) -> str:
     return f"{_fmt(rec['mean'])} ± {_fmt(rec['sd'])} ({_fmt(rec['min'])}-{_fmt(rec['max'])})"
 
 
+def spread_markdown(tables: Mapping[str, Sequence[Mapping[str, Any]]], caption: str) -> str:
+    """The caption and one Markdown table per evaluation: each row's mean ± sd (min-max) per metric."""
+    lines = [caption, ""]
+    for ev, recs in tables.items():
+        seeds = recs[0]["seeds"] if recs else []
+        lines += [f"**{ev}** (seeds {', '.join(map(str, seeds))}: mean ± sd (min-max))", ""]
+        lines += ["| row | " + " | ".join(_HEADERS) + " |", "|---|" + "---|" * len(SEED_METRICS)]
+        by_row: dict[str, dict[str, Mapping[str, Any]]] = {}
+        for r in recs:
+            by_row.setdefault(r["row"], {})[r["metric"]] = r
+        for row, ms in by_row.items():
+            lines.append(f"| {row} | " + " | ".join(_cell(ms[m]) for m in SEED_METRICS) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def read_spread(path: str | Path) -> tuple[str, dict[str, list[dict[str, Any]]]]:
+    """``(caption, tables)`` of a ``<stem>.json`` that :func:`write_spread` wrote.
+
+    Raises:
+        DatasetError: naming the file: unreadable, not JSON, or without ``caption`` and ``tables``.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: cannot be read as the JSON of make seeds ({exc})") from None
+    if (
+        not isinstance(data, dict)
+        or not isinstance(data.get("caption"), str)
+        or not isinstance(data.get("tables"), dict)
+    ):
+        raise DatasetError(f"{path}: expected the JSON of make seeds, a mapping with 'caption' and 'tables'")
+    return data["caption"], data["tables"]
+
+
 def write_spread(tables: Mapping[str, Sequence[Mapping[str, Any]]], stem: str | Path, caption: str) -> dict[str, Path]:
-    """Write ``<stem>.json`` (every record), ``<stem>.csv`` and ``<stem>.md`` (one table per evaluation).
+    """Write ``<stem>.json`` (every record), ``<stem>.csv`` and ``<stem>.md`` (:func:`spread_markdown`).
 
     Args:
         tables: ``{evaluation: records of} :func:`spread`}``; stem: the files' path without suffix;
@@ -165,17 +209,6 @@ def write_spread(tables: Mapping[str, Sequence[Mapping[str, Any]]], stem: str | 
                         "values": " ".join(_fmt(v) for v in r["values"]),
                     }
                 )
-    lines = [caption, ""]
-    for ev, recs in tables.items():
-        seeds = recs[0]["seeds"] if recs else []
-        lines += [f"**{ev}** (seeds {', '.join(map(str, seeds))}: mean ± sd (min-max))", ""]
-        lines += ["| row | " + " | ".join(_HEADERS) + " |", "|---|" + "---|" * len(SEED_METRICS)]
-        by_row: dict[str, dict[str, Mapping[str, Any]]] = {}
-        for r in recs:
-            by_row.setdefault(r["row"], {})[r["metric"]] = r
-        for row, ms in by_row.items():
-            lines.append(f"| {row} | " + " | ".join(_cell(ms[m]) for m in SEED_METRICS) + " |")
-        lines.append("")
     with atomic_write(stem.with_suffix(".md")) as fh:
-        fh.write("\n".join(lines))
+        fh.write(spread_markdown(tables, caption))
     return {s: stem.with_suffix(s) for s in (".json", ".csv", ".md")}

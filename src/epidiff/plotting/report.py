@@ -18,6 +18,7 @@ import numpy as np
 from ..data.kitti import read_kitti_poses
 from ..eval.compare import refiner_effect_markdown, repeats_markdown
 from ..eval.results import ResultRow, summary_markdown
+from ..eval.seeds import read_spread, spread_markdown
 from ..eval.tables import read_table_json, table_markdown
 from ..paths import repo_root
 from ..eval.methods import slugify
@@ -198,8 +199,15 @@ def write_report(
     figures: Mapping[str, list[Path]],
     deviations: Path,
     commands: list[str],
+    seeds: Path | None = None,
 ) -> Path:
-    """Write ``REPORT.md``: data, both tables beside the paper, training summaries, figures, commands."""
+    """Write ``REPORT.md``: data, both tables beside the paper, the spread over training seeds,
+    training summaries, figures, commands.
+
+    Args:
+        seeds: the JSON ``make seeds`` wrote (:func:`epidiff.eval.seeds.write_spread`); None or a
+            missing file: the section says how to measure it.
+    """
     path = Path(path)
     lines = [
         f"# EpiDiffVO reproduction report (profile `{profile}`)",
@@ -253,6 +261,17 @@ def write_report(
                 ]
         if m.get("repeats"):
             lines += [repeats_markdown(m["repeats"]), ""]
+    lines += ["## Spread over training seeds", ""]
+    if seeds is not None and Path(seeds).is_file():
+        caption, tables = read_spread(seeds)
+        lines += [spread_markdown(tables, caption).strip(), ""]
+    else:
+        lines += [
+            "_Not measured for this run: `make seeds` retrains stages 02-04 from other seeds and gives each "
+            "row's mean, standard deviation and range; until then a difference between two learned rows "
+            "may be one seed's._",
+            "",
+        ]
     lines += ["## Training", ""]
     for key in ("02", "03", "04"):
         m = metrics.get(key)
