@@ -57,3 +57,31 @@ def test_no_import_cycle_in_epidiff():
     graph = grimp.build_graph("epidiff", include_external_packages=False)
     adj = {m: set(graph.find_modules_directly_imported_by(m)) for m in graph.modules}
     assert _cycles(adj) == []
+
+
+def _package(module: str, siblings: list[str]) -> str | None:
+    """The sibling package ``module`` belongs to (the longest matching name), if any."""
+    hits = [s for s in siblings if module == s or module.startswith(s + ".")]
+    return max(hits, key=len) if hits else None
+
+
+def test_no_two_siblings_of_a_layer_import_each_other():
+    """Packages that share a layer of the import-linter contract import at most one way."""
+    import tomllib
+    from pathlib import Path
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    (contract,) = [c for c in pyproject["tool"]["importlinter"]["contracts"] if c["type"] == "layers"]
+    graph = grimp.build_graph("epidiff", include_external_packages=False)
+    both = []
+    for layer in contract["layers"]:
+        siblings = [s.strip() for s in layer.split(":")]
+        edges = set()
+        for m in graph.modules:
+            a = _package(m, siblings)
+            for imported in graph.find_modules_directly_imported_by(m) if a else ():
+                b = _package(imported, siblings)
+                if b and b != a:
+                    edges.add((a, b))
+        both += sorted((a, b) for a, b in edges if (b, a) in edges and a < b)
+    assert both == [], f"siblings importing each other: {both}"

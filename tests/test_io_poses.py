@@ -13,14 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from epidiff.data.kitti import read_kitti_poses
 from epidiff.errors import ConfigError, DatasetError
-from epidiff.io import (
-    atomic_save_json,
-    atomic_save_npy,
-    atomic_write,
-    read_tum_poses,
-    write_kitti_poses,
-    write_tum_poses,
-)
+from epidiff.data.poses import read_tum_poses, write_kitti_poses, write_tum_poses
+from epidiff.io import atomic_save_json, atomic_save_npy, atomic_write
 
 file_interface = pytest.importorskip("evo.tools.file_interface")
 

@@ -27,7 +27,7 @@ from ..errors import ConfigError
 from ..geometry.epipolar import fundamental_from_essential, fundamental_from_motion, sampson_distance
 from ..geometry.se3 import invert_T, make_T, point_transform
 from ..geometry.stereo import lift_keypoints
-from ..io.poses import write_kitti_poses, write_tum_poses
+from ..data.poses import write_kitti_poses, write_tum_poses
 from ..matchers.base import Correspondences
 from ..matchers.frames import frame_describer
 from ..timing import section

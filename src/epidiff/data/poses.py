@@ -3,7 +3,7 @@
 Both writers are atomic and print every number with ``repr`` (the shortest text that reads
 back to the same float64), so a written file round-trips exactly and ``evo_ape kitti`` /
 ``evo_ape tum`` read it (docs/CONVENTIONS.md). One reader and one writer per format (evo style); the
-KITTI reader lives with the dataset reader in :mod:`epidiff.data.kitti`.
+KITTI reader is the dataset reader's, :func:`epidiff.data.kitti.read_kitti_poses`.
 """
 
 from __future__ import annotations
