@@ -402,7 +402,7 @@ def test_wrong_kind_checkpoint_names_parameter_path_and_content(checkpoints, par
     holds, build = WRONG_KIND[param]
     path = checkpoints[holds]
     with pytest.raises(CheckpointError) as info:
-        build(Parts(PartsConfig(**{param: str(path)})))
+        build(Parts(PartsConfig(checkpoints={param: str(path)})))
     msg = str(info.value)
     assert msg.startswith(f"{param}: {path}: holds a '{holds}' model, expected "), msg
 
@@ -410,20 +410,50 @@ def test_wrong_kind_checkpoint_names_parameter_path_and_content(checkpoints, par
 def test_right_kind_checkpoint_loads(checkpoints):
     from epidiff.eval.parts import Parts, PartsConfig
 
-    ref = Parts(PartsConfig(ddpm_ckpt=str(checkpoints["ddpm"]))).refiner("DDPM")
+    ckpt = {"ddpm_ckpt": str(checkpoints["ddpm"])}
+    ref = Parts(PartsConfig(checkpoints=ckpt)).refiner("DDPM")
     assert ref.steps is None and ref.n_samples == ref.model.cfg.refine_samples  # the checkpoint's
-    # the sampling of notebooks 05 / 06 (ddim_steps, refine_samples) reaches the refiner
-    ref = Parts(PartsConfig(ddpm_ckpt=str(checkpoints["ddpm"]), ddim_steps=3, refine_samples=1)).refiner("DDPM")
+    # the sampling of notebooks 05 / 06 (part_options) reaches the refiner; None: the checkpoint's
+    opts = {"DDPM": {"ddim_steps": 3, "refine_samples": 1}}
+    ref = Parts(PartsConfig(checkpoints=ckpt, options=opts)).refiner("DDPM")
     assert ref.steps == 3 and ref.n_samples == 1
+    ref = Parts(PartsConfig(checkpoints=ckpt, options={"DDPM": {"refine_samples": None}})).refiner("DDPM")
+    assert ref.n_samples == ref.model.cfg.refine_samples
 
 
 @pytest.mark.parametrize("bad", [0, -1, 2.5, True, "3"])
 @pytest.mark.parametrize("name", ["ddim_steps", "refine_samples"])
-def test_ddpm_sampling_parameters_are_checked(name, bad):
+def test_ddpm_sampling_parameters_are_checked(checkpoints, name, bad):
+    from epidiff.eval.parts import Parts, PartsConfig
+
+    parts = Parts(PartsConfig(checkpoints={"ddpm_ckpt": str(checkpoints["ddpm"])}, options={"DDPM": {name: bad}}))
+    with pytest.raises(ConfigError, match=f"^DDPM refiner {name}: expected None"):
+        parts.refiner("DDPM")
+
+
+@pytest.mark.parametrize(
+    ("options", "needle"),
+    [
+        ({"DDPM": {"steps": 3}}, r"^part_options\['DDPM'\]: unknown option\(s\) \['steps'\] of refiner 'DDPM'"),
+        ({"RANSACK": {}}, r"^part_options: unknown part 'RANSACK'; known parts"),
+        ({"RANSAC": 3}, r"^part_options\['RANSAC'\]: expected a mapping of options"),
+        ([], r"^part_options: expected a mapping"),
+    ],
+)
+def test_part_options_name_the_part_and_the_option(options, needle):
     from epidiff.eval.parts import PartsConfig
 
-    with pytest.raises(ConfigError, match=f"^{name}: expected null"):
-        PartsConfig(**{name: bad})
+    with pytest.raises(ConfigError, match=needle):
+        PartsConfig(options=options)
+
+
+def test_checkpoint_parameters_are_the_declared_ones():
+    from epidiff.eval.parts import PartsConfig
+
+    with pytest.raises(ConfigError, match=r"^checkpoints: unknown checkpoint parameter\(s\) \['sift_ckpt'\]"):
+        PartsConfig(checkpoints={"sift_ckpt": "x.pt"})
+    with pytest.raises(ConfigError, match="^ddpm_ckpt: expected a checkpoint path"):
+        PartsConfig(checkpoints={"ddpm_ckpt": 3})
 
 
 # ----------------------------------------------------------------------------- command lines
@@ -532,9 +562,11 @@ def _train_checkpoint(dst: Path, model: torch.nn.Module) -> Path:
 NONFINITE = {"NaN": float("nan"), "inf": float("inf"), "-inf": float("-inf")}
 LOADERS = {
     "load_model": lambda p: __import__("epidiff.models", fromlist=["load_model"]).load_model(p),
-    "PartsConfig.ddpm_ckpt": lambda p: (
+    "PartsConfig.checkpoints": lambda p: (
         __import__("epidiff.eval.parts", fromlist=["Parts"])
-        .Parts(__import__("epidiff.eval.parts", fromlist=["PartsConfig"]).PartsConfig(ddpm_ckpt=str(p)))
+        .Parts(
+            __import__("epidiff.eval.parts", fromlist=["PartsConfig"]).PartsConfig(checkpoints={"ddpm_ckpt": str(p)})
+        )
         .refiner("DDPM")
     ),
 }

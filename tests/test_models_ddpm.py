@@ -175,34 +175,13 @@ def test_task_registered_and_checkpoint_round_trip_through_refiner(tmp_path):
     assert not np.allclose(a.x1, corr.x1)
     other = REFINERS["DDPM"](checkpoint=str(res.best_path), device="cpu", seed=1).refine(img, img, corr, r.K0)
     assert not np.array_equal(other.x1, a.x1)
-    # every model field is stored, so the checkpoint keeps its meaning if a default changes; one
-    # without "prior" predates the prior (plain process) and is read with prior="zero"
-    from epidiff.train import load_checkpoint, save_checkpoint
+    # every model field is stored, so the checkpoint keeps its meaning if a default changes
+    from epidiff.train import load_checkpoint
 
     ck = load_checkpoint(res.best_path)
     assert ck["task_params"]["model"]["prior"] == "consensus" and ck["task_params"]["model"]["num_steps"] == 20
-    # (a checkpoint that old also predates the stored model name and configuration)
-    old = {
-        k: v
-        for k, v in ck.items()
-        if k not in ("format", "format_version", "epidiff_version", "torch_version", "model_name", "model_config")
-    }
-    old["task_params"] = {
-        **ck["task_params"],
-        "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "prior"},
-    }
-    save_checkpoint(tmp_path / "old.pt", old)
-    old_model = REFINERS["DDPM"](checkpoint=str(tmp_path / "old.pt")).model.cfg
-    assert old_model.prior == "zero"
+    assert ck["model_config"]["prior"] == "consensus" and ck["model_config"]["consensus_model"] == "E"
     assert refiner.model.cfg.prior == "consensus"
-    # one without "consensus_model" predates the calibrated consensus: read with "F"
-    assert ck["task_params"]["model"]["consensus_model"] == "E"
-    old["task_params"] = {
-        **ck["task_params"],
-        "model": {k: v for k, v in ck["task_params"]["model"].items() if k != "consensus_model"},
-    }
-    save_checkpoint(tmp_path / "old2.pt", old)
-    assert REFINERS["DDPM"](checkpoint=str(tmp_path / "old2.pt")).model.cfg.consensus_model == "F"
 
 
 def test_consensus_features_are_zero_for_a_degenerate_match_set():
@@ -303,8 +282,8 @@ def test_consensus_refiner_against_opencv_and_the_ground_truth(model):
     assert np.abs(np.concatenate([clipped.x0 - corr.x0, clipped.x1 - corr.x1], 1)).max() <= 2.0 + 1e-12
     few = corr.subset(np.arange(7))
     assert REFINERS["Consensus"](model=model).refine(None, None, few, r.K0) is few  # no estimate: unmoved
-    with pytest.raises(ConfigError, match="checkpoint"):
-        REFINERS["Consensus"](checkpoint="x.pt")
+    with pytest.raises(ConfigError, match="takes no checkpoint"):
+        REFINERS.build({"name": "Consensus", "checkpoint": "x.pt"})
     with pytest.raises(ConfigError, match="clip_px"):
         REFINERS["Consensus"](clip_px=0)
     with pytest.raises(ConfigError, match="model"):

@@ -402,9 +402,16 @@ def test_wrapper_returns_original_pixels_for_kitti_sized_input(tmp_path):
     assert c.x1[:, 0].min() >= -0.5 and c.x1[:, 0].max() <= 1225.5 and c.x1[:, 1].max() <= 369.5
     assert np.all(np.diff(c.scores) <= 0)
 
-    # a plain {"model", "config"} checkpoint reproduces the same matches
+    # a checkpoint of the network (model name, configuration, weights) reproduces the same matches
     path = tmp_path / "m.pt"
-    torch.save({"model": runner.model.state_dict(), "config": to_dict(runner.model.cfg)}, path)
+    torch.save(
+        {
+            "model_name": "sparse_epi_matcher",
+            "model_config": to_dict(runner.model.cfg),
+            "model": runner.model.state_dict(),
+        },
+        path,
+    )
     again = make_matcher("Sparse Epi Matcher", checkpoint=str(path))
     c2 = again.match(img0, img1)
     np.testing.assert_array_equal(c.x1, c2.x1)
@@ -413,30 +420,35 @@ def test_wrapper_returns_original_pixels_for_kitti_sized_input(tmp_path):
 
 
 def test_wrapper_checkpoint_errors(tmp_path):
-    from epidiff.matchers.epi import load_sparse_epi_matcher
+    from epidiff.matchers import make_matcher
+
+    def load(path):
+        return make_matcher("Sparse Epi Matcher", checkpoint=str(path))
+
+    def save(state, cfg, path):
+        torch.save({"model_name": "sparse_epi_matcher", "model_config": to_dict(cfg), "model": state}, path)
 
     with pytest.raises(CheckpointError, match="not found"):
-        load_sparse_epi_matcher(tmp_path / "missing.pt")
+        load(tmp_path / "missing.pt")
     m = _model()
     bad = tmp_path / "bad.pt"
     state = m.state_dict()
     state.pop("lateral8.weight")
-    torch.save({"model": state, "config": to_dict(m.cfg)}, bad)
+    save(state, m.cfg, bad)
     with pytest.raises(CheckpointError, match="lateral8.weight"):
-        load_sparse_epi_matcher(bad)
+        load(bad)
     torch.save({"weights": 1}, bad)
-    with pytest.raises(CheckpointError, match="'model' and 'config'"):
-        load_sparse_epi_matcher(bad)
-    cfg = dataclasses.replace(m.cfg, fine_dim=8)
-    torch.save({"model": m.state_dict(), "config": to_dict(cfg)}, bad)
+    with pytest.raises(CheckpointError, match="holds no model name"):
+        load(bad)
+    save(m.state_dict(), dataclasses.replace(m.cfg, fine_dim=8), bad)
     with pytest.raises(CheckpointError, match="do not fit"):
-        load_sparse_epi_matcher(bad)
+        load(bad)
 
 
 def test_wrapper_loads_training_checkpoint(tmp_path):
     """A checkpoint of epidiff.train (written by save_checkpoint) is rebuilt from the model name and
     configuration it stores; its task name is never looked up."""
-    from epidiff.matchers.epi import load_sparse_epi_matcher
+    from epidiff.matchers import make_matcher
     from epidiff.train import save_checkpoint
     from helpers import checkpoint_state
 
@@ -449,7 +461,7 @@ def test_wrapper_loads_training_checkpoint(tmp_path):
         model_config=to_dict(m.cfg),
     )
     path = save_checkpoint(tmp_path / "ckpt.pt", state)
-    loaded = load_sparse_epi_matcher(path, {"tau": 0.3})
+    loaded = make_matcher("Sparse Epi Matcher", checkpoint=str(path), model={"tau": 0.3}).model
     assert loaded.cfg.tau == 0.3 and loaded.cfg.fine_dim == SMALL["fine_dim"]
     for k, v in m.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k

@@ -78,8 +78,8 @@ EVIL = "evilmod:Thing"
 
 @pytest.fixture
 def evil(tmp_path, monkeypatch):
-    """A module ``evilmod`` on ``sys.path`` whose import writes a marker file, and checkpoints
-    naming it as their task (old format) or as task and model name."""
+    """A module ``evilmod`` on ``sys.path`` whose import writes a marker file, and a checkpoint
+    naming it as its task and model name."""
     code_dir = tmp_path / "code"
     code_dir.mkdir()
     marker = tmp_path / "imported.marker"
@@ -88,10 +88,9 @@ def evil(tmp_path, monkeypatch):
     monkeypatch.delitem(sys.modules, "evilmod", raising=False)
     model = _tiny("dsac")
     paths = [
-        save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, EVIL, {"model": DSAC_})),
         save_checkpoint(
             tmp_path / "new.pt", checkpoint_state(model, EVIL, {"model": DSAC_}, model_name=EVIL, model_config=DSAC_)
-        ),
+        )
     ]
     yield paths, marker
     assert "evilmod" not in sys.modules
@@ -103,14 +102,12 @@ def _loaders():
     from epidiff.eval.parts import REFINERS
     import epidiff.estimators.learned  # noqa: F401  (registers GraphDiffSVD, DSAC, DFM)
     from epidiff.matchers.base import make_matcher
-    from epidiff.matchers.epi import load_sparse_epi_matcher
 
     return {
         "load_model": lambda p: load_model(p),
         "load_model(expect)": lambda p: load_model(p, expect="dsac"),
         "load_model_from_checkpoint": lambda p: load_model_from_checkpoint(p),
         "load_model_from_checkpoint(name)": lambda p: load_model_from_checkpoint(p, task_factory=EVIL),
-        "load_sparse_epi_matcher": lambda p: load_sparse_epi_matcher(p),
         "Sparse Epi Matcher": lambda p: make_matcher("Sparse Epi Matcher", checkpoint=str(p)),
         "DDPM refiner": lambda p: REFINERS["DDPM"](checkpoint=str(p)),
         "GraphDiffSVD": lambda p: make_estimator("GraphDiffSVD", checkpoint=str(p)),
@@ -183,55 +180,24 @@ def test_matcher_round_trip_gives_the_same_features(tmp_path):
 
 
 # ------------------------------------------------------------------------------- old format
-@pytest.mark.parametrize("task_name", sorted(TASKS))
-def test_old_format_checkpoint_loads(tmp_path, task_name):
-    """A checkpoint with only ``task`` + ``task_params`` (no model name) is rebuilt as its task does."""
-    model_name, params = TASKS[task_name]
-    task = make_task(task_name, params)
-    torch.manual_seed(0)
-    model = task.build_model().eval()
-    path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, task_name, task.params))
-    assert "model_name" not in load_checkpoint(path)
-    got = load_model(path, expect=model_name)
-    assert got.name == model_name and type(got.model) is type(model) and _same_weights(got.model, model)
-    assert got.config == model.cfg
-    # the trainer's own path still rebuilds it through the task
-    assert _same_weights(load_model_from_checkpoint(path), model)
-
-
-def test_old_ddpm_checkpoint_without_newer_fields_keeps_its_behaviour(tmp_path):
-    import epidiff.refiners  # noqa: F401
-    from epidiff.eval.parts import REFINERS
-
-    model = _tiny("ddpm")
-    stored = {k: v for k, v in to_dict(model.cfg).items() if k not in ("prior", "consensus_model")}
-    path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "ddpm", {"data": "synthetic", "model": stored}))
-    cfg = load_model(path).config
-    assert cfg.prior == "zero" and cfg.consensus_model == "F"
-    assert REFINERS["DDPM"](checkpoint=str(path)).model.cfg == cfg
-
-
-def test_old_format_through_the_estimators(tmp_path):
-    from epidiff.estimators import make_estimator
-    import epidiff.estimators.learned  # noqa: F401
-
-    model = _tiny("dsac", seed=4)
+def test_a_checkpoint_without_model_name_is_refused(tmp_path):
+    """A training checkpoint of the older format (task and task parameters, no model name) is not
+    read: the error names the file and says to retrain."""
+    model = _tiny("dsac")
     path = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "dsac", {"data": "synthetic", "model": DSAC_}))
-    est = make_estimator("DSAC", checkpoint=str(path), seed=7)
-    assert _same_weights(est.model, model) and est.model.cfg.seed == 7
+    assert "model_name" not in load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="holds no model name") as info:
+        load_model(path, expect="dsac")
+    assert str(path) in str(info.value) and "retrain" in str(info.value)
 
 
 # ------------------------------------------------------------------------------- wrong kind
 def test_wrong_kind_names_the_path_and_what_it_holds(tmp_path):
     from epidiff.matchers.base import make_matcher
-    from epidiff.matchers.epi import load_sparse_epi_matcher
 
     _, new = _save_new(tmp_path, "ddpm")
-    model = _tiny("ddpm")
-    old = save_checkpoint(tmp_path / "old.pt", checkpoint_state(model, "ddpm", {"data": "synthetic", "model": DDPM}))
-    for path, holds in ((new, "'ddpm' model"), (old, "task 'ddpm'")):
+    for path, holds in ((new, "'ddpm' model"),):
         for load in (
-            lambda p: load_sparse_epi_matcher(p),
             lambda p: make_matcher("Sparse Epi Matcher", checkpoint=str(p)),
             lambda p: load_model(p, expect="sparse_epi_matcher"),
         ):

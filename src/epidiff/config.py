@@ -63,9 +63,10 @@ def config_or_default(cfg: Any, cls: type[C], owner: str) -> C:
 
 
 # ----------------------------------------------------------------------------- notebook parameters
-#: Parameters of notebooks 02-04 that are mappings: papermill assigns them whole, the notebook
-#: merges what it was given into the parameter cell's mapping key by key (:func:`merge_parameters`).
-WHOLE_MAPPINGS = ("train", "task")
+#: Parameters that are mappings (``train`` / ``task`` of notebooks 02-04, ``part_options`` of 05 /
+#: 06): papermill assigns them whole, the notebook merges what it was given into the parameter
+#: cell's mapping key by key (:func:`merge_parameters`).
+WHOLE_MAPPINGS = ("train", "task", "part_options")
 
 #: Names IPython puts in a kernel's namespace that hold plain data.
 _KERNEL_NAMES = frozenset({"In", "Out", "exit", "quit", "get_ipython", "open", "display"})

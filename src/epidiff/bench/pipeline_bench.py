@@ -76,7 +76,7 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             ("dfm_ckpt", "04_train_graph_svd/dfm.pt"),
         )
     }
-    parts = Parts(PartsConfig(device=device, **ck))
+    parts = Parts(PartsConfig(device=device, checkpoints=ck))
     res: dict = {
         "machine": {
             "processor": platform.processor() or platform.machine(),
@@ -147,8 +147,14 @@ def run(out: Path, pairs: int, threads: int, outputs: Path, device: str, ks: lis
             }
         }
         variants = []
-        for label, kw in (("DDIM 10 steps", dict(sampler="ddim", steps=10)), ("DDPM all steps", dict(sampler="ddpm"))):
-            variants += [(f"{label}, mean of {ddpm.n_samples} draws", kw), (f"{label}, 1 draw", dict(kw, n_samples=1))]
+        for label, kw in (
+            ("DDIM 10 steps", dict(sampler="ddim", ddim_steps=10)),
+            ("DDPM all steps", dict(sampler="ddpm")),
+        ):
+            variants += [
+                (f"{label}, mean of {ddpm.n_samples} draws", kw),
+                (f"{label}, 1 draw", dict(kw, refine_samples=1)),
+            ]
         for label, kw in variants:
             r = DDPMRefiner(ck["ddpm_ckpt"], device=device, **kw)
             t0 = time.perf_counter()

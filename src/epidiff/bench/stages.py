@@ -178,7 +178,7 @@ def run(out: Path, outputs: Path, pairs: int, threads: int, kitti_root: Path | N
 
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
-    parts = _BuiltOnce(Parts(PartsConfig(device="cpu", **{k: str(outputs / sub) for k, sub in _CHECKPOINTS})))
+    parts = _BuiltOnce(Parts(PartsConfig(device="cpu", checkpoints={k: str(outputs / sub) for k, sub in _CHECKPOINTS})))
     res: dict[str, Any] = {
         "machine": {
             "cpu": cpu_description(),

@@ -1,13 +1,13 @@
-"""Robust relative-pose estimators: RANSAC, MAGSAC, MAGSAC++ and the 8-point reference (the paper's Sec. III).
+"""Robust relative-pose estimators: the OpenCV ones, MAGSAC and the 8-point reference (the paper's Sec. III).
 
 - :mod:`epidiff.estimators.base`: result type, protocol, input checks, shared pose recovery, registry.
-- :mod:`epidiff.estimators.opencv`: ``"RANSAC"`` and ``"MAGSAC++"`` (``cv2.findEssentialMat``).
+- :mod:`epidiff.estimators.opencv`: the ``cv2.findEssentialMat`` estimators (``"RANSAC"``, ``"MAGSAC++"``, ...).
 - :mod:`epidiff.estimators.magsac`: ``"MAGSAC"`` (``pymagsac``, original MAGSAC).
 - :mod:`epidiff.estimators.eight_point`: ``"8-point"`` (unweighted, non-robust).
 - :mod:`epidiff.estimators.learned`: ``"GraphDiffSVD"``, ``"DSAC"``, ``"DFM"`` (trained networks); not
   imported here, importing that package registers them.
 
-Importing this package registers the four classic estimators in :data:`ESTIMATORS`.
+Importing this package registers the classic estimators in :data:`ESTIMATORS`.
 """
 
 from .base import (
@@ -25,7 +25,7 @@ from .base import (
     register_estimator,
 )
 
-# registration order = the order of ESTIMATORS: RANSAC, MAGSAC++, MAGSAC, 8-point
+# registration order = the order of ESTIMATORS: the OpenCV ones, MAGSAC, 8-point
 from .opencv import MagsacPPConfig, MagsacPPEstimator, RansacConfig, RansacEstimator
 from .magsac import MagsacConfig, MagsacEstimator
 from .eight_point import EightPointConfig, EightPointEstimator

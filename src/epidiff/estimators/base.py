@@ -24,10 +24,9 @@ import cv2
 import numpy as np
 
 from ..checks import check_intrinsics, check_pixel_pairs
-from ..config import from_dict
 from ..errors import ConfigError
 from ..geometry.epipolar import fundamental_from_essential, sampson_distance
-from ..registry import registrar
+from ..registry import Registry
 
 # the public names are listed (and re-exported) by epidiff.estimators
 
@@ -264,20 +263,23 @@ class RobustConfig:
             raise ConfigError(f"{name}.min_flow_px: expected >= 0, got {self.min_flow_px}")
 
 
-#: Registry of estimator classes by row-name part; each class has ``config_cls``.
-ESTIMATORS: dict[str, type] = {}
+#: Registry of estimator classes by row-name part; each class has ``config_cls``
+#: (:class:`epidiff.registry.Registry`; a learned one declares ``trained`` and ``uses_device``).
+ESTIMATORS: Registry = Registry("estimator")
 
 #: Class decorator adding an estimator (with a ``config_cls``) to :data:`ESTIMATORS`.
-register_estimator = registrar(ESTIMATORS, "estimator")
+register_estimator = ESTIMATORS.register
 
 
-def make_estimator(name: str, **cfg: Any) -> Estimator:
-    """Build the estimator registered as ``name`` ("RANSAC", "MAGSAC", "MAGSAC++", ...).
+def make_estimator(name: str, device: str = "cpu", **cfg: Any) -> Estimator:
+    """Build the estimator registered as ``name`` ("RANSAC", "MAGSAC", "MAGSAC++", ...) from the spec ``cfg``.
+
+    Args:
+        name: registry key.
+        device: where it runs, for an estimator that declares ``uses_device`` (else unused).
+        **cfg: its options (``checkpoint`` for one that declares ``trained``), checked strictly.
 
     Raises:
         ConfigError: unknown ``name`` (the message lists the known names) or a bad parameter.
     """
-    if name not in ESTIMATORS:
-        raise ConfigError(f"estimator: unknown name {name!r}; known estimators are {sorted(ESTIMATORS)}")
-    cls = ESTIMATORS[name]
-    return cls(from_dict(cls.config_cls, cfg))
+    return ESTIMATORS.build({"name": name, **cfg}, device)

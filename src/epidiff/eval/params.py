@@ -24,9 +24,6 @@ SCALES = ("stereo", "oracle")
 #: Table name -> the paper's rows of it.
 TABLES = {"I": TABLE_I_ROWS, "II": TABLE_II_ROWS}
 
-#: Checkpoint parameters of the learned parts.
-CHECKPOINT_PARAMS = ("matcher_ckpt", "ddpm_ckpt", "graph_ckpt", "dsac_ckpt", "dfm_ckpt")
-
 #: Path parameters: text.
 _PATH_PARAMS = ("out_dir", "kitti_root", "tartanair_root", "depth_cache", "table_out")
 
@@ -34,7 +31,8 @@ _PATH_PARAMS = ("out_dir", "kitti_root", "tartanair_root", "depth_cache", "table
 #: ``epidiff.data.tartanair.resolve_tartanair_trajectory``).
 _OTHER_PARAMS = ("device", "seq", "env", "difficulty", "traj")
 
-#: Every parameter of notebooks 05 and 06 (each notebook has a subset).
+#: Every parameter of notebooks 05 and 06 checked here (each notebook has a subset), besides the
+#: checkpoint parameters the learned parts declare (:func:`epidiff.eval.parts.checkpoint_params`).
 EVAL_PARAMS = (
     (
         "seed",
@@ -47,7 +45,6 @@ EVAL_PARAMS = (
         "sgbm_num_disparities",
         "sgbm_block_size",
     )
-    + CHECKPOINT_PARAMS
     + _PATH_PARAMS
     + _OTHER_PARAMS
 )
@@ -84,8 +81,7 @@ def parse_int(value: Any, name: str, minimum: int | None = None, also: tuple[int
 def _known_parts() -> dict[str, list[str]]:
     from . import parts as parts_mod
 
-    matchers, estimators = parts_mod._registries()
-    return {"matchers": sorted(matchers), "refiners": sorted(parts_mod.REFINERS), "estimators": sorted(estimators)}
+    return {f"{kind}s": sorted(reg) for kind, reg in parts_mod.registries().items()}
 
 
 def check_methods(methods: Any, table: str | None = None) -> str | list[str]:
@@ -162,12 +158,16 @@ def check_eval_params(
     Raises:
         ConfigError: the message starts with the parameter's name.
     """
-    unknown = sorted(set(params) - set(EVAL_PARAMS))
+    from .parts import checkpoint_params
+
+    ckpt_params = tuple(checkpoint_params())
+    names = EVAL_PARAMS + ckpt_params
+    unknown = sorted(set(params) - set(names))
     if unknown:
-        raise ConfigError(f"check_eval_params: unknown parameter(s) {unknown}; known: {sorted(EVAL_PARAMS)}")
+        raise ConfigError(f"check_eval_params: unknown parameter(s) {unknown}; known: {sorted(names)}")
     if table is not None and table not in TABLES:
         raise ConfigError(f"table: expected one of {sorted(TABLES)}, got {table!r}")
-    given = {k: namespace[k] for k in EVAL_PARAMS if namespace is not None and k in namespace}
+    given = {k: namespace[k] for k in names if namespace is not None and k in namespace}
     given.update(params)
     out = dict(given)
     for name, minimum in (
@@ -186,7 +186,7 @@ def check_eval_params(
         raise ConfigError(f"scale: expected one of {list(SCALES)}, got {given['scale']!r}")
     if "methods" in given:
         check_methods(given["methods"], table)
-    for name in CHECKPOINT_PARAMS:
+    for name in ckpt_params:
         if name in given and given[name] is not None and not isinstance(given[name], str):
             raise ConfigError(f"{name}: expected a checkpoint path (text), got {given[name]!r}")
     for name in _PATH_PARAMS:

@@ -8,15 +8,13 @@ builds it with :func:`make_matcher`.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..config import from_dict
 from ..errors import ConfigError
-from ..registry import registrar
+from ..registry import Registry
 
 __all__ = ["Correspondences", "Matcher", "MATCHERS", "register_matcher", "make_matcher", "check_image"]
 
@@ -145,31 +143,26 @@ def check_image(img: np.ndarray, name: str = "img") -> np.ndarray:
     return a
 
 
-#: Registry of matcher factories by row-name part ("SIFT", ...). A factory is either a class with a
-#: ``config_cls`` attribute (a frozen dataclass; it is then called as ``cls(cfg)``) or any callable
-#: taking keyword arguments and returning a :class:`Matcher`.
-MATCHERS: dict[str, Callable[..., Matcher]] = {}
+#: Registry of matcher classes by row-name part ("SIFT", ...): :class:`epidiff.registry.Registry`
+#: (a class with a ``config_cls``, declaring ``trained`` / ``uses_device`` when it needs a
+#: checkpoint / a device).
+MATCHERS: Registry = Registry("matcher")
 
-#: Class/function decorator adding a matcher factory to :data:`MATCHERS` under ``name``
-#: (ConfigError when ``name`` is registered to another factory).
-register_matcher = registrar(MATCHERS, "matcher")
+#: Class decorator adding a matcher to :data:`MATCHERS` under ``name``
+#: (ConfigError when ``name`` is registered to another class).
+register_matcher = MATCHERS.register
 
 
-def make_matcher(name: str, **cfg: Any) -> Matcher:
-    """Build the matcher registered as ``name`` with configuration ``cfg``.
+def make_matcher(name: str, device: str = "cpu", **cfg: Any) -> Matcher:
+    """Build the matcher registered as ``name`` from the spec ``cfg`` (:meth:`Registry.build`).
 
     Args:
         name: registry key, e.g. ``"SIFT"``.
-        **cfg: configuration values; for a factory with ``config_cls`` they are checked strictly
-            by :func:`epidiff.config.from_dict` (an unknown key raises :class:`ConfigError`).
+        device: where it runs, for a matcher that declares ``uses_device`` (else unused).
+        **cfg: its options (``checkpoint`` for one that declares ``trained``), checked strictly by
+            :func:`epidiff.config.from_dict` (an unknown key raises :class:`ConfigError`).
 
     Raises:
         ConfigError: unknown ``name`` (the message lists the known names) or a bad parameter.
     """
-    if name not in MATCHERS:
-        raise ConfigError(f"matcher: unknown name {name!r}; known matchers are {sorted(MATCHERS)}")
-    factory = MATCHERS[name]
-    config_cls = getattr(factory, "config_cls", None)
-    if config_cls is not None and dataclasses.is_dataclass(config_cls):
-        return factory(from_dict(config_cls, cfg))
-    return factory(**cfg)
+    return MATCHERS.build({"name": name, **cfg}, device)

@@ -15,9 +15,7 @@ pulls the model code.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import cv2
@@ -27,14 +25,15 @@ import torch
 from ..config import config_or_default, from_dict
 from ..data.resize import keypoints_to_original, resize_image_and_K
 from ..devices import check_device_name
-from ..errors import CheckpointError, ConfigError
+from ..errors import ConfigError
 from ..paths import resolve
+from ..registry import Trained
 from .base import Correspondences, check_image, register_matcher
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
+    from ..models.matcher import SparseEpiMatcher
 
-__all__ = ["EpiMatcherConfig", "EpiFeatures", "SparseEpiMatcherRunner", "load_sparse_epi_matcher"]
+__all__ = ["EpiMatcherConfig", "EpiFeatures", "SparseEpiMatcherRunner"]
 
 
 @dataclass(frozen=True)
@@ -43,11 +42,9 @@ class EpiMatcherConfig:
 
     Attributes:
         checkpoint: a checkpoint holding a ``"sparse_epi_matcher"`` model (a ``"matcher"`` task
-            checkpoint of :mod:`epidiff.train`, read with :func:`epidiff.models.load_model`) or a
-            plain ``torch.save`` dict ``{"model": state_dict, "config": SparseEpiMatcherConfig
-            fields}``; relative
-            paths are relative to the repository root. ``None``: an untrained model (random
-            initialisation with ``seed``), the "untrained" reference.
+            checkpoint of :mod:`epidiff.train`, read with :func:`epidiff.models.load_model`);
+            relative paths are relative to the repository root. ``None``: an untrained model
+            (random initialisation with ``seed``), the "untrained" reference.
         model: :class:`SparseEpiMatcherConfig` fields overriding those of the checkpoint (e.g.
             ``tau``, ``top_k``, ``sinkhorn_iters``); with ``checkpoint=None`` the configuration of
             the untrained model. Fields that change the weights' shapes make loading fail.
@@ -72,69 +69,20 @@ class EpiMatcherConfig:
         check_device_name(self.device, "EpiMatcherConfig.device", str_only=False)
 
 
-def _plain_config(cfg_dict: Any, path: Path) -> "SparseEpiMatcherConfig":
-    from ..models.matcher import SparseEpiMatcherConfig
-
-    if not isinstance(cfg_dict, Mapping):
-        raise CheckpointError(f"{path}: 'config' must be a dict of SparseEpiMatcherConfig fields")
-    try:
-        return from_dict(SparseEpiMatcherConfig, cfg_dict)
-    except ConfigError as exc:
-        raise CheckpointError(f"{path}: bad matcher config ({exc})") from exc
-
-
-def load_sparse_epi_matcher(
-    checkpoint: str | Path | None, overrides: Mapping[str, Any] | None = None, seed: int = 0
+def _load_network(
+    checkpoint: str | None, overrides: Mapping[str, Any], seed: int, device: torch.device
 ) -> "SparseEpiMatcher":
-    """Build a :class:`SparseEpiMatcher` from a checkpoint, strictly (CPU, ``eval()`` mode).
-
-    Args:
-        checkpoint: a checkpoint :func:`epidiff.models.load_model` reads (a training
-            checkpoint, or a file with ``model_name``), which must hold a
-            ``"sparse_epi_matcher"`` model, or a plain dict file with ``model`` and ``config``;
-            ``None``: random initialisation.
-        overrides: configuration fields replacing the stored ones.
-        seed: torch seed of the random initialisation (``checkpoint=None`` only).
-
-    Raises:
-        CheckpointError: the file is missing, unreadable, holds another model (or an unknown
-            model name), or its weights do not fit. ConfigError: a bad override.
-    """
+    """The network: from ``checkpoint`` by :func:`epidiff.models.load_model` (which must hold a
+    ``"sparse_epi_matcher"`` model), or untrained (random initialisation with ``seed``), in
+    ``eval()`` mode on ``device``."""
     from ..models.matcher import SparseEpiMatcher, SparseEpiMatcherConfig
-    from ..models.registry import TRAIN_CHECKPOINT_FORMAT, rebuild_model
+    from ..models.registry import load_model
 
-    overrides = dict(overrides or {})
     if checkpoint is None:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            return SparseEpiMatcher(from_dict(SparseEpiMatcherConfig, overrides)).eval()
-    path = resolve(checkpoint)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: Sparse Epi Matcher checkpoint not found")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any failure means an unusable file
-        raise CheckpointError(f"{path}: cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(raw, dict):
-        raise CheckpointError(f"{path}: expected a dict, got {type(raw).__name__}")
-    if raw.get("format") == TRAIN_CHECKPOINT_FORMAT or "model_name" in raw:
-        return rebuild_model(raw, path, expect="sparse_epi_matcher", overrides=overrides).model  # type: ignore[return-value]
-    if "model" not in raw or "config" not in raw:
-        raise CheckpointError(
-            f"{path}: expected a training checkpoint or a dict with 'model' and 'config', got keys {sorted(raw)}"
-        )
-    cfg, state = _plain_config(raw["config"], path), raw["model"]
-    try:
-        # the weights come from the file: never re-read the ResNet file named in the config
-        cfg = dataclasses.replace(cfg, **overrides, resnet_weights=None)
-    except (TypeError, ConfigError) as exc:
-        raise ConfigError(f"EpiMatcherConfig.model: bad override ({exc})") from exc
-    model = SparseEpiMatcher(cfg)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: weights do not fit SparseEpiMatcher({cfg}): {exc}") from exc
-    return model.eval()
+            return SparseEpiMatcher(from_dict(SparseEpiMatcherConfig, dict(overrides))).eval().to(device)
+    return load_model(resolve(checkpoint), device, expect="sparse_epi_matcher", overrides=overrides).model  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -163,11 +111,13 @@ class SparseEpiMatcherRunner:
 
     name = "Sparse Epi Matcher"
     config_cls = EpiMatcherConfig
+    trained = Trained("matcher_ckpt", "notebooks/02_train_matcher.ipynb")
+    uses_device = True
 
     def __init__(self, cfg: EpiMatcherConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, EpiMatcherConfig, "SparseEpiMatcherRunner")
         self.device = torch.device(self.cfg.device)
-        self.model = load_sparse_epi_matcher(self.cfg.checkpoint, self.cfg.model, self.cfg.seed).to(self.device)
+        self.model = _load_network(self.cfg.checkpoint, self.cfg.model, self.cfg.seed, self.device)
 
     def _prepare(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         """``(image (C, H_net, W_net) uint8, scale_xy, original (H, W))`` of one input image."""

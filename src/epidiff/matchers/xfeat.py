@@ -89,6 +89,7 @@ class XFeatMatcher:
 
     name = "XFeat"
     config_cls = XFeatConfig
+    uses_device = True  #: its network runs on the configured device (no checkpoint: the wheel ships its weights)
 
     def __init__(self, cfg: XFeatConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, XFeatConfig, "XFeatMatcher")

@@ -4,13 +4,9 @@
 literal of this module, so a name read from a file is only ever looked up, never imported.
 
 A checkpoint is a ``torch.save`` dict read with ``weights_only=True`` (tensors and plain values
-only, no pickled code). :func:`load_model` reads two kinds:
-
-- ``{"model_name": str, "model_config": dict, "model": state_dict, ...}``: what the trainer of
-  :mod:`epidiff.train` writes (next to its own keys), or any file holding those three keys.
-- A training checkpoint without ``model_name`` (written before the trainer stored it): its
-  ``task`` names one of the tasks of :data:`LEGACY_TASKS`, whose ``task_params`` give the
-  configuration as that task builds it.
+only, no pickled code) holding ``{"model_name": str, "model_config": dict, "model": state_dict,
+...}``: what the trainer of :mod:`epidiff.train` writes (next to its own keys), or any file
+holding those three keys. :func:`load_model` is the one way every part rebuilds its network.
 """
 
 from __future__ import annotations
@@ -20,7 +16,7 @@ import json
 import os
 import re
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -40,7 +36,6 @@ from .matcher import SparseEpiMatcher, SparseEpiMatcherConfig
 __all__ = [
     "ModelSpec",
     "MODELS",
-    "LEGACY_TASKS",
     "TRAIN_CHECKPOINT_FORMAT",
     "LoadedModel",
     "known_models",
@@ -64,8 +59,6 @@ class ModelSpec:
         name: the model name stored in checkpoints.
         config_cls: its frozen configuration dataclass.
         model_cls: the ``nn.Module`` built as ``model_cls(config)``.
-        missing_defaults: values of configuration fields a stored configuration may lack
-            because it predates them (the behaviour it was trained with).
         on_load: fields forced when the weights come from a checkpoint (e.g. no pretrained
             trunk file to read).
     """
@@ -73,7 +66,6 @@ class ModelSpec:
     name: str
     config_cls: type
     model_cls: type
-    missing_defaults: Mapping[str, Any] = field(default_factory=dict)
     on_load: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -82,37 +74,10 @@ MODELS: Mapping[str, ModelSpec] = MappingProxyType(
         "sparse_epi_matcher": ModelSpec(
             "sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher, on_load={"resnet_weights": None}
         ),
-        # no "prior": the plain process ("zero"); no "consensus_model": the fundamental matrix ("F")
-        "ddpm": ModelSpec(
-            "ddpm", DDPMConfig, KeypointDiffusion, missing_defaults={"prior": "zero", "consensus_model": "F"}
-        ),
+        "ddpm": ModelSpec("ddpm", DDPMConfig, KeypointDiffusion),
         "graph_diff_svd": ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
         "dsac": ModelSpec("dsac", DSACConfig, DSAC),
         "dfm": ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
-    }
-)
-
-
-def _task_model(params: Mapping[str, Any]) -> dict[str, Any]:
-    return dict(params.get("model") or {})
-
-
-def _matcher_task_model(params: Mapping[str, Any]) -> dict[str, Any]:
-    cfg = _task_model(params)
-    if params.get("image_hw") is not None:
-        cfg["image_hw"] = params["image_hw"]
-    return cfg
-
-
-#: Training tasks of checkpoints without ``model_name``: task name -> (model name, function of
-#: the stored ``task_params`` giving the model configuration as the task builds it).
-LEGACY_TASKS: Mapping[str, tuple[str, Callable[[Mapping[str, Any]], dict[str, Any]]]] = MappingProxyType(
-    {
-        "matcher": ("sparse_epi_matcher", _matcher_task_model),
-        "ddpm": ("ddpm", _task_model),
-        "graph": ("graph_diff_svd", _task_model),
-        "dsac": ("dsac", _task_model),
-        "dfm": ("dfm", _task_model),
     }
 )
 
@@ -173,24 +138,10 @@ def _identify(ckpt: Mapping[str, Any], path: Path) -> tuple[str, dict[str, Any],
                 f"fields, got {type(cfg).__name__}"
             )
         return name, dict(cfg), f"a {name!r} model"
-    if ckpt.get("format") == TRAIN_CHECKPOINT_FORMAT:
-        task, params = ckpt.get("task"), ckpt.get("task_params")
-        if not isinstance(task, str) or task not in LEGACY_TASKS:
-            raise CheckpointError(
-                f"{path}: holds task {task!r} and no model name; that task names no known "
-                f"model (tasks: {sorted(LEGACY_TASKS)}; models: {known_models()})"
-            )
-        if not isinstance(params, Mapping):
-            raise CheckpointError(f"{path}: 'task_params' must be a dict, got {type(params).__name__}")
-        name, to_config = LEGACY_TASKS[task]
-        try:
-            cfg = to_config(params)
-        except (TypeError, ValueError, AttributeError) as exc:
-            raise CheckpointError(f"{path}: task {task!r} parameters give no {name!r} configuration ({exc})") from exc
-        return name, cfg, f"a {name!r} model (task {task!r})"
     raise CheckpointError(
         f"{path}: holds no model name (expected an epidiff training checkpoint or a dict with "
-        f"'model_name', 'model_config' and 'model'; got keys {sorted(map(str, ckpt))})"
+        f"'model_name', 'model_config' and 'model'; got keys {sorted(map(str, ckpt))}); a checkpoint "
+        "of an older format is not read: retrain it with its notebook"
     )
 
 
@@ -362,7 +313,7 @@ def rebuild_model(
         raise CheckpointError(f"{p}: 'model' is not a state_dict of tensors")
     spec = MODELS[name]
     try:
-        cfg = from_dict(spec.config_cls, {**spec.missing_defaults, **stored, **spec.on_load})
+        cfg = from_dict(spec.config_cls, {**stored, **spec.on_load})
     except (ConfigError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{p}: bad {spec.config_cls.__name__} in the checkpoint ({exc})") from exc
     if overrides:
@@ -392,8 +343,7 @@ def load_model(
     """Rebuild a trained network from its checkpoint, strictly.
 
     The file is read with ``torch.load(..., weights_only=True)``; the model name it stores is
-    looked up in :data:`MODELS` (or, for an older training checkpoint, its task in
-    :data:`LEGACY_TASKS`), the configuration rebuilt from the stored fields and the weights
+    looked up in :data:`MODELS`, the configuration rebuilt from the stored fields and the weights
     loaded with ``strict=True``.
 
     Args:
@@ -407,7 +357,7 @@ def load_model(
         A :class:`LoadedModel` (the model in ``eval()`` mode on ``device``).
 
     Raises:
-        CheckpointError: naming the file: missing or unreadable, an unknown model or task name
+        CheckpointError: naming the file: missing or unreadable, no or an unknown model name
             (with the known names), not what ``expect`` asks for (what it holds and what was
             expected), a bad stored configuration or one too large to build (naming the field,
             see :func:`build_network`), weights holding NaN or inf, or weights that do not fit.

@@ -7,7 +7,8 @@ essential matrix by default, or on F), clamped per coordinate.
 With the defaults this is exactly the prior mean of the default DDPM (``DDPMConfig.prior``), so a
 row "X + Consensus + E" beside "X + DDPM + E" shows what the learned denoiser adds to its prior.
 
-Registered at import as ``REFINERS["Consensus"]`` (:mod:`epidiff.refiners.base`); it needs no checkpoint.
+Registered at import as ``REFINERS["Consensus"]`` (:mod:`epidiff.refiners.base`); it needs no
+checkpoint and no device (it runs in OpenCV).
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ from epidiff.models.ddpm.consensus import consensus_offsets
 
 from .base import register_refiner
 
-__all__ = ["ConsensusRefiner", "make_consensus_refiner"]
+__all__ = ["ConsensusRefiner"]
 
 _D = DDPMConfig()
 
 
+@register_refiner("Consensus")
 class ConsensusRefiner:
     """Moves both keypoints of every match by the consensus step, clamped to ``+-clip_px``.
 
@@ -81,11 +83,3 @@ class ConsensusRefiner:
         return Correspondences(
             x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores, desc0=corr.desc0, desc1=corr.desc1
         )
-
-
-@register_refiner("Consensus")
-def make_consensus_refiner(checkpoint: str | None = None, device: str = "cpu", **kwargs) -> ConsensusRefiner:
-    """Factory registered as ``REFINERS["Consensus"]`` (no checkpoint; ``device`` unused: it runs in OpenCV)."""
-    if checkpoint is not None:
-        raise ConfigError(f"Consensus refiner: takes no checkpoint, got {checkpoint!r}")
-    return ConsensusRefiner(**kwargs)

@@ -1,6 +1,9 @@
 """The "DDPM" refiner: Stage 2 keypoint realignment from a trained ``"ddpm"`` checkpoint (the paper's Sec. III).
 
-Registered at import as ``REFINERS["DDPM"]`` (:mod:`epidiff.refiners.base`).
+Registered at import as ``REFINERS["DDPM"]`` (:mod:`epidiff.refiners.base`); it declares its
+checkpoint (``ddpm_ckpt``, notebook 03) and its device. Its sampling options are named after the
+``DDPMConfig`` fields they replace (``ddim_steps``, ``ddim_eta``, ``refine_samples``): None
+keeps the value the checkpoint was trained with, and changing one needs no retraining.
 """
 
 from __future__ import annotations
@@ -14,11 +17,14 @@ from epidiff.models.ddpm import KeypointDiffusion, pair_condition
 from epidiff.models.registry import load_model
 from epidiff.timing import section
 
+from epidiff.registry import Trained
+
 from .base import register_refiner
 
-__all__ = ["DDPMRefiner", "make_ddpm_refiner"]
+__all__ = ["DDPMRefiner"]
 
 
+@register_refiner("DDPM")
 class DDPMRefiner:
     """Moves both keypoints of every correspondence by the offsets ``k0 * patch_size``, the mean of
     ``n_samples`` seeded draws of the reverse process (posterior mean, :meth:`KeypointDiffusion.sample_mean`).
@@ -28,33 +34,38 @@ class DDPMRefiner:
             read with :func:`epidiff.models.load_model`.
         device: where the model runs (``"cpu"``, ``"cuda"``...).
         sampler: ``"ddim"`` (default) or ``"ddpm"`` (ancestral, all T steps).
-        steps: DDIM steps; default the checkpoint's ``ddim_steps``.
-        eta: DDIM stochasticity; default the checkpoint's ``ddim_eta``.
+        ddim_steps: DDIM steps; None: the checkpoint's ``ddim_steps``.
+        ddim_eta: DDIM stochasticity; None: the checkpoint's ``ddim_eta``.
         seed: seed of the sampling noise (same seed, same refined keypoints).
-        n_samples: draws averaged into the offset (posterior mean); default the checkpoint's
+        refine_samples: draws averaged into the offset (posterior mean); None: the checkpoint's
             ``refine_samples``.
     """
 
     name = "DDPM"
+    trained = Trained("ddpm_ckpt", "notebooks/03_train_ddpm.ipynb")
+    uses_device = True
 
     def __init__(
         self,
         checkpoint: str,
         device: str = "cpu",
         sampler: str = "ddim",
-        steps: int | None = None,
-        eta: float | None = None,
+        ddim_steps: int | None = None,
+        ddim_eta: float | None = None,
         seed: int = 0,
-        n_samples: int | None = None,
+        refine_samples: int | None = None,
     ) -> None:
         if sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"DDPM refiner sampler: expected 'ddim' or 'ddpm', got {sampler!r}")
         self.device = torch.device(device)
         model: KeypointDiffusion = load_model(checkpoint, self.device, expect="ddpm").model  # type: ignore[assignment]
-        if n_samples is not None and (isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1):
-            raise ConfigError(f"DDPM refiner n_samples: expected None or an integer >= 1, got {n_samples!r}")
-        self.model, self.sampler, self.steps, self.eta, self.seed = model, sampler, steps, eta, int(seed)
-        self.n_samples = model.cfg.refine_samples if n_samples is None else int(n_samples)
+        for opt, v in (("ddim_steps", ddim_steps), ("refine_samples", refine_samples)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"DDPM refiner {opt}: expected None (the checkpoint's) or an integer >= 1, got {v!r}")
+        self.model, self.sampler, self.seed = model, sampler, int(seed)
+        #: DDIM steps (None: the checkpoint's ``ddim_steps``) and stochasticity (None: its ``ddim_eta``)
+        self.steps, self.eta = ddim_steps, ddim_eta
+        self.n_samples = model.cfg.refine_samples if refine_samples is None else int(refine_samples)
 
     def refine(self, img0: np.ndarray, img1: np.ndarray, corr: Correspondences, K: np.ndarray) -> Correspondences:
         """Realign ``corr`` (ORIGINAL pixels) of images i (``img0``) and j (``img1``), intrinsics ``K (3, 3)``.
@@ -79,9 +90,3 @@ class DDPMRefiner:
         return Correspondences(
             x0=corr.x0 + d[:, :2], x1=corr.x1 + d[:, 2:], scores=corr.scores, desc0=corr.desc0, desc1=corr.desc1
         )
-
-
-@register_refiner("DDPM")
-def make_ddpm_refiner(checkpoint: str, device: str = "cpu", **kwargs) -> DDPMRefiner:
-    """Factory registered as ``REFINERS["DDPM"]``."""
-    return DDPMRefiner(checkpoint, device=device, **kwargs)

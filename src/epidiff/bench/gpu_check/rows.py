@@ -22,7 +22,7 @@ def evaluate_rows(data: dict, ckpts: dict[str, str], device: str, s05: dict) -> 
     rows, missing = resolve_methods("all", "I")
     seq = load_kitti_sequence(data["root"], EVAL_SEQ, depth=True)
     depth = DepthProvider(seq, "dataset")
-    parts = Parts(PartsConfig(device=device, **ckpts))
+    parts = Parts(PartsConfig(device=device, checkpoints=ckpts))
     cfg = from_dict(EvalConfig, {"scale": s05["scale"], "stride": int(s05["stride"]), "repeats": 1, "progress": True})
     n_pairs = len(range(0, len(seq) - cfg.stride, cfg.stride))
     out: dict[str, Any] = {}

@@ -1,7 +1,7 @@
 """What the trained-baseline estimators (DSAC, DFM) share: configuration, model loading, input and finish.
 
 A baseline estimator (a :class:`BaselineEstimator` subclass registered with
-:func:`baseline_estimator`) rebuilds its network from a checkpoint (:func:`load_baseline_model`), checks its
+:func:`baseline_estimator`) rebuilds its network from a checkpoint (:func:`epidiff.models.load_model`), checks its
 input with :func:`epidiff.estimators.base.checked_input` (the 8-point minimum, :data:`MIN_POINTS`),
 runs the network on one batch (:func:`to_batch`) and hands the network's E and inliers to
 :func:`finish` (checks, then the shared pose recovery ``recover_pose_cv2``).
@@ -21,40 +21,14 @@ from ...checks import is_number
 from ...config import config_or_default
 from ...errors import ConfigError
 from ...models.registry import load_model
+from ...paths import resolve
+from ...registry import Trained
 from ..base import CheckedEstimator, EstimatorResult, recover_pose_cv2, register_estimator
 
-__all__ = [
-    "MIN_POINTS",
-    "BaselineEstimatorConfig",
-    "BaselineEstimator",
-    "baseline_estimator",
-    "load_baseline_model",
-    "to_batch",
-    "finish",
-]
+__all__ = ["MIN_POINTS", "BaselineEstimatorConfig", "BaselineEstimator", "baseline_estimator", "to_batch", "finish"]
 
 #: Correspondences the 8-point needs (``precheck_motion(..., min_points=MIN_POINTS)``).
 MIN_POINTS = 8
-
-
-def load_baseline_model(path: str | None, name: str, device: str, overrides: dict | None = None) -> torch.nn.Module:
-    """Rebuild a DSAC / DFM network from a checkpoint holding model ``name`` (strict weights).
-
-    Read with :func:`epidiff.models.load_model`: the architecture comes from the stored
-    configuration (plus ``overrides`` of inference-only fields); the training data are not touched.
-
-    Raises:
-        ConfigError: no checkpoint given. CheckpointError: unreadable file, a checkpoint of
-            another model, or weights that do not fit.
-    """
-    from epidiff.paths import resolve
-
-    if not path:
-        raise ConfigError(
-            f"{name.upper()} estimator: 'checkpoint' is required (train it with "
-            f"`python -m epidiff.train {name}` or notebooks/04_train_graph_svd.ipynb)"
-        )
-    return load_model(resolve(path), device, expect=name, overrides=overrides).model
 
 
 def to_batch(x0: np.ndarray, x1: np.ndarray, K: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
@@ -110,14 +84,26 @@ class BaselineEstimator(CheckedEstimator):
     name = ""
     config_cls: type = BaselineEstimatorConfig
     model_name = ""
+    #: the checkpoint parameter and the notebook that trains it (set by :func:`baseline_estimator`)
+    trained: Trained
     #: Fields of ``cfg`` that, when not None, replace the stored model configuration's field of
     #: the same name (inference-only fields, :meth:`model_overrides`).
     override_fields: tuple[str, ...] = ()
     min_points = MIN_POINTS
 
+    uses_device = True
+
     def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
-        self.model = load_baseline_model(self.cfg.checkpoint, self.model_name, self.cfg.device, self.model_overrides())
+        if not self.cfg.checkpoint:
+            raise ConfigError(
+                f"{self.name} estimator: 'checkpoint' is required (train it with "
+                f"`python -m epidiff.train {self.model_name}` or {self.trained.notebook})"
+            )
+        # the architecture comes from the stored configuration, plus overrides of inference-only fields
+        self.model = load_model(
+            resolve(self.cfg.checkpoint), self.cfg.device, expect=self.model_name, overrides=self.model_overrides()
+        ).model
         self.device = torch.device(self.cfg.device)
 
     def model_overrides(self) -> dict:
@@ -154,12 +140,14 @@ class BaselineEstimator(CheckedEstimator):
 B_ = TypeVar("B_", bound=type[BaselineEstimator])
 
 
-def baseline_estimator(name: str, model_name: str) -> Callable[[B_], B_]:
-    """Class decorator of a :class:`BaselineEstimator` subclass: sets its ``name`` and
-    ``model_name`` (the model its checkpoints hold) and registers it as estimator ``name``."""
+def baseline_estimator(name: str, model_name: str, param: str) -> Callable[[B_], B_]:
+    """Class decorator of a :class:`BaselineEstimator` subclass: sets its ``name``, ``model_name``
+    (the model its checkpoints hold) and ``trained`` (its checkpoint parameter ``param``, written
+    by notebook 04) and registers it as estimator ``name``."""
 
     def deco(cls: B_) -> B_:
         cls.name, cls.model_name = name, model_name
+        cls.trained = Trained(param, "notebooks/04_train_graph_svd.ipynb")
         return register_estimator(name)(cls)
 
     return deco

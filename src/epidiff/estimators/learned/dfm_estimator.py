@@ -70,7 +70,7 @@ class DFMEstimatorConfig(BaselineEstimatorConfig):
             object.__setattr__(self, "inlier_px", float(self.inlier_px))  # a Python float, as DFMConfig takes it
 
 
-@baseline_estimator("DFM", model_name="dfm")
+@baseline_estimator("DFM", model_name="dfm", param="dfm_ckpt")
 class DFMEstimator(BaselineEstimator):
     """Trained Deep Fundamental Matrix (see the module docstring)."""
 

@@ -23,16 +23,9 @@ from epidiff.errors import ConfigError
 from epidiff.models.dsac import DSAC
 
 from ..base import EstimatorResult
-from .baseline import (
-    BaselineEstimator,
-    BaselineEstimatorConfig,
-    baseline_estimator,
-    finish,
-    load_baseline_model,
-    to_batch,
-)
+from .baseline import BaselineEstimator, BaselineEstimatorConfig, baseline_estimator, finish, to_batch
 
-__all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "load_baseline_model", "to_batch"]
+__all__ = ["BaselineEstimatorConfig", "DSACEstimatorConfig", "DSACEstimator", "to_batch"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +51,7 @@ class DSACEstimatorConfig(BaselineEstimatorConfig):
             )
 
 
-@baseline_estimator("DSAC", model_name="dsac")
+@baseline_estimator("DSAC", model_name="dsac", param="dsac_ckpt")
 class DSACEstimator(BaselineEstimator):
     """Trained DSAC (see the module docstring)."""
 

@@ -25,6 +25,7 @@ from ...geometry.stereo import lift_keypoints
 from ...models.graph_batch import sample_graph_masks
 from ...models.graph_svd import GraphDiffSVD
 from ...models.registry import load_model
+from ...registry import Trained
 from ..base import EstimatorResult, checked_input, register_estimator
 
 __all__ = ["GraphDiffSVDEstimatorConfig", "GraphDiffSVDEstimator"]
@@ -71,6 +72,8 @@ class GraphDiffSVDEstimator:
 
     name = "GraphDiffSVD"
     config_cls = GraphDiffSVDEstimatorConfig
+    trained = Trained("graph_ckpt", "notebooks/04_train_graph_svd.ipynb")
+    uses_device = True
     #: the evaluation passes the depth of frame i as ``depth0`` to estimators with this flag
     uses_depth = True
 

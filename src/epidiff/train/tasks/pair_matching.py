@@ -1,8 +1,8 @@
 """Running the configured matcher (Stage 1) and the optional DDPM refiner (Stage 2) over a pair index of the matched-pair tasks.
 
 Every pair of the index is matched ONCE (tqdm progress bar) by a matcher of
-``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT), on ``device`` when the matcher has a
-``device`` parameter (a ``device`` of ``matcher_params`` takes precedence).
+``epidiff.matchers.MATCHERS`` (``matcher``, default SIFT), on ``device`` when the matcher declares
+one (``uses_device``; a ``device`` of ``matcher_params`` takes precedence).
 
 Frames are described once: a matcher offering ``match_features`` and a way to describe one frame
 (``extract_batch``, ``extract`` or ``detect``) describes every frame of the pair index exactly once,
@@ -32,23 +32,13 @@ __all__ = ["build_matcher", "frame_describer", "match_pairs", "frame_loader", "r
 
 
 def build_matcher(cfg: Any) -> Any:
-    """The matcher of ``cfg`` (a ``MatchedPairsConfig``), on ``cfg.device`` when its configuration
-    has a ``device`` field that ``matcher_params`` does not set."""
-    import dataclasses
+    """The matcher of ``cfg`` (a ``MatchedPairsConfig``) from the spec ``matcher_params`` with
+    ``matcher_ckpt`` as its ``checkpoint`` (ConfigError for a matcher that declares none), on
+    ``cfg.device`` for one that declares a device (a ``device`` of ``matcher_params`` takes precedence)."""
+    from epidiff.matchers import make_matcher
 
-    from epidiff.matchers import MATCHERS, make_matcher
-
-    kw = dict(cfg.matcher_params)
-    if cfg.matcher_ckpt:
-        kw["checkpoint"] = cfg.matcher_ckpt
-    config_cls = getattr(MATCHERS.get(cfg.matcher), "config_cls", None)
-    if (
-        config_cls is not None
-        and dataclasses.is_dataclass(config_cls)
-        and "device" in {f.name for f in dataclasses.fields(config_cls)}
-    ):
-        kw.setdefault("device", cfg.device)
-    return make_matcher(cfg.matcher, **kw)
+    spec = {**cfg.matcher_params, **({"checkpoint": cfg.matcher_ckpt} if cfg.matcher_ckpt else {})}
+    return make_matcher(cfg.matcher, device=spec.pop("device", cfg.device), **spec)
 
 
 def frame_describer(matcher: Any) -> Callable[[list[np.ndarray]], list[Any]] | None:
