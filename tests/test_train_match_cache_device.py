@@ -90,8 +90,12 @@ def test_matcher_gets_the_device_when_its_config_has_one(root, monkeypatch):
         with pytest.raises(Stop):
             pm.build_matcher(cfg)
     assert seen[0][1]["device"] == "cuda:1"
-    assert "device" not in seen[1][1]  # SIFT has no device parameter
     assert seen[2][1]["device"] == "cpu"  # an explicit matcher_params device is kept
+    # SIFT declares no device (uses_device): the one given is not part of its configuration
+    assert seen[1][1]["device"] == "cuda:1"
+    monkeypatch.undo()
+    assert not getattr(matchers_mod.MATCHERS["SIFT"], "uses_device", False)
+    assert matchers_mod.make_matcher("SIFT", device="cuda:1").cfg == matchers_mod.SiftConfig()
 
 
 def test_refiner_is_built_once_on_the_device(root, monkeypatch):
