@@ -221,3 +221,34 @@ def test_magsac_no_model_is_a_named_failure():
     est._pymagsac = NoModel()
     out = est.estimate(x0, x1, K_SYN)
     assert not out.ok and "pymagsac: no model" in out.status
+
+
+def test_lo_ransac_row_takes_its_threshold_from_notebook_05(scene):
+    """The estimator "LO-RANSAC" (OpenCV USAC_DEFAULT) recovers the pose, and its threshold set in notebook 05's
+    ``part_options`` reaches the estimator the row "SIFT + LO-RANSAC" is evaluated with."""
+    from epidiff.config import merge_parameters
+    from epidiff.eval.methods import TABLE_I_ROWS, TABLE_II_ROWS
+    from epidiff.eval.params import check_methods
+    from epidiff.eval.parts import Parts, PartsConfig
+
+    x0, x1, R, t, is_in = scene
+    res = make_estimator("LO-RANSAC").estimate(x0, x1, K_SYN)
+    assert res.ok, res.status
+    assert angle_deg(res.R, R) < 0.5 and np.degrees(np.arccos(np.clip(res.t @ t, -1, 1))) < 3.0
+    assert np.count_nonzero(res.inliers & is_in) > 0.9 * is_in.sum()
+    assert np.count_nonzero(res.inliers & ~is_in) < 0.1 * is_in.sum()
+    # the notebook's parameter, merged as papermill's -y 'part_options: {LO-RANSAC: {threshold_px: 3}}'
+    row = "SIFT + LO-RANSAC"
+    assert check_methods(row, "I") == [row] and row not in TABLE_I_ROWS + TABLE_II_ROWS
+    noisy = two_view_scene(seed=5, noise_px=1.5)
+    inliers = {}
+    for thr in (0.5, 3.0):
+        params = merge_parameters({"part_options": {"LO-RANSAC": {"threshold_px": thr}}}, "05_eval_kitti")
+        est = Parts(PartsConfig(options=params["part_options"])).estimator("LO-RANSAC")
+        assert est.cfg.threshold_px == thr
+        out = est.estimate(noisy[0], noisy[1], K_SYN)
+        assert out.ok, out.status
+        inliers[thr] = out.n_inliers
+    assert inliers[0.5] < inliers[3.0]  # the threshold is the one used
+    with pytest.raises(ConfigError, match="threshold_px"):
+        Parts(PartsConfig(options={"LO-RANSAC": {"threshold_px": 0.0}})).estimator("LO-RANSAC")

@@ -1,9 +1,11 @@
-"""The two ``cv2.findEssentialMat`` estimators: ``"RANSAC"`` and ``"MAGSAC++"`` (the paper's Sec. III).
+"""The ``cv2.findEssentialMat`` estimators: ``"RANSAC"``, ``"MAGSAC++"`` (the paper's Sec. III) and ``"LO-RANSAC"``.
 
 - ``"RANSAC"``: ``cv2.findEssentialMat(method=cv2.RANSAC)`` (Nister five-point + RANSAC).
 - ``"MAGSAC++"``: ``cv2.findEssentialMat(method=cv2.USAC_MAGSAC)`` (OpenCV's USAC MAGSAC++).
+- ``"LO-RANSAC"``: ``cv2.findEssentialMat(method=cv2.USAC_DEFAULT)`` (OpenCV's USAC LO-RANSAC:
+  RANSAC with local optimisation of the best models), a reference row beyond the paper.
 
-Both then recover the pose with :func:`epidiff.estimators.base.recover_pose_cv2`.
+All then recover the pose with :func:`epidiff.estimators.base.recover_pose_cv2`.
 """
 
 from __future__ import annotations
@@ -17,7 +19,14 @@ import numpy as np
 from ..config import config_or_default
 from .base import CheckedEstimator, EstimatorResult, RobustConfig, recover_pose_cv2, register_estimator
 
-__all__ = ["RansacConfig", "MagsacPPConfig", "RansacEstimator", "MagsacPPEstimator"]
+__all__ = [
+    "RansacConfig",
+    "MagsacPPConfig",
+    "LoRansacConfig",
+    "RansacEstimator",
+    "MagsacPPEstimator",
+    "LoRansacEstimator",
+]
 
 
 @dataclass(frozen=True)
@@ -39,6 +48,19 @@ class MagsacPPConfig(RobustConfig):
     Attributes:
         prob: required confidence.
         threshold_px: OpenCV's threshold (maximum noise scale of MAGSAC++), pixels.
+        max_iters: iteration limit.
+        min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
+    """
+
+
+@dataclass(frozen=True)
+class LoRansacConfig(RobustConfig):
+    """OpenCV USAC LO-RANSAC (``cv2.USAC_DEFAULT``).
+
+    Attributes:
+        prob: required confidence.
+        threshold_px: maximum point-to-epipolar-line distance of an inlier, pixels (settable
+            from notebooks 05 / 06: ``part_options: {LO-RANSAC: {threshold_px: ...}}``).
         max_iters: iteration limit.
         min_flow_px: below this median flow (px) the pair is degenerate (ok=False).
     """
@@ -87,3 +109,12 @@ class MagsacPPEstimator(_OpenCVEssential):
     name = "MAGSAC++"
     method = cv2.USAC_MAGSAC
     config_cls = MagsacPPConfig
+
+
+@register_estimator("LO-RANSAC")
+class LoRansacEstimator(_OpenCVEssential):
+    """``cv2.findEssentialMat(method=cv2.USAC_DEFAULT)`` (LO-RANSAC) + ``cv2.recoverPose``."""
+
+    name = "LO-RANSAC"
+    method = cv2.USAC_DEFAULT
+    config_cls = LoRansacConfig
