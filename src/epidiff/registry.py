@@ -1,8 +1,10 @@
-"""One registry type for every kind of row part: matchers, refiners and estimators.
+"""One registry type for every kind: row parts (matchers, refiners, estimators), networks, tasks.
 
-Each kind keeps its own :class:`Registry` (``MATCHERS``, ``REFINERS``, ``ESTIMATORS``) in its own
-layer; :meth:`Registry.register` is the class decorator that fills one, refusing a name taken by
-another class. A part is built from one spec ``{"name": ..., "checkpoint": ..., **options}`` by
+Each kind keeps its own :class:`Registry` in its own layer (``MATCHERS``, ``REFINERS``,
+``ESTIMATORS``, ``epidiff.models.MODELS``, the training tasks of
+``epidiff.train.task_registry``); :meth:`Registry.register` is the decorator that fills one,
+refusing a name taken by another entry. A name read from a file is only ever looked up in one.
+A row part is built from one spec ``{"name": ..., "checkpoint": ..., **options}`` by
 :meth:`Registry.build`, which asks the class it names what it needs:
 
 - ``trained`` (a :class:`Trained`, default None): it is built from a trained checkpoint; the
@@ -29,7 +31,7 @@ from .errors import ConfigError
 
 __all__ = ["Trained", "Registry"]
 
-T = TypeVar("T", bound=type)
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -47,10 +49,11 @@ class Trained:
 
 
 class Registry(dict):
-    """The parts of one kind by row-name part, in registration order (a ``dict`` of classes).
+    """The entries of one kind by name, in registration order (a ``dict``; for a row part, of
+    classes by row-name part).
 
     Args:
-        kind: its name in error messages (``"matcher"``, ``"refiner"``, ``"estimator"``).
+        kind: its name in error messages (``"matcher"``, ``"refiner"``, ``"estimator"``, ``"model"``, ``"task"``).
     """
 
     def __init__(self, kind: str) -> None:
@@ -58,18 +61,25 @@ class Registry(dict):
         self.kind = kind
 
     def register(self, name: str) -> Callable[[T], T]:
-        """Class decorator adding a part class under ``name``.
+        """Decorator adding an entry (a part class, a task factory, a network's spec) under ``name``.
+
+        Registering the same class or function again (the same module and qualified name, as
+        after a reload of its module) replaces it.
 
         Raises (from the decorator):
-            ConfigError: ``name`` is already registered to another class.
+            ConfigError: ``name`` is already registered to another entry.
         """
 
-        def deco(cls: T) -> T:
+        def ident(obj: Any) -> tuple[Any, Any] | None:
+            mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", None)
+            return (mod, qual) if mod and qual else None
+
+        def deco(entry: T) -> T:
             old = self.get(name)
-            if old is not None and old is not cls:
+            if old is not None and old is not entry and (ident(old) is None or ident(old) != ident(entry)):
                 raise ConfigError(f"{self.kind} name {name!r} is already registered to {old!r}")
-            self[name] = cls
-            return cls
+            self[name] = entry
+            return entry
 
         return deco
 

@@ -1,7 +1,7 @@
 """Every network the suite trains, by name, and :func:`load_model` to rebuild one from a checkpoint.
 
-:data:`MODELS` maps a model name to its configuration dataclass and module class; it is a
-literal of this module, so a name read from a file is only ever looked up, never imported.
+:data:`MODELS` maps a model name to its configuration dataclass and module class; it is filled
+in this module only, so a name read from a file is only ever looked up, never imported.
 
 A checkpoint is a ``torch.save`` dict read with ``weights_only=True`` (tensors and plain values
 only, no pickled code) holding ``{"model_name": str, "model_config": dict, "model": state_dict,
@@ -19,13 +19,13 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 import torch
 
 from ..config import from_dict, to_dict
 from ..errors import CheckpointError, ConfigError
+from ..registry import Registry
 from .ddpm import DDPMConfig, KeypointDiffusion
 from .dfm import DeepFundamentalMatrix, DFMConfig
 from .dsac import DSAC, DSACConfig
@@ -69,17 +69,17 @@ class ModelSpec:
     on_load: Mapping[str, Any] = field(default_factory=dict)
 
 
-MODELS: Mapping[str, ModelSpec] = MappingProxyType(
-    {
-        "sparse_epi_matcher": ModelSpec(
-            "sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher, on_load={"resnet_weights": None}
-        ),
-        "ddpm": ModelSpec("ddpm", DDPMConfig, KeypointDiffusion),
-        "graph_diff_svd": ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
-        "dsac": ModelSpec("dsac", DSACConfig, DSAC),
-        "dfm": ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
-    }
-)
+#: Every trained network by model name (:class:`epidiff.registry.Registry`, the registry type of
+#: every kind), filled here and nowhere else.
+MODELS: Registry = Registry("model")
+for _spec in (
+    ModelSpec("sparse_epi_matcher", SparseEpiMatcherConfig, SparseEpiMatcher, on_load={"resnet_weights": None}),
+    ModelSpec("ddpm", DDPMConfig, KeypointDiffusion),
+    ModelSpec("graph_diff_svd", GraphSVDConfig, GraphDiffSVD),
+    ModelSpec("dsac", DSACConfig, DSAC),
+    ModelSpec("dfm", DFMConfig, DeepFundamentalMatrix),
+):
+    MODELS.register(_spec.name)(_spec)
 
 
 def known_models() -> list[str]:

@@ -15,6 +15,7 @@ import torch
 from torch.utils.data import Dataset, default_collate
 
 from epidiff.errors import ConfigError
+from epidiff.registry import Registry
 
 __all__ = ["Task", "TaskBase", "register_task", "registered_tasks", "make_task", "check_task"]
 
@@ -51,7 +52,8 @@ class TaskBase:
 
 
 TaskFactory = Callable[[dict[str, Any]], Task]
-_REGISTRY: dict[str, TaskFactory] = {}
+#: Task factories by name (:class:`epidiff.registry.Registry`, the registry type of every kind).
+_REGISTRY: Registry = Registry("task")
 # Modules imported on demand by make_task when a name is not registered yet (the only
 # modules make_task imports).
 _KNOWN_TASK_MODULES: dict[str, str] = {
@@ -72,16 +74,7 @@ def register_task(name: str) -> Callable[[TaskFactory], TaskFactory]:
     """
     if not isinstance(name, str) or not name:
         raise ConfigError(f"task name: expected a non-empty string, got {name!r}")
-
-    def deco(factory: TaskFactory) -> TaskFactory:
-        old = _REGISTRY.get(name)
-        ident = (getattr(factory, "__module__", None), getattr(factory, "__qualname__", None))
-        if old is not None and (old.__module__, old.__qualname__) != ident:
-            raise ConfigError(f"task {name!r} is already registered by {old.__module__}.{old.__qualname__}")
-        _REGISTRY[name] = factory
-        return factory
-
-    return deco
+    return _REGISTRY.register(name)
 
 
 def registered_tasks() -> list[str]:
