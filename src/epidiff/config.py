@@ -4,8 +4,8 @@
 parameters are the names its one cell tagged ``parameters`` assigns: :func:`check_parameters`
 refuses any other name (papermill only warns), in a profile file (``scripts/reproduce.py``) or,
 through :func:`check_notebook_parameters`, in a running notebook, which also merges a partial
-``train`` / ``task`` mapping, or one key of them given by name, into the cell's
-(:func:`merge_parameters`).
+mapping of :data:`WHOLE_MAPPINGS` (``train`` / ``task``, ``part_options``), or one key of them
+given by name, into the cell's (:func:`merge_parameters`).
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ def declared_parameters(notebook: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def _nested_paths(declared: Mapping[str, Any]) -> dict[str, list[str]]:
-    """Every key inside the ``train`` / ``task`` mappings (at any depth): name -> its dotted paths."""
+    """Every key inside the mappings of :data:`WHOLE_MAPPINGS` (at any depth): name -> its dotted paths."""
     out: dict[str, list[str]] = {}
 
     def walk(node: Mapping[str, Any], prefix: str) -> None:

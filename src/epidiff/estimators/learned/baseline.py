@@ -90,8 +90,7 @@ class BaselineEstimator(CheckedEstimator):
     #: the same name (inference-only fields, :meth:`model_overrides`).
     override_fields: tuple[str, ...] = ()
     min_points = MIN_POINTS
-
-    uses_device = True
+    uses_device = True  #: the network runs on ``cfg.device``
 
     def __init__(self, cfg: BaselineEstimatorConfig | None = None) -> None:
         self.cfg = config_or_default(cfg, self.config_cls, type(self).__name__)
