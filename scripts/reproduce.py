@@ -42,7 +42,7 @@ import epidiff
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.config import check_parameters, declared_parameters
 from epidiff.errors import ConfigError
-from epidiff.io.atomic import atomic_write
+from epidiff.io import atomic_write
 from epidiff.params import chain, load_file, merge, profiles
 from epidiff.params import profile_dir as _profile_dir
 

@@ -76,6 +76,7 @@ ROOT_KEYS = {
     "table_out",
     "outputs_root",
     "figures_dir",
+    "seeds_json",
     "profile",
     "train.ckpt_out",
     "task.root",

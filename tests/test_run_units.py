@@ -1,4 +1,4 @@
-"""A notebook run's outputs are one unit (``epidiff.io.atomic.run_folder``).
+"""A notebook run's outputs are one unit (``epidiff.io.run_folders.run_folder``).
 
 Runs killed with SIGKILL at several points leave ``out_dir`` holding either the complete previous
 run or the complete new one, never a mix; leftovers of killed runs are removed at the next start;
@@ -22,7 +22,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from epidiff.io.atomic import published_files, recover_run_folders, run_folder
+from epidiff.io import published_files, recover_run_folders, run_folder
 from epidiff.io.atomic_files import pid_alive
 from epidiff.io.run_checks import MARKER
 
@@ -256,7 +256,7 @@ def test_table_out_outside_out_dir_is_published_after_the_swap(tmp_path, pause, 
 def _train_unit(out: Path, epochs: int, resume: bool, pause: int | None = None) -> dict:
     """Notebook 03's run at library level: train (the toy task) beside the run folder, adopt
     the best checkpoint, write metrics.json, commit; with ``pause``, stop after that epoch."""
-    from epidiff.io.atomic import atomic_save_json
+    from epidiff.io import atomic_save_json
     from epidiff.train import TrainConfig, train
     from epidiff.train.toy import ToyRegressionTask
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from epidiff.errors import ConfigError
-from epidiff.io.atomic import published_files, run_folder
+from epidiff.io import published_files, run_folder
 from epidiff.io.run_checks import MARKER
 
 NB = "05_eval_kitti"

@@ -32,7 +32,7 @@ import yaml
 from .errors import ConfigError
 from .eval.methods import TABLE_I_ROWS
 from .eval.results import ATE, RRE, RTE, SAMPSON
-from .io.atomic import atomic_write
+from .io.atomic_files import atomic_write
 
 __all__ = [
     "ALL_OF_THEM",

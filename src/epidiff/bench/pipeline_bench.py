@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ks", type=int, nargs="+", default=[100, 250, 500, 1000, 2000])
     ap.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 20, 40])
     args = ap.parse_args(argv)
-    from ..io.atomic import atomic_save_json
+    from ..io.atomic_files import atomic_save_json
     from ..paths import resolve
 
     out = resolve(args.out)

@@ -20,7 +20,7 @@ from pathlib import Path
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.config import from_dict
 from epidiff.data.render import RenderConfig, render_kitti_layout, render_tartanair_layout
-from epidiff.io.atomic import atomic_save_json
+from epidiff.io.atomic_files import atomic_save_json
 
 LAYOUTS = ("kitti", "tartanair")
 

@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seq", default="06", help="sequence of --kitti-root")
     ap.add_argument("--first-frame", type=int, default=0, help="first frame of --kitti-root's sequence")
     args = ap.parse_args(argv)
-    from ..io.atomic import atomic_save_json, atomic_write
+    from ..io.atomic_files import atomic_save_json, atomic_write
     from ..paths import resolve
 
     if args.pairs < 2:

@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from ..errors import DatasetError
 from ..geometry.stereo import SGBMConfig, depth_from_disparity, sgbm_disparity
-from ..io.atomic import atomic_save_npy
+from ..io.atomic_files import atomic_save_npy
 from .readers import READERS
 from .reading import file_sha256
 from .types import StereoSequence

@@ -17,7 +17,7 @@ from epidiff.data.kitti import read_kitti_poses
 from epidiff.data.reading import numeric_rows
 from epidiff.errors import ConfigError, DatasetError
 from epidiff.geometry.se3 import R_to_quat_xyzw, quat_xyzw_to_R
-from epidiff.io.atomic import atomic_write
+from epidiff.io.atomic_files import atomic_write
 
 __all__ = ["write_kitti_poses", "read_kitti_poses", "write_tum_poses", "read_tum_poses"]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from ..config import from_dict
 from ..errors import ConfigError
 from ..geometry.stereo import SGBMConfig
-from ..io.atomic import atomic_save_json
+from ..io.atomic_files import atomic_save_json
 from .kitti import KITTI_TRAIN_SEQS, normalize_seq_id
 from .pairs import build_pair_index
 from .roots import RootSpec, open_root

@@ -80,7 +80,7 @@ def run_evaluation(
 
     Args:
         final_dir: where ``out_dir`` will be once the run is committed (``out_dir`` being the
-            temporary folder of :func:`epidiff.io.atomic.run_folder`): the file paths recorded in
+            temporary folder of :func:`epidiff.io.run_folders.run_folder`): the file paths recorded in
             metrics.json that lie under ``out_dir`` name that final location. None: ``out_dir``.
 
     Returns:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from ..errors import DatasetError
-from ..io.atomic import atomic_save_json
+from ..io.atomic_files import atomic_save_json
 
 __all__ = [
     "Metric",

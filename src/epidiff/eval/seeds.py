@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DatasetError
-from ..io.atomic import atomic_write
+from ..io.atomic_files import atomic_write
 from .results import SUMMARY
 
 __all__ = [

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from ..errors import DatasetError
-from ..io.atomic import atomic_write
+from ..io.atomic_files import atomic_write
 from .results import COUNTS, METRICS, PAPER_METRICS, ResultRow, fmt_value, read_metrics_json, write_metrics_json
 
 TABLE_IDS = {"I": "I_kitti_seq09_first100", "II": "II_tartanair_neighbourhood_100"}

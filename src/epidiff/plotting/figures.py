@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..eval.results import RRE, RTE, SAMPSON_GT  # noqa: E402
-from ..io.atomic import atomic_write  # noqa: E402
+from ..io.atomic_files import atomic_write
 
 
 def save_figure(

@@ -22,7 +22,7 @@ from ..eval.seeds import read_spread, spread_markdown
 from ..eval.tables import read_table_json, table_markdown
 from ..paths import repo_root
 from ..eval.methods import slugify
-from ..io.atomic import atomic_write, remove_stale_temps
+from ..io.atomic_files import atomic_write, remove_stale_temps
 
 NOTEBOOK_OF = {
     "01": "01_data_prep",

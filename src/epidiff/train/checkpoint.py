@@ -12,7 +12,7 @@ task.
 Only tensors and plain Python values are stored, so loading uses ``weights_only=True`` (no
 arbitrary pickles are executed).
 
-Files are written through :func:`epidiff.io.atomic.atomic_write`: bytes go to a hidden
+Files are written through :func:`epidiff.io.atomic_files.atomic_write`: bytes go to a hidden
 temporary file in the same folder that is renamed over the target only once complete, so a
 checkpoint path always holds either the previous complete file or the new complete file.
 """
@@ -32,7 +32,7 @@ import torch
 
 from epidiff import __version__ as EPIDIFF_VERSION
 from epidiff.errors import CheckpointError, ConfigError
-from epidiff.io.atomic import atomic_write
+from epidiff.io.atomic_files import atomic_write
 from epidiff.models.registry import TRAIN_CHECKPOINT_FORMAT, check_finite_weights
 
 from .task_registry import make_task

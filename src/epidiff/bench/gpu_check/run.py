@@ -41,7 +41,7 @@ def run_check(
     """
     import torch
 
-    from ...io.atomic import atomic_save_json
+    from ...io.atomic_files import atomic_save_json
     from ...seeding import seed_everything
 
     t_start = time.perf_counter()

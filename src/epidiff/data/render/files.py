@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from epidiff.io.atomic import atomic_write
+from epidiff.io.atomic_files import atomic_write
 
 __all__ = ["write_png", "write_npy", "write_text", "fmt"]
 
@@ -44,7 +44,7 @@ def write_npy(path: Path, arr: np.ndarray) -> None:
 
 
 def write_text(path: Path, text: str) -> None:
-    """Metadata files: :func:`epidiff.io.atomic.atomic_write` (fsync-ed, then renamed)."""
+    """Metadata files: :func:`epidiff.io.atomic_files.atomic_write` (fsync-ed, then renamed)."""
     with atomic_write(path, "w") as fh:
         fh.write(text)
 

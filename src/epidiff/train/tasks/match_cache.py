@@ -259,7 +259,7 @@ def load_entry(path: Path, key: str | None = None) -> Kept:
 def save_entry(path: Path, kept: Kept, key: str = "") -> None:
     """Write ``kept`` to ``path`` atomically (``pairs``, ``offsets``, ``x0``, ``x1``, ``scores``,
     the entry's ``key`` and the ``sha256`` of the five arrays)."""
-    from epidiff.io.atomic import atomic_write
+    from epidiff.io.atomic_files import atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
     n = np.array([len(k[3]) for k in kept], np.int64)
