@@ -45,7 +45,8 @@ DEVIATIONS = ROOT / "docs" / "DEVIATIONS.md"
 EVAL_NB = "05"
 
 
-def _notebook(nb: str) -> Path:
+def notebook(nb: str) -> Path:
+    """The notebook ``NN_*.ipynb`` of ``nb``."""
     (path,) = (ROOT / "notebooks").glob(f"{nb}_*.ipynb")
     return path
 
@@ -66,20 +67,22 @@ def real_evaluation(params: dict[str, Any], root: str, seq: str, n_frames: int, 
     return out
 
 
-def _rows(metrics_json: Path) -> dict[str, ResultRow]:
+def table_rows(metrics_json: Path) -> dict[str, ResultRow]:
+    """The table rows of a notebook-05 / 06 ``metrics.json`` by method (a missing file: ConfigError)."""
     if not metrics_json.is_file():
         raise ConfigError(f"{metrics_json}: not found (the evaluation of this variant has not run)")
     return {r.method: r for r in read_metrics_json(metrics_json)[0]}
 
 
-def _run(nb: str, params: dict, executed: Path, label: str) -> None:
-    path = _notebook(nb)
+def run_notebook(nb: str, params: dict, executed: Path, label: str) -> None:
+    """Run notebook ``nb`` with ``params`` (stamped: skipped when unchanged); a failure: ConfigError."""
+    path = notebook(nb)
     if reproduce.run_steps([path], {path: params}, executed, label=label) != 0:
         raise ConfigError(f"{label}: notebook {path.name} failed (its executed copy is in {executed})")
 
 
 def _run_variant(stages: list[str], params: dict[str, dict], executed: Path, label: str) -> None:
-    paths = [_notebook(nb) for nb in stages if nb != EVAL_NB]
+    paths = [notebook(nb) for nb in stages if nb != EVAL_NB]
     if paths and reproduce.run_steps(paths, dict(zip(paths, (params[nb] for nb in stages))), executed, label=label):
         raise ConfigError(f"{label}: a training notebook failed (executed copies in {executed})")
 
@@ -148,11 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     base_metrics = ROOT / str(base[EVAL_NB]["out_dir"]) / "metrics.json"
     if not base_metrics.is_file():
         raise ConfigError(f"{base_metrics}: not found; run `make reproduce PROFILE={args.profile}` first")
-    base_results = {"rendered": _rows(base_metrics)}
+    base_results = {"rendered": table_rows(base_metrics)}
     if args.real_root:
         real = real_evaluation(base[EVAL_NB], args.real_root, args.real_seq, args.real_frames)
-        _run(EVAL_NB, real, ROOT / "outputs" / "ablation" / "base" / "executed", f"{args.profile} (real)")
-        base_results["real KITTI"] = _rows(ROOT / real["out_dir"] / "metrics.json")
+        run_notebook(EVAL_NB, real, ROOT / "outputs" / "ablation" / "base" / "executed", f"{args.profile} (real)")
+        base_results["real KITTI"] = table_rows(ROOT / real["out_dir"] / "metrics.json")
 
     results = []
     for name, ds in variants:
@@ -165,8 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         for ev, make in evals.items():
             p = {**make(params[EVAL_NB]), "methods": ";".join(rows) if rows else base[EVAL_NB]["methods"]}
             if rows:
-                _run(EVAL_NB, p, ROOT / prefix / f"executed_{slug(ev)}", f"{prefix} ({name}, {ev})")
-                got[ev] = _rows(ROOT / p["out_dir"] / "metrics.json")
+                run_notebook(EVAL_NB, p, ROOT / prefix / f"executed_{slug(ev)}", f"{prefix} ({name}, {ev})")
+                got[ev] = table_rows(ROOT / p["out_dir"] / "metrics.json")
         parameter = "" if name == ALL_OF_THEM else ds[0].parameter
         results.append((name, parameter, rows, got))
     records = ablation_table(base_results, results)

@@ -27,7 +27,7 @@ from epidiff.eval.seeds import seed_parameters, spread, write_spread
 from epidiff.params import resolve
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ablation  # noqa: E402  (real_evaluation, the rows of a metrics.json)
+import ablation  # noqa: E402  (real_evaluation, run_notebook, table_rows)
 import reproduce  # noqa: E402  (the step runner and its stamps)
 
 PROG = "scripts/seeds.py"
@@ -54,6 +54,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     from epidiff.plotting import save_figure
 
@@ -67,6 +68,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> Path:
         ax.set_yticks(y, [r["row"] for r in rre], fontsize=7)
         ax.invert_yaxis()
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())  # decade labels only: minor ones overlap
         ax.set_xlabel(RRE.header)
         ax.set_title(ev, fontsize=9)
         ax.legend(fontsize=7)
@@ -121,18 +123,18 @@ def main(argv: list[str] | None = None) -> int:
     for s, params in runs.items():
         prefix = Path(str(params["05"]["out_dir"])).parent
         if s != base_seed:
-            paths = [ablation._notebook(nb) for nb in NOTEBOOKS]
+            paths = [ablation.notebook(nb) for nb in NOTEBOOKS]
             label = f"{prefix} (seed {s})"
             if reproduce.run_steps(
                 paths, dict(zip(paths, (params[nb] for nb in NOTEBOOKS))), ROOT / prefix / "executed", label=label
             ):
                 raise ConfigError(f"{label}: a notebook failed (executed copies in {ROOT / prefix / 'executed'})")
         for ev, nb in EVALUATIONS.items():
-            rows[ev][s] = ablation._rows(ROOT / str(params[nb]["out_dir"]) / "metrics.json")
+            rows[ev][s] = ablation.table_rows(ROOT / str(params[nb]["out_dir"]) / "metrics.json")
         if args.real_root:
             real = ablation.real_evaluation(params["05"], args.real_root, args.real_seq, args.real_frames)
-            ablation._run("05", real, ROOT / prefix / "executed_real", f"{prefix} (seed {s}, real)")
-            rows[REAL][s] = ablation._rows(ROOT / real["out_dir"] / "metrics.json")
+            ablation.run_notebook("05", real, ROOT / prefix / "executed_real", f"{prefix} (seed {s}, real)")
+            rows[REAL][s] = ablation.table_rows(ROOT / real["out_dir"] / "metrics.json")
     tables = {ev: spread(by_seed) for ev, by_seed in rows.items()}
     cmd = f"make seeds PROFILE={args.profile} SEEDS_ARGS=\"--seeds '{args.seeds}'"
     cmd += (

@@ -117,7 +117,7 @@ def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_scrip
     (base_dir / "metrics.json").write_text(json.dumps({"table": base_rows}))
     monkeypatch.setattr(ablation_script, "ROOT", tmp_path / "repo")
     monkeypatch.setattr(ablation_script.reproduce, "run_steps", fake_run_steps)
-    monkeypatch.setattr(ablation_script, "_notebook", lambda nb: next((ROOT / "notebooks").glob(f"{nb}_*.ipynb")))
+    monkeypatch.setattr(ablation_script, "notebook", lambda nb: next((ROOT / "notebooks").glob(f"{nb}_*.ipynb")))
     rc = ablation_script.main(
         [
             "--profile",
