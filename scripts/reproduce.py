@@ -291,7 +291,12 @@ def run_steps(
         for later in all_notebooks[all_notebooks.index(nb) :]:  # a killed run must not leave stamps behind
             (out / f"{later.stem}.done").unlink(missing_ok=True)
         t0 = time.perf_counter()
-        given = f"{label}/{nb.name[:2]}.yaml" if params else f"its own defaults ({label} sets nothing for it)"
+        if not label.startswith("params/"):  # parameters made by a script (the ablation's, a seed's)
+            given = f"the parameters of {label}"
+        elif params:
+            given = f"{label}/{nb.name[:2]}.yaml"
+        else:
+            given = f"its own defaults ({label} sets nothing for it)"
         print(f"[run ] {nb.name} with {given} ({why})", flush=True)
         try:
             pm.execute_notebook(
