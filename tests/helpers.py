@@ -52,10 +52,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_torchrun(task: str, params: Path, timeout: float) -> subprocess.CompletedProcess:
-    """``python -m epidiff.train TASK --params PARAMS`` under torchrun: 2 gloo processes on this node, one
-    thread each; fails the test (with the tail of both streams) unless it exits 0."""
-    return _torchrun(["-m", "epidiff.train", task, "--params", str(params), "--no-progress"], timeout)
+def run_torchrun(task: str, params: Path, timeout: float, imports: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """``python -m epidiff.train TASK --params PARAMS [--import M ...]`` under torchrun: 2 gloo processes
+    on this node, one thread each (``imports``: modules of tests/ that register tasks); fails the test
+    (with the tail of both streams) unless it exits 0."""
+    extra = [a for m in imports for a in ("--import", m)]
+    return _torchrun(["-m", "epidiff.train", task, "--params", str(params), "--no-progress", *extra], timeout)
 
 
 def run_torchrun_stages(stages: dict[str, Path], timeout: float) -> subprocess.CompletedProcess:
@@ -68,6 +70,8 @@ def run_torchrun_stages(stages: dict[str, Path], timeout: float) -> subprocess.C
 def _torchrun(args: list[str], timeout: float) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    tests = str(Path(__file__).resolve().parent)  # the tasks tests/ registers (--import)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (tests, env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2"]
     cmd += ["--master_addr=127.0.0.1", f"--master_port={free_port()}", *args]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)

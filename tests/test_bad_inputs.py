@@ -467,11 +467,11 @@ def _one_line_error(rc: int, err: str, prog: str, *needles: str) -> None:
 
 
 TRAIN_BAD = [
-    (["toy", "--set", "lr=[1,"], ["--set lr=[1,", "not valid YAML"]),
-    (["toy", "--set", "task.data={a: 1"], ["--set task.data={a: 1", "not valid YAML"]),
-    (["toy", "--set", "lr"], ["--set 'lr'", "key=value"]),
-    (["toy", "--bogus"], ["--bogus"]),
-    (["nosuchtask"], ["'nosuchtask'", "toy"]),
+    (["ddpm", "--set", "lr=[1,"], ["--set lr=[1,", "not valid YAML"]),
+    (["ddpm", "--set", "task.data={a: 1"], ["--set task.data={a: 1", "not valid YAML"]),
+    (["ddpm", "--set", "lr"], ["--set 'lr'", "key=value"]),
+    (["ddpm", "--bogus"], ["--bogus"]),
+    (["nosuchtask"], ["'nosuchtask'", "ddpm"]),
 ]
 
 
@@ -521,7 +521,7 @@ def test_eval_script_bad_input_is_one_line(capsys, tmp_path, argv, needles):
     "cmd, prog, needle",
     [
         (
-            [sys.executable, "-m", "epidiff.train", "toy", "--set", "lr=[1,"],
+            [sys.executable, "-m", "epidiff.train", "ddpm", "--set", "lr=[1,"],
             "python -m epidiff.train",
             "not valid YAML",
         ),

@@ -258,7 +258,7 @@ def _train_unit(out: Path, epochs: int, resume: bool, pause: int | None = None) 
     the best checkpoint, write metrics.json, commit; with ``pause``, stop after that epoch."""
     from epidiff.io import atomic_save_json
     from epidiff.train import TrainConfig, train
-    from epidiff.train.toy import ToyRegressionTask
+    from toy_task import ToyRegressionTask
 
     run = run_folder(out, "03_train_ddpm")
     ckpt = run.train_path(out / "ddpm.pt", resume=resume)

@@ -13,6 +13,8 @@ import pytest
 import torch
 import yaml
 
+import toy_task  # noqa: F401  (registers the "toy" task)
+
 from epidiff.config import from_dict
 from epidiff.errors import CheckpointError, ConfigError
 from epidiff.train import (
@@ -271,7 +273,7 @@ def test_dataset_construction_draws_do_not_reach_training(trained, tmp_path, one
     import numpy as np
 
     from epidiff.seeding import preserved_rng
-    from epidiff.train.toy import ToyRegressionTask
+    from toy_task import ToyRegressionTask
 
     class DrawingToy(ToyRegressionTask):
         def train_dataset(self):

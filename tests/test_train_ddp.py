@@ -11,6 +11,8 @@ from epidiff.config import from_dict
 from epidiff.train import TrainConfig, load_checkpoint, make_task, seed_everything, train
 from helpers import run_torchrun
 
+import toy_task  # noqa: F401  (registers the "toy" task)
+
 # 8 training samples and a global batch of 8: exactly one step (4 samples per process);
 # 5 validation samples split 3 / 2 over the two ranks (no padding, exact global mean).
 TASK = {"n_train": 8, "n_val": 5, "hidden": 8, "dropout": 0.0, "data_seed": 2}
@@ -23,7 +25,7 @@ def ddp_ckpt(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ddp")
     params = tmp / "p.yaml"
     params.write_text(yaml.safe_dump({"train": dict(TRAIN, ckpt_out=str(tmp / "toy.pt")), "task": TASK}))
-    proc = run_torchrun("toy", params, timeout=180)
+    proc = run_torchrun("toy", params, timeout=180, imports=("toy_task",))
     assert proc.stdout.count('"best_path"') == 1  # only rank 0 prints the summary
     assert sorted(p.name for p in tmp.iterdir()) == ["p.yaml", "toy.last.pt", "toy.pt"]
     return load_checkpoint(tmp / "toy.last.pt")

@@ -1,5 +1,5 @@
 """A toy task that SIGKILLs its own process after one epoch's checkpoint: the hard crash of the
-resumption test, kept out of the library's toy task.
+resumption test, kept out of the toy task itself.
 
 ``python -m epidiff.train toy_crash --import toy_crash --set task.die_after_epoch=N`` (with this
 folder on ``PYTHONPATH``) trains the ``"toy"`` task and, once the checkpoint of epoch ``N`` is
@@ -17,11 +17,11 @@ from typing import Any
 import torch
 
 from epidiff.train import register_task
-from epidiff.train.toy import ToyRegressionTask
+from toy_task import ToyRegressionTask
 
 
 class CrashingToyTask(ToyRegressionTask):
-    """:class:`~epidiff.train.toy.ToyRegressionTask` that dies after epoch ``die_after_epoch``."""
+    """:class:`toy_task.ToyRegressionTask` that dies after epoch ``die_after_epoch``."""
 
     def __init__(self, params: dict[str, Any] | None = None) -> None:
         params = dict(params or {})

@@ -3,8 +3,8 @@
 A stage implements the :class:`Task` protocol and registers a factory with
 :func:`register_task`; :func:`train` runs it on one process or under ``torchrun`` (DDP).
 Checkpoints (:mod:`epidiff.train.checkpoint`) are atomic, carry their provenance and let an
-interrupted run resume, per epoch, to the same result. :mod:`epidiff.train.toy` is a complete
-minimal example. Command line: ``python -m epidiff.train TASK --params file.yaml``.
+interrupted run resume, per epoch, to the same result. Command line: ``python -m epidiff.train
+TASK --params file.yaml`` (or ``--profile PROFILE``).
 """
 
 from .checkpoint import last_path_for, load_checkpoint, load_model_from_checkpoint, save_checkpoint
@@ -14,7 +14,6 @@ from .batches import to_device
 from .config import TrainConfig, TrainResult, epoch_lr, history_without_timing
 from .loop import train
 from .task_registry import Task, TaskBase, make_task, register_task, registered_tasks
-from . import toy  # noqa: E402,F401  (registers the "toy" task)
 
 __all__ = [
     "Task",

@@ -11,10 +11,10 @@ up). Only the command line imports modules: a task name read from a checkpoint n
 
 The same command runs under torchrun, on one node or several::
 
-    python -m epidiff.train toy --params p.yaml                          # one process
-    torchrun --nproc_per_node=4 -m epidiff.train toy --params p.yaml     # 4 GPUs (device: cuda)
+    python -m epidiff.train ddpm --params p.yaml                          # one process
+    torchrun --nproc_per_node=4 -m epidiff.train ddpm --params p.yaml     # 4 GPUs (device: cuda)
     torchrun --nnodes=2 --nproc_per_node=8 --rdzv_backend=c10d --rdzv_endpoint=HOST:29500 \\
-        --rdzv_id=job1 -m epidiff.train toy --params p.yaml              # 2 nodes x 8 GPUs
+        --rdzv_id=job1 -m epidiff.train ddpm --params p.yaml              # 2 nodes x 8 GPUs
 
 ``--profile PROFILE`` (instead of ``--params``) trains a task with what its notebook gets under a
 parameter profile (:func:`epidiff.params.resolve`: ``matcher`` notebook 02, ``ddpm`` 03, ``graph``
@@ -147,7 +147,9 @@ def profile_params(profile: str, task: str) -> tuple[dict[str, Any], dict[str, A
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     ap = ArgumentParser(prog="python -m epidiff.train", description=__doc__.split("\n\n")[0])
-    ap.add_argument("task", help="registered task name (matcher, ddpm, graph, toy, ...) or module:name")
+    ap.add_argument(
+        "task", help="registered task name (matcher, ddpm, graph, dsac, dfm, or one --import registers) or module:name"
+    )
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--params", help="YAML file with 'train:' and 'task:' mappings")
     src.add_argument("--profile", help="a parameter profile: what the task's notebook gets under it")

@@ -57,7 +57,6 @@ _REGISTRY: Registry = Registry("task")
 # Modules imported on demand by make_task when a name is not registered yet (the only
 # modules make_task imports).
 _KNOWN_TASK_MODULES: dict[str, str] = {
-    "toy": "epidiff.train.toy",
     "matcher": "epidiff.train.tasks.matcher_task",
     "ddpm": "epidiff.train.tasks.ddpm_task",
     "graph": "epidiff.train.tasks.graph_task",

@@ -1,4 +1,7 @@
-"""A tiny real regression task: the smallest complete example of the :class:`Task` protocol.
+"""A tiny real regression task: the smallest complete example of the trainer's ``Task`` protocol.
+
+The training tests' task (checkpoints, resumption, DDP); it lives with the tests, registered
+as ``"toy"`` when this module is imported.
 
 Data: ``x ~ N(0, I)`` in ``R^dim_in`` and ``y = tanh(x) W + b + noise * N(0, I)`` in
 ``R^dim_out`` with ``W, b`` drawn from ``data_seed`` (so the best achievable validation MSE is
@@ -6,10 +9,10 @@ about ``noise**2``). Model: a one-hidden-layer MLP with optional dropout. Loss: 
 mean squared error over the output dimensions, shape ``(B,)``, so the trainer's batch mean is
 the mean over samples and the DDP gradient average equals the combined-batch gradient.
 
-Run it from the command line::
+Run it from the command line, with this folder on ``PYTHONPATH``::
 
-    python -m epidiff.train toy --set train.ckpt_out=outputs/toy/toy.pt --set train.epochs=5
-    torchrun --nproc_per_node=2 -m epidiff.train toy --set train.ckpt_out=outputs/toy/toy.pt
+    python -m epidiff.train toy --import toy_task --set train.ckpt_out=outputs/toy/toy.pt --set train.epochs=5
+    torchrun --nproc_per_node=2 -m epidiff.train toy --import toy_task --set train.ckpt_out=outputs/toy/toy.pt
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from epidiff.checks import require_ints
 from epidiff.config import from_dict, to_dict
 from epidiff.errors import ConfigError
 
-from .task_registry import TaskBase, register_task
+from epidiff.train import TaskBase, register_task
 
 __all__ = ["ToyConfig", "ToyRegressionTask"]
 
