@@ -115,13 +115,18 @@ def plot(records: list[dict], path: Path) -> Path:
     return save_figure(fig, path)[0]
 
 
+def add_base_arguments(ap: ArgumentParser, real_root_help: str) -> None:
+    """The options this script and scripts/seeds.py share: the base profile and the real evaluation."""
+    ap.add_argument("--profile", default="default", help="the base profile (its make reproduce run must have finished)")
+    ap.add_argument("--real-root", help=real_root_help)
+    ap.add_argument("--real-seq", default="06", help="its sequence (no stage of the profile may train on it)")
+    ap.add_argument("--real-frames", type=int, default=51, help="frames of it from frame 0")
+
+
 @reports_errors(PROG)
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("--profile", default="default", help="the base profile (its make reproduce run must have finished)")
-    ap.add_argument("--real-root", help="a KITTI odometry root for the real evaluation (none: rendered only)")
-    ap.add_argument("--real-seq", default="06", help="its sequence (no stage of the profile may train on it)")
-    ap.add_argument("--real-frames", type=int, default=51, help="frames of it from frame 0")
+    add_base_arguments(ap, "a KITTI odometry root for the real evaluation (none: rendered only)")
     ap.add_argument("--only", help="departures to run, separated by semicolons (default: every one and all of them)")
     ap.add_argument("--out", default="figures/ablation", help="stem of the .md, .csv and .png written")
     ap.add_argument("--dry-run", action="store_true", help="print each variant's stages and switches, run nothing")

@@ -79,13 +79,8 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> Path:
 @reports_errors(PROG)
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("--profile", default="default", help="the base profile (its make reproduce run must have finished)")
+    ablation.add_base_arguments(ap, "a KITTI odometry root for a real evaluation of every seed (none: rendered only)")
     ap.add_argument("--seeds", default="0 1 2", help="the training seeds, the profile's first (default: '0 1 2')")
-    ap.add_argument(
-        "--real-root", help="a KITTI odometry root for a real evaluation of every seed (none: rendered only)"
-    )
-    ap.add_argument("--real-seq", default="06", help="its sequence (no stage of the profile may train on it)")
-    ap.add_argument("--real-frames", type=int, default=51, help="frames of it from frame 0")
     ap.add_argument(
         "--out", help="stem of the .json, .csv, .md and .png written (default: the profile's seeds_json of notebook 07)"
     )
