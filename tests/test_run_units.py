@@ -254,14 +254,14 @@ def test_table_out_outside_out_dir_is_published_after_the_swap(tmp_path, pause, 
 
 
 def _train_unit(out: Path, epochs: int, resume: bool, pause: int | None = None) -> dict:
-    """Notebook 03's run at library level: train (the toy task) beside the run folder, adopt
-    the best checkpoint, write metrics.json, commit; with ``pause``, stop after that epoch."""
+    """Notebook 03's run at library level: train (the toy task) beside the run folder and adopt
+    the best checkpoint (epidiff.train.stage_runs.train_stage), write metrics.json, commit; with
+    ``pause``, stop after that epoch."""
     from epidiff.io import atomic_save_json
-    from epidiff.train import TrainConfig, train
+    from epidiff.train.stage_runs import train_stage
     from toy_task import ToyRegressionTask
 
     run = run_folder(out, "03_train_ddpm")
-    ckpt = run.train_path(out / "ddpm.pt", resume=resume)
     task = ToyRegressionTask({"n_train": 32, "n_val": 8})
 
     def on_epoch_end(epoch: int, last: Path) -> None:
@@ -271,11 +271,10 @@ def _train_unit(out: Path, epochs: int, resume: bool, pause: int | None = None) 
             time.sleep(600)
 
     task.on_epoch_end = on_epoch_end
-    cfg = TrainConfig(epochs=epochs, batch_size=8, lr=1e-2, ckpt_out=str(ckpt), resume=resume, log_every=100)
-    result = train(task, cfg, progress=False)
-    best = run.adopt(result.best_path, out / "ddpm.pt")
-    metrics = {"history": result.history, "checkpoint": str(run.final_path(best))}
-    atomic_save_json(run.path / "metrics.json", metrics)
+    train = {"epochs": epochs, "batch_size": 8, "lr": 1e-2, "ckpt_out": str(out / "ddpm.pt"), "resume": resume}
+    stage = train_stage(run, task, train, seed=0, device="cpu", progress=False, log_every=100)
+    metrics = {"history": stage.result.history, "checkpoint": str(stage.checkpoint)}
+    atomic_save_json(run.path / "metrics.json", {**metrics, "stage": stage.to_json()})
     run.commit()
     return metrics
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -11,8 +12,11 @@ matplotlib.use("Agg", force=False)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..data.types import StereoSequence  # noqa: E402
 from ..eval.results import RRE, RTE, SAMPSON_GT  # noqa: E402
-from ..io.atomic_files import atomic_write
+from ..geometry.graph import steiner_graph  # noqa: E402
+from ..geometry.stereo import lift_keypoints  # noqa: E402
+from ..io.atomic_files import atomic_write  # noqa: E402
 
 
 def save_figure(
@@ -232,3 +236,24 @@ def plot_steiner_graph(
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def plot_pair_steiner_graph(
+    seq: StereoSequence,
+    depth: Callable[[int], np.ndarray],
+    matcher,
+    k_knn: int,
+    max_depth_m: float,
+    i: int = 0,
+    j: int = 1,
+) -> plt.Figure:
+    """:func:`plot_steiner_graph` of the pair ``(i, j)`` of ``seq``: ``matcher``'s keypoints in
+    frame ``i`` lifted with its depth, those farther than ``max_depth_m`` (sky, rendered at a
+    nominal far depth) left out, joined by their MST and ``k_knn`` nearest neighbours."""
+    img0 = seq.load_left(i)
+    corr = matcher.match(img0, seq.load_left(j))
+    P, valid = lift_keypoints(corr.x0, depth(i), seq.K)
+    valid &= P[:, 2] < max_depth_m
+    edges, is_mst = steiner_graph(P[valid], k_knn)
+    title = f"Steiner graph (MST + {k_knn}-NN) over {int(valid.sum())} lifted keypoints, {seq.name}"
+    return plot_steiner_graph(img0, corr.x0[valid], P[valid], edges, is_mst, title=title)

@@ -20,6 +20,7 @@ Run: ``python -m epidiff.train --import epidiff.train.tasks.baselines_task dsac 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,7 +48,12 @@ __all__ = [
     "DFMTask",
     "make_dsac_task",
     "make_dfm_task",
+    "baseline_params",
 ]
+
+#: Parameters of the ``"graph"`` task that the baseline tasks do not take (the refiner, the
+#: depth for the graph, the model; ``outlier_ratio`` is named ``outlier_fraction`` here).
+GRAPH_ONLY = ("refiner_ckpt", "depth_cache", "outlier_ratio", "model")
 
 
 @dataclass(frozen=True)
@@ -214,3 +220,12 @@ def make_dsac_task(params: dict[str, Any]) -> DSACTask:
 def make_dfm_task(params: dict[str, Any]) -> DFMTask:
     """Factory registered as ``"dfm"``."""
     return DFMTask(params)
+
+
+def baseline_params(graph_params: Mapping[str, Any], model: Mapping[str, Any]) -> dict[str, Any]:
+    """A ``"dsac"`` or ``"dfm"`` task's parameters from the ``"graph"`` task's, so that the three
+    Stage-3 models train on the same pairs (notebook 04): the data keys, the raw matches (no
+    refiner), the graph task's ``outlier_ratio`` as ``outlier_fraction``, and ``model``, the
+    baseline's own configuration fields."""
+    params = {k: v for k, v in graph_params.items() if k not in GRAPH_ONLY}
+    return {**params, "outlier_fraction": graph_params["outlier_ratio"], "model": dict(model)}

@@ -38,6 +38,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from epidiff.data.ranges import check_disjoint
+from epidiff.data.roots import open_root
 from epidiff.errors import ConfigError
 from epidiff.geometry.epipolar import essential_from_Rt, fundamental_from_essential
 from epidiff.models.graph_batch import pad_masks, sample_graph_masks
@@ -61,6 +63,7 @@ __all__ = [
     "corrupt",
     "make_record",
     "make_graph_task",
+    "tartanair_finetune_params",
 ]
 
 
@@ -369,3 +372,20 @@ class GraphTask(MatchedPairsTask):
 def make_graph_task(params: dict[str, Any]) -> GraphTask:
     """Factory of the ``"graph"`` task."""
     return GraphTask(params)
+
+
+def tartanair_finetune_params(
+    params: dict[str, Any], root: str, frames: str | None, test_frames: str | None
+) -> dict[str, Any]:
+    """The ``"graph"`` task's parameters ``params`` moved to frames ``frames`` of the TartanAir
+    trajectory ``root`` (the paper's fine-tune before Table II; a range counting from the end,
+    ``"-250:"``, is resolved against the trajectory's frames).
+
+    Raises:
+        ConfigError: ``frames`` share a frame with ``test_frames`` (those Table II evaluates),
+            naming both parameters (``finetune_frames``, ``finetune_test_frames``).
+        DatasetError: ``root`` holds no TartanAir trajectory.
+    """
+    n_frames = len(open_root(dict(layout="tartanair", root=root, depth="none")).sequences[0])
+    check_disjoint(frames, test_frames, "finetune_frames", "finetune_test_frames", n_frames=n_frames)
+    return dict(params, data="tartanair", root=root, frames=frames or None, seqs=None, depth_cache=None)
