@@ -233,15 +233,20 @@ def _make_task_calls(nb: str) -> dict[str, ast.Call]:
 
 @pytest.mark.parametrize("task, param", [("dsac", "dsac_model"), ("dfm", "dfm_model")])
 def test_notebook_04_passes_each_model_mapping_as_its_task_model(task, param):
-    """``make_task(task, {..., "model": dict(<param>)})``: a profile's mapping reaches the model."""
+    """``make_task(task, baseline_params(graph_params, <param>))``: a profile's mapping reaches
+    the model (``baseline_params`` makes it the task's ``model``)."""
+    from epidiff.train.tasks.baselines_task import baseline_params
+
     call = _make_task_calls("04").get(task)
     assert call is not None and len(call.args) == 2, f"notebook 04 builds no {task!r} task from a parameter mapping"
     arg = call.args[1]
-    assert isinstance(arg, ast.Dict), f"notebook 04: make_task({task!r}, ...) takes no mapping literal"
-    model = [v for k, v in zip(arg.keys, arg.values) if isinstance(k, ast.Constant) and k.value == "model"]
-    assert model and param in {n.id for n in ast.walk(model[0]) if isinstance(n, ast.Name)}, (
+    assert isinstance(arg, ast.Call) and getattr(arg.func, "id", None) == "baseline_params", (
+        f"notebook 04: make_task({task!r}, ...) does not take baseline_params(...)"
+    )
+    assert len(arg.args) == 2 and getattr(arg.args[1], "id", None) == param, (
         f"notebook 04: the {task!r} task's model is not built from {param}"
     )
+    assert baseline_params({"outlier_ratio": 0.0}, {"a": 1})["model"] == {"a": 1}
 
 
 @pytest.mark.parametrize("name", ["default", *PAPER_PROFILES])
