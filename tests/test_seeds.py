@@ -48,9 +48,9 @@ def _row(rre, failures=0):
 
 def test_spread_is_mean_sample_sd_and_range_per_row_and_metric():
     by_seed = {
-        2: {"a": _row(0.3), "b": _row(1.0)},
-        0: {"a": _row(0.1, 1), "b": _row(1.0)},
-        1: {"a": _row(0.2), "b": _row(1.0)},
+        2: {"a": _row(0.3), "b": _row(1.0), "c": _row(0.1)},
+        0: {"a": _row(0.1, 1), "b": _row(1.0), "c": _row(0.1)},
+        1: {"a": _row(0.2), "b": _row(1.0), "c": _row(0.1)},
     }
     recs = {(r["row"], r["metric"]): r for r in spread(by_seed)}
     assert {m for _, m in recs} == set(SEED_METRICS) and [r for r, _ in recs][:1] == ["a"]
@@ -59,6 +59,7 @@ def test_spread_is_mean_sample_sd_and_range_per_row_and_metric():
     assert math.isclose(a["mean"], 0.2) and math.isclose(a["sd"], np.std([0.1, 0.2, 0.3], ddof=1))
     assert (a["min"], a["max"]) == (0.1, 0.3)
     assert recs["b", RTE.key]["sd"] == 0.0  # a row no seed changes
+    assert recs["c", RRE.key]["sd"] == 0.0  # exactly, though the mean of three 0.1 is not 0.1
     assert recs["a", "failures"]["values"] == [1.0, 0.0, 0.0]
     one = spread({0: {"a": _row(None)}})  # a row that solved nothing: NaN, left out
     assert all(math.isnan(r["mean"]) and math.isnan(r["sd"]) for r in one if r["metric"] != "failures")

@@ -130,7 +130,8 @@ def spread(rows_by_seed: Mapping[int, Mapping[str, Mapping[str, Any]]]) -> list[
                     "seeds": seeds,
                     "values": [float(v) for v in vals],
                     "mean": float(ok.mean()) if ok.size else math.nan,
-                    "sd": float(ok.std(ddof=1)) if ok.size > 1 else math.nan,
+                    # exactly 0 where every seed gave the same value (std's rounding leaves ~1e-17)
+                    "sd": (0.0 if ok.min() == ok.max() else float(ok.std(ddof=1))) if ok.size > 1 else math.nan,
                     "min": float(ok.min()) if ok.size else math.nan,
                     "max": float(ok.max()) if ok.size else math.nan,
                 }
