@@ -143,6 +143,8 @@ def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_scrip
     assert allv["02"]["task"]["model"]["trunk"] == "resnet34" and allv["03"]["task"]["model"]["prior"] == "zero"
     md = (tmp_path / "repo" / "figures" / "abl.md").read_text()
     assert "make ablation PROFILE=ci" in md
+    # a run of some departures says so, and how to repeat it
+    assert "2 of the " in md and "--only 'DSAC guarded refinement;all of them'" in md
     assert md.count(f"| {ALL_OF_THEM} |") == 2 * len(TABLE_I_ROWS)  # rendered and real, every row
     assert "| DSAC guarded refinement | `04:dsac_model.refine_guard` | rendered |" in md
     assert (tmp_path / "repo" / "figures" / "abl.png").stat().st_size > 5_000
