@@ -49,7 +49,7 @@ speed: $(VENV)/.installed  ## where the time of a pair goes, per row and stage (
 
 ABLATION_ARGS ?=
 ablation: $(VENV)/.installed  ## each departure of docs/DEVIATIONS.md switched back alone (after make reproduce) -> figures/ablation.*
-	$(PY) scripts/ablation.py --profile $(PROFILE) $(ABLATION_ARGS)
+	$(PY) scripts/ablation.py --profile $(PROFILE) --write-effects $(ABLATION_ARGS)
 
 SEEDS_ARGS ?=
 seeds: $(VENV)/.installed  ## stages 02-04 retrained from other seeds, Tables I and II again (after make reproduce) -> figures/seeds.*, REPORT.md

@@ -25,15 +25,18 @@ from epidiff.ablation import (
     ALL_OF_THEM,
     affected_rows,
     ablation_table,
+    read_ablation,
     read_departures,
     slug,
     variant_parameters,
+    with_measured_effects,
     write_ablation,
 )
 from epidiff.cli import ArgumentParser, reports_errors
 from epidiff.errors import ConfigError
 from epidiff.eval.methods import TABLE_I_ROWS
 from epidiff.eval.results import RRE, ResultRow, read_metrics_json
+from epidiff.io.atomic_files import atomic_write
 from epidiff.params import resolve
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -115,6 +118,14 @@ def plot(records: list[dict], path: Path) -> Path:
     return save_figure(fig, path)[0]
 
 
+def write_effects(records: list[dict]) -> None:
+    """The departures table's "measured effect" column of docs/DEVIATIONS.md from ``records``."""
+    text = with_measured_effects(DEVIATIONS.read_text(), records)
+    with atomic_write(DEVIATIONS) as fh:
+        fh.write(text)
+    print("wrote the measured effects of", len({r["variant"] for r in records}), "variants into", DEVIATIONS)
+
+
 def add_base_arguments(ap: ArgumentParser, real_root_help: str) -> None:
     """The options this script and scripts/seeds.py share: the base profile and the real evaluation."""
     ap.add_argument("--profile", default="default", help="the base profile (its make reproduce run must have finished)")
@@ -130,7 +141,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", help="departures to run, separated by semicolons (default: every one and all of them)")
     ap.add_argument("--out", default="figures/ablation", help="stem of the .md, .csv and .png written")
     ap.add_argument("--dry-run", action="store_true", help="print each variant's stages and switches, run nothing")
+    ap.add_argument(
+        "--write-effects",
+        action="store_true",
+        help="write the measured effects into the departures table of docs/DEVIATIONS.md (make ablation does)",
+    )
+    ap.add_argument(
+        "--effects-only",
+        action="store_true",
+        help="only write docs/DEVIATIONS.md's measured effects from an existing <out>.csv, run nothing",
+    )
     args = ap.parse_args(argv)
+    if args.effects_only:
+        write_effects(read_ablation((ROOT / args.out).with_suffix(".csv")))
+        return 0
 
     departures = read_departures(DEVIATIONS)
     variants = [(d.name, [d]) for d in departures] + [(ALL_OF_THEM, departures)]
@@ -195,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     paths = write_ablation(records, ROOT / args.out, caption)
     paths[".png"] = plot(records, ROOT / args.out)
     print("wrote", ", ".join(str(p) for p in paths.values()))
+    if args.write_effects:
+        write_effects(records)
     return 0
 
 

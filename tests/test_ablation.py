@@ -12,11 +12,14 @@ import pytest
 
 from epidiff.ablation import (
     ALL_OF_THEM,
+    EFFECT_PREFIX,
     ablation_table,
     affected_rows,
+    read_ablation,
     read_departures,
     slug,
     variant_parameters,
+    with_measured_effects,
     write_ablation,
 )
 from epidiff.errors import ConfigError
@@ -153,3 +156,55 @@ def test_run_gives_each_notebook_its_variant_and_writes_the_table(ablation_scrip
 def test_unknown_departure_is_one_line_exit_2(ablation_script, capsys):
     assert ablation_script.main(["--profile", "ci", "--only", "no such thing", "--dry-run"]) == 2
     assert "--only: unknown departure(s) ['no such thing']" in capsys.readouterr().err
+
+
+TABLE = """# Departures
+
+## The departures, one switch each
+
+| departure | the paper | parameter | paper value | default value | measured effect |
+|---|---|---|---|---|---|
+| A | x | `04:task.a` | `0` | `1` | not measured |
+| B | y | `04:task.b` | `0` | `2` | notebook 03, by hand: 1 -> 2 |
+| C | z | `04:task.c` | `0` | `3` | not measured |
+
+## Next
+"""
+
+
+def _record(variant, ev, row, rre, rre_base, failures=0.0):
+    rec = {"variant": variant, "parameter": "", "evaluation": ev, "row": row}
+    for m, v in (("RRE_deg", rre), ("RTE_m", 0.1), ("ATE_m", 2 * rre), ("Sampson_px2", 1.0), ("failures", failures)):
+        rec[m] = v
+    for m, v in (("RRE_deg", rre_base), ("RTE_m", 0.1), ("ATE_m", 2 * rre_base), ("Sampson_px2", 1.0)):
+        rec[f"{m}_base"] = v
+    rec["failures_base"] = 0.0
+    return rec
+
+
+def test_the_measured_effects_are_written_from_the_ablation(tmp_path):
+    recs = [
+        _record("A", "rendered", "SIFT + DSAC", 0.2, 0.1, 2.0),
+        _record("A", "real KITTI", "SIFT + DSAC", 0.3, 0.3),
+        _record("B", "rendered", "DFM", 0.05, 0.5),
+    ]
+    out = with_measured_effects(TABLE, recs)
+    cells = _effects(out)
+    assert cells["A"] == (
+        f"{EFFECT_PREFIX} rendered: SIFT + DSAC RRE 0.1 -> 0.2 deg, ATE 0.2 -> 0.4 m, failures 0 -> 2; "
+        "real KITTI: SIFT + DSAC RRE 0.3 -> 0.3 deg, ATE 0.6 -> 0.6 m, failures 0 -> 0"
+    )
+    assert cells["B"].startswith(f"{EFFECT_PREFIX} rendered: DFM RRE 0.5 -> 0.05 deg")
+    assert cells["B"].endswith(" Earlier: notebook 03, by hand: 1 -> 2"), "a hand-written measurement stays"
+    assert cells["C"] == "not measured" and out.endswith("## Next\n")
+    assert with_measured_effects(out, recs) == out, "twice is once"
+    assert with_measured_effects(out, []) == TABLE, "an ablation that no longer runs a departure leaves the hand text"
+    # the records read back from the CSV the ablation writes give the same cells
+    write_ablation(recs, tmp_path / "abl", "caption")
+    assert with_measured_effects(TABLE, read_ablation(tmp_path / "abl.csv")) == out
+
+
+def _effects(text):
+    """The measured-effect cell by departure of a DEVIATIONS text's table."""
+    rows = [ln.strip().strip("|").split("|") for ln in text.splitlines() if ln.startswith("| ")]
+    return {c[0].strip(): c[5].strip() for c in rows[1:]}

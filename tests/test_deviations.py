@@ -306,3 +306,19 @@ def test_notebook_03_consensus_reference_row_is_the_task_consensus():
             )
             assert field in got, f"ConsensusRefiner({arg}=...) does not read task.model.{field}: {ast.unparse(kw[arg])}"
     assert "consensus_polish_evals" in notebook_parameters("03")["task"]["model"]
+
+
+def test_the_measured_effects_are_the_committed_ablations():
+    """Every "measured effect" the ablation wrote is that of figures/ablation.csv (make ablation
+    writes both); without the file, no cell claims to come from it."""
+    from epidiff.ablation import EFFECT_PREFIX, read_ablation, with_measured_effects
+
+    text = DEVIATIONS.read_text()
+    csv_path = ROOT / "figures" / "ablation.csv"
+    records = read_ablation(csv_path) if csv_path.is_file() else []
+    assert with_measured_effects(text, records) == text, (
+        "docs/DEVIATIONS.md's measured effects differ from figures/ablation.csv: run "
+        "`scripts/ablation.py --effects-only`"
+    )
+    if not records:
+        assert not [ln for ln in text.splitlines() if ln.startswith("|") and EFFECT_PREFIX in ln]

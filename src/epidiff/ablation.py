@@ -12,8 +12,9 @@ KITTI frames no stage trained on; the rows a departure affects are compared with
 
 This module holds the pieces that need no notebook: the table's rows
 (:func:`read_departures`), the parameters of a variant (:func:`variant_parameters`), the rows a
-stage's change affects (:func:`affected_rows`) and the result table (:func:`ablation_table`,
-:func:`write_ablation`).
+stage's change affects (:func:`affected_rows`), the result table (:func:`ablation_table`,
+:func:`write_ablation`, :func:`read_ablation`) and the departures table's "measured effect"
+column written from it (:func:`with_measured_effects`).
 """
 
 from __future__ import annotations
@@ -39,11 +40,15 @@ __all__ = [
     "DEPARTURES_HEADING",
     "Departure",
     "STAGES",
+    "EFFECT_PREFIX",
     "ablation_table",
     "affected_rows",
+    "effect_text",
+    "read_ablation",
     "read_departures",
     "slug",
     "variant_parameters",
+    "with_measured_effects",
     "write_ablation",
 ]
 
@@ -280,3 +285,81 @@ def write_ablation(records: Sequence[Mapping[str, Any]], stem: str | Path, capti
     with atomic_write(stem.with_suffix(".md")) as fh:
         fh.write("\n".join(lines) + "\n")
     return {".csv": stem.with_suffix(".csv"), ".md": stem.with_suffix(".md")}
+
+
+def read_ablation(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a ``<stem>.csv`` of :func:`write_ablation`, the metrics as floats (NaN
+    where empty).
+
+    Raises:
+        ConfigError: the file is missing or lacks a column :func:`write_ablation` writes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: not found (run `make ablation` first)")
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    need = ["variant", "parameter", "evaluation", "row", *[f"{m}{s}" for m in METRICS for s in ("_base", "")]]
+    if rows and [k for k in need if k not in rows[0]]:
+        raise ConfigError(f"{path}: expected the columns {need}")
+    num = {f"{m}{s}" for m in METRICS for s in ("_base", "")}
+    return [
+        {k: (_num(float(v)) if v not in ("", None) else math.nan) if k in num else v for k, v in r.items()}
+        for r in rows
+    ]
+
+
+#: How a "measured effect" cell written from the ablation begins.
+EFFECT_PREFIX = "`make ablation`:"
+#: What separates it from a measurement written by hand before, which is kept.
+_EARLIER = " Earlier: "
+
+
+def effect_text(records: Sequence[Mapping[str, Any]], departure: str) -> str | None:
+    """The "measured effect" cell of ``departure`` from the ablation's records: per evaluation
+    and affected row, RRE, ATE and failures of the suite -> switched to the paper's value; None
+    where the records hold no such variant (or it affects no row)."""
+    recs = [r for r in records if r["variant"] == departure]
+    if not recs:
+        return None
+    parts = []
+    for ev in dict.fromkeys(r["evaluation"] for r in recs):
+        rows = [
+            f"{r['row']} RRE {_fmt(r[f'{RRE.key}_base'])} -> {_fmt(r[RRE.key])} deg, ATE "
+            f"{_fmt(r[f'{ATE.key}_base'])} -> {_fmt(r[ATE.key])} m, failures {_fmt(r['failures_base'])} -> "
+            f"{_fmt(r['failures'])}"
+            for r in recs
+            if r["evaluation"] == ev
+        ]
+        parts.append(f"{ev}: " + "; ".join(rows))
+    return f"{EFFECT_PREFIX} " + "; ".join(parts)
+
+
+def with_measured_effects(text: str, records: Sequence[Mapping[str, Any]]) -> str:
+    """``docs/DEVIATIONS.md``'s ``text`` with the "measured effect" of every departure the
+    ablation's ``records`` hold written from them (:func:`effect_text`); a measurement written by
+    hand before stays after "Earlier:", a bare "not measured" goes; a cell written from an
+    earlier ablation that ``records`` no longer hold goes back to its hand-written part. Applying
+    it twice gives the same text."""
+    head, sep, rest = text.partition(f"\n{DEPARTURES_HEADING}\n")
+    if not sep:
+        raise ConfigError(f"no section {DEPARTURES_HEADING!r}")
+    lines = rest.split("\n")
+    col = _COLUMNS.index("measured effect")
+    for k, ln in enumerate(lines):
+        if not ln.startswith("|"):
+            if k and lines[k - 1].startswith("|"):
+                break
+            continue
+        cells = _cells(ln)
+        if len(cells) != len(_COLUMNS):
+            continue
+        effect, old = effect_text(records, cells[0]), cells[col]
+        if old.startswith(EFFECT_PREFIX):  # written from an ablation before: its hand-written rest
+            old = old.split(_EARLIER, 1)[1] if _EARLIER in old else "not measured"
+        # no longer measured by the ablation: only what was written by hand
+        new = old if effect is None else effect + (f"{_EARLIER}{old}" if old != "not measured" else "")
+        if new != cells[col]:
+            cells[col] = new
+            lines[k] = "| " + " | ".join(cells) + " |"
+    return head + sep + "\n".join(lines)
