@@ -91,3 +91,14 @@ def noisy_box_pair(seed: int, outliers: float = 0.2, sigma_px: float = 0.7):
     bad = rng.random(len(x0)) < outliers
     x1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
     return v, x0, x1, bad
+
+
+def tiny_kitti_sequence(root: Path, seq: str = "10"):
+    """A three-frame 120x320 KITTI-layout rendering under ``root``, loaded with its depth."""
+    from epidiff.config import from_dict
+    from epidiff.data.kitti import load_kitti_sequence
+    from epidiff.data.render import RenderConfig, render_kitti_layout
+
+    cfg = from_dict(RenderConfig, {"n_frames": 3, "height": 120, "width": 320, "texture_size": 128, "seed": 2})
+    render_kitti_layout(root, [seq], cfg, progress=False)
+    return load_kitti_sequence(root, seq, depth=True)

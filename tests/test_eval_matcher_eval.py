@@ -5,20 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epidiff.config import from_dict
-from epidiff.data.kitti import load_kitti_sequence
-from epidiff.data.render import RenderConfig, render_kitti_layout
 from epidiff.errors import ConfigError
 from epidiff.eval.matcher_eval import consecutive_pairs, evaluate_matchers, true_positions
 from epidiff.matchers.base import Correspondences
+from helpers import tiny_kitti_sequence
 
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
-    cfg = from_dict(RenderConfig, {"n_frames": 3, "height": 120, "width": 320, "texture_size": 128, "seed": 2})
-    root = tmp_path_factory.mktemp("kitti_me")
-    render_kitti_layout(root, ["10"], cfg, progress=False)
-    return load_kitti_sequence(root, "10", depth=True)
+    return tiny_kitti_sequence(tmp_path_factory.mktemp("kitti_me"))
 
 
 class _DepthMatcher:

@@ -11,8 +11,7 @@ import pytest
 
 import toy_task  # noqa: F401  (registers the "toy" task)
 from epidiff.config import from_dict
-from epidiff.data.kitti import load_kitti_sequence
-from epidiff.data.render import RenderConfig, render_kitti_layout, render_tartanair_layout
+from epidiff.data.render import RenderConfig, render_tartanair_layout
 from epidiff.errors import ConfigError
 from epidiff.eval.held_out import compare_refiners
 from epidiff.eval.matcher_eval import consecutive_pairs, true_positions
@@ -24,6 +23,7 @@ from epidiff.train.checkpoint import load_checkpoint
 from epidiff.train.stage_runs import train_stage
 from epidiff.train.tasks.baselines_task import GRAPH_ONLY, baseline_params
 from epidiff.train.tasks.graph_task import tartanair_finetune_params
+from helpers import tiny_kitti_sequence
 
 TRAIN = {"epochs": 2, "batch_size": 8, "lr": 1e-2, "resume": False, "log_every": 100}
 TOY = {"n_train": 16, "n_val": 8}
@@ -127,10 +127,7 @@ def test_the_finetune_moves_the_graph_task_to_tartanair_frames_outside_the_test_
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
-    cfg = from_dict(RenderConfig, {"n_frames": 3, "height": 120, "width": 320, "texture_size": 128, "seed": 2})
-    root = tmp_path_factory.mktemp("kitti_ho")
-    render_kitti_layout(root, ["10"], cfg, progress=False)
-    return load_kitti_sequence(root, "10", depth=True)
+    return tiny_kitti_sequence(tmp_path_factory.mktemp("kitti_ho"))
 
 
 class _ExactMatcher:
