@@ -75,6 +75,12 @@ def test_affected_rows():
     assert affected_rows([deps["04:dsac_model.refine_guard"]]) == [r for r in TABLE_I_ROWS if r.endswith("DSAC")]
     assert affected_rows([deps["04:dfm_model.weights"]]) == ["Deep Fundamental Matrix"]
     assert affected_rows([deps["04:finetune_frames"]]) == []  # Table II only
+    graph = [r for r in TABLE_I_ROWS if r.endswith("GraphDiffSVD")]
+    assert affected_rows([deps["04:task.model.n_iters"]]) == graph
+    # the training noise and outliers reach DSAC and DFM too (baseline_params)
+    stage3 = [r for r in TABLE_I_ROWS if r.endswith(("GraphDiffSVD", "DSAC")) or r == "Deep Fundamental Matrix"]
+    for key in ("04:task.sigma_px", "04:task.outlier_ratio"):
+        assert affected_rows([deps[key]]) == stage3 and len(stage3) >= 3, key
     assert set(affected_rows([deps["03:task.model.prior"]])) == {r for r in TABLE_I_ROWS if "DDPM" in r}
     assert set(affected_rows([deps["02:task.model.tau"]])) == set(TABLE_I_ROWS)
 

@@ -207,9 +207,14 @@ def affected_rows(departures: Sequence[Departure]) -> list[str]:
 
     A Stage-1 switch (02) changes every row of the learned matcher; Stage 2 (03) the DDPM rows
     (GraphDiffSVD trains on refined matches); in notebook 04 the DSAC and DFM settings their
-    rows and every other switch the GraphDiffSVD row (the TartanAir fine-tune only Table II:
+    rows, a key of ``task`` that the DSAC and DFM tasks take too (the training noise and
+    outliers, :func:`epidiff.train.tasks.baselines_task.baseline_params`) the rows of all
+    three, and every other switch the GraphDiffSVD row (the TartanAir fine-tune only Table II:
     no row here); an evaluation switch (05) the DDPM rows.
     """
+    from .train.tasks.baselines_task import GRAPH_ONLY
+
+    stage3 = [r for r in TABLE_I_ROWS if r.endswith(("GraphDiffSVD", "DSAC")) or r == "Deep Fundamental Matrix"]
     rows: list[str] = []
     for d in departures:
         if d.nb == "02":
@@ -222,6 +227,8 @@ def affected_rows(departures: Sequence[Departure]) -> list[str]:
             sel = ["Deep Fundamental Matrix"]
         elif d.path[0].startswith("finetune"):
             sel = []
+        elif d.path[0] == "task" and len(d.path) == 2 and (d.path[1] not in GRAPH_ONLY or d.path[1] == "outlier_ratio"):
+            sel = stage3
         else:
             sel = [r for r in TABLE_I_ROWS if r.endswith("GraphDiffSVD")]
         rows += [r for r in sel if r not in rows]

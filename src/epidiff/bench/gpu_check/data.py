@@ -110,18 +110,13 @@ def ddpm_task(params: dict) -> Any:
     return make_task("ddpm", params)
 
 
-#: Keys of notebook 04's ``task`` that GraphDiffSVD alone takes; DSAC and DFM train on the
-#: others, with ``outlier_ratio`` as their ``outlier_fraction``.
-GRAPH_ONLY = ("refiner_ckpt", "depth_cache", "outlier_ratio", "model")
-
-
 def stage3_task(name: str, params: dict, refiner_ckpt: str, work: Path) -> tuple[Any, dict]:
     """Stage 3 task ``name`` (graph, dsac, dfm) from the parameters of :func:`matched_data` as
     notebook 04 builds it, and the check's further overrides of ``task``."""
     from ...train import make_task
+    from ...train.tasks.baselines_task import baseline_params
 
     if name == "graph":
         over = {"refiner_ckpt": refiner_ckpt, "depth_cache": str(work / "sgbm")}
         return make_task("graph", {**params, **over}), over
-    base = {k: v for k, v in params.items() if k not in GRAPH_ONLY}
-    return make_task(name, {**base, "outlier_fraction": params["outlier_ratio"]}), {}
+    return make_task(name, baseline_params(params)), {}

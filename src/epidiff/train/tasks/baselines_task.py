@@ -222,10 +222,12 @@ def make_dfm_task(params: dict[str, Any]) -> DFMTask:
     return DFMTask(params)
 
 
-def baseline_params(graph_params: Mapping[str, Any], model: Mapping[str, Any]) -> dict[str, Any]:
+def baseline_params(graph_params: Mapping[str, Any], model: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A ``"dsac"`` or ``"dfm"`` task's parameters from the ``"graph"`` task's, so that the three
-    Stage-3 models train on the same pairs (notebook 04): the data keys, the raw matches (no
-    refiner), the graph task's ``outlier_ratio`` as ``outlier_fraction``, and ``model``, the
-    baseline's own configuration fields."""
+    Stage-3 models train on the same pairs (notebook 04): the data keys (the training noise
+    ``sigma_px`` included), the raw matches (no refiner), the graph task's ``outlier_ratio`` as
+    ``outlier_fraction``, and ``model``, the baseline's own configuration fields (None: its
+    defaults)."""
     params = {k: v for k, v in graph_params.items() if k not in GRAPH_ONLY}
-    return {**params, "outlier_fraction": graph_params["outlier_ratio"], "model": dict(model)}
+    params["outlier_fraction"] = graph_params["outlier_ratio"]
+    return params if model is None else {**params, "model": dict(model)}
