@@ -29,6 +29,7 @@ from epidiff.ablation import (
     read_departures,
     slug,
     variant_parameters,
+    variants as ablation_variants,
     with_measured_effects,
     write_ablation,
 )
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     departures = read_departures(DEVIATIONS)
-    variants = [(d.name, [d]) for d in departures] + [(ALL_OF_THEM, departures)]
+    variants = ablation_variants(departures)
     if args.only:
         wanted = [w.strip() for w in args.only.split(";") if w.strip()]
         known = {name for name, _ in variants}

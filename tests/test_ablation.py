@@ -13,12 +13,14 @@ import pytest
 from epidiff.ablation import (
     ALL_OF_THEM,
     EFFECT_PREFIX,
+    Departure,
     ablation_table,
     affected_rows,
     read_ablation,
     read_departures,
     slug,
     variant_parameters,
+    variants,
     with_measured_effects,
     write_ablation,
 )
@@ -68,6 +70,30 @@ def test_variant_retrains_from_the_switched_stage_and_reuses_the_earlier_ones(ab
     assert params["05"]["matcher_ckpt"] == base["05"]["matcher_ckpt"]
     assert params["05"]["graph_ckpt"].startswith("outputs/ablation/x/04_train_graph_svd/")
     assert all(not str(v).startswith("outputs/ablation") for k, v in params["05"].items() if "cache" in k)
+
+
+def test_every_variant_builds_its_models_configuration(ablation_script):
+    """A paper value that does not work beside the suite's value of another switch is switched
+    together with it (DFM's softmax weights and its inlier loss), so no variant fails to build."""
+    from epidiff.config import from_dict
+    from epidiff.models.dfm import DFMConfig
+    from epidiff.models.dsac import DSACConfig
+    from epidiff.models.graph_svd import GraphSVDConfig
+
+    base = ablation_script.base_parameters("default")
+    deps = read_departures(ROOT / "docs" / "DEVIATIONS.md")
+    by_name = dict(variants(deps))
+    assert [d.name for d in by_name["DFM weights"]] == ["DFM weights", "DFM inlier loss"]
+    assert list(by_name)[-1] == ALL_OF_THEM and len(by_name[ALL_OF_THEM]) == len(deps)
+    for name, ds in by_name.items():
+        _, params = variant_parameters(base, ds, "outputs/default", "outputs/ablation/x")
+        p04 = params["04"]
+        for cls, values in ((DFMConfig, p04["dfm_model"]), (DSACConfig, p04["dsac_model"]),
+                            (GraphSVDConfig, p04["task"]["model"])):  # fmt: skip
+            from_dict(cls, values)  # a ConfigError names the variant's broken field
+    bad = [Departure("A", "04", ("a",), 0, 1, "(switched together with B)")]
+    with pytest.raises(ConfigError, match="'A' is switched together with \\['B'\\]: no such departure"):
+        variants(bad)
 
 
 def test_affected_rows():

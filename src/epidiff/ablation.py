@@ -48,6 +48,7 @@ __all__ = [
     "read_departures",
     "slug",
     "variant_parameters",
+    "variants",
     "with_measured_effects",
     "write_ablation",
 ]
@@ -70,7 +71,9 @@ class Departure:
         name: the departure; nb: the notebook whose parameter switches it (``"02"``);
         path: the key path inside that notebook's parameters; paper_value / default_value: as
         written in the table (YAML); note: the paper-value cell after its value (a size of an
-        excerpt profile, for instance).
+        excerpt profile, for instance); needs: the departures this one is switched together
+        with, named in that note as "switched together with A and B" (a paper value that does
+        not work beside the suite's value of another switch).
     """
 
     name: str
@@ -79,6 +82,12 @@ class Departure:
     paper_value: Any
     default_value: Any
     note: str = ""
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        """The names after "switched together with" in the note (up to ``)``, ``;`` or ``:``)."""
+        m = re.search(r"switched together with ([^);:]+)", self.note)
+        return tuple(n.strip() for n in m.group(1).split(" and ")) if m else ()
 
     @property
     def parameter(self) -> str:
@@ -134,6 +143,23 @@ def read_departures(path: str | Path) -> list[Departure]:
         note = row["paper value"].split("`", 2)[2].strip() if row["paper value"].count("`") >= 2 else ""
         out.append(Departure(row["departure"], nb, tuple(key.split(".")), paper, default, note.lstrip("` ")))
     return out
+
+
+def variants(departures: Sequence[Departure]) -> list[tuple[str, list[Departure]]]:
+    """The ablation's variants: each departure with those it is switched together with
+    (:attr:`Departure.needs`), then :data:`ALL_OF_THEM`.
+
+    Raises:
+        ConfigError: a departure needs one the table does not have (both named).
+    """
+    by_name = {d.name: d for d in departures}
+    out = []
+    for d in departures:
+        unknown = [n for n in d.needs if n not in by_name]
+        if unknown:
+            raise ConfigError(f"departure {d.name!r} is switched together with {unknown}: no such departure")
+        out.append((d.name, [d, *(by_name[n] for n in d.needs)]))
+    return out + [(ALL_OF_THEM, list(departures))]
 
 
 def slug(name: str) -> str:
