@@ -249,17 +249,20 @@ def compare_refiners(
         seed: the noise's seed.
         max_corr: the cut of the other matchers' matches (None: none).
     """
-    first, *rest = matchers
     kw = dict(noise_px=float(noise_px), seed=int(seed))
-    rows = refinement_per_pair(sequence, pairs, matchers[first], refiner(), **kw)
-    prior_summary = summarise_refinement(refinement_per_pair(sequence, pairs, matchers[first], prior(), **kw))
-    others = {}
-    for name in rest:
-        o_rows = refinement_per_pair(sequence, pairs, matchers[name], refiner(), **kw, max_corr=max_corr)
-        o_prior = summarise_refinement(
-            refinement_per_pair(sequence, pairs, matchers[name], prior(), **kw, max_corr=max_corr)
+    runs = {}  # name -> (the refiner's rows, the prior's summary)
+    for k, (name, matcher) in enumerate(matchers.items()):
+        cut = None if k == 0 else max_corr
+        rows = refinement_per_pair(sequence, pairs, matcher, refiner(), **kw, max_corr=cut)
+        runs[name] = (
+            rows,
+            summarise_refinement(refinement_per_pair(sequence, pairs, matcher, prior(), **kw, max_corr=cut)),
         )
-        others[name] = {**summarise_refinement(o_rows), "consensus": o_prior, "per_pair": _without_keypoints(o_rows)}
+    (first, (rows, prior_summary)), *rest = runs.items()
+    others = {
+        name: {**summarise_refinement(o_rows), "consensus": o_prior, "per_pair": _without_keypoints(o_rows)}
+        for name, (o_rows, o_prior) in rest
+    }
     return RefinerHeldOut(sequence, first, float(noise_px), rows, summarise_refinement(rows), prior_summary, others)
 
 
