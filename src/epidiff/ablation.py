@@ -61,6 +61,8 @@ STAGES = ("02", "03", "04", "05")
 ALL_OF_THEM = "all of them"
 #: The table's metrics (metrics.json keys of a notebook-05 row).
 METRICS = (RRE.key, RTE.key, ATE.key, SAMPSON.key, "failures")
+#: The metric columns of ``ablation.csv``: the base's and the variant's value of each metric.
+_METRIC_FIELDS = tuple(f"{m}{s}" for m in METRICS for s in ("_base", ""))
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,18 @@ def _code(cell: str, where: str) -> str:
     return cell.split("`")[1]
 
 
+def _table(text: str, where: str) -> tuple[str, list[str], range]:
+    """``text`` split at the departures heading: what precedes it (heading included), the lines
+    after it and the range of those that are the table (its first run of ``|`` lines)."""
+    head, sep, rest = text.partition(f"\n{DEPARTURES_HEADING}\n")
+    if not sep:
+        raise ConfigError(f"{where}: no section {DEPARTURES_HEADING!r}")
+    lines = rest.split("\n")
+    start = next((k for k, ln in enumerate(lines) if ln.startswith("|")), len(lines))
+    end = next((k for k in range(start, len(lines)) if not lines[k].startswith("|")), len(lines))
+    return head + sep, lines, range(start, end)
+
+
 def read_departures(path: str | Path) -> list[Departure]:
     """The rows of the table under :data:`DEPARTURES_HEADING` of ``docs/DEVIATIONS.md``.
 
@@ -114,15 +128,8 @@ def read_departures(path: str | Path) -> list[Departure]:
             value that is not YAML.
     """
     path = Path(path)
-    text = path.read_text()
-    if f"\n{DEPARTURES_HEADING}\n" not in text:
-        raise ConfigError(f"{path}: no section {DEPARTURES_HEADING!r}")
-    lines = text.split(f"\n{DEPARTURES_HEADING}\n", 1)[1].splitlines()
-    block = []
-    for ln in lines[next((k for k, ln in enumerate(lines) if ln.startswith("|")), len(lines)) :]:
-        if not ln.startswith("|"):
-            break
-        block.append(ln)
+    _, lines, table = _table(path.read_text(), str(path))
+    block = [lines[k] for k in table]
     if len(block) < 2 or _cells(block[0]) != _COLUMNS:
         raise ConfigError(f"{path}: the departures table must have the columns {_COLUMNS}")
     out = []
@@ -303,7 +310,7 @@ def write_ablation(records: Sequence[Mapping[str, Any]], stem: str | Path, capti
     """Write ``<stem>.csv`` (every field) and ``<stem>.md`` (base -> variant per metric)."""
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    fields = ["variant", "parameter", "evaluation", "row", *[f"{m}{s}" for m in METRICS for s in ("_base", "")]]
+    fields = ["variant", "parameter", "evaluation", "row", *_METRIC_FIELDS]
     with atomic_write(stem.with_suffix(".csv")) as fh:
         w = csv.DictWriter(fh, fieldnames=fields, lineterminator="\n")
         w.writeheader()
@@ -332,14 +339,10 @@ def read_ablation(path: str | Path) -> list[dict[str, Any]]:
         raise ConfigError(f"{path}: not found (run `make ablation` first)")
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
-    need = ["variant", "parameter", "evaluation", "row", *[f"{m}{s}" for m in METRICS for s in ("_base", "")]]
+    need = ["variant", "parameter", "evaluation", "row", *_METRIC_FIELDS]
     if rows and [k for k in need if k not in rows[0]]:
         raise ConfigError(f"{path}: expected the columns {need}")
-    num = {f"{m}{s}" for m in METRICS for s in ("_base", "")}
-    return [
-        {k: (_num(float(v)) if v not in ("", None) else math.nan) if k in num else v for k, v in r.items()}
-        for r in rows
-    ]
+    return [{k: (float(v) if v else math.nan) if k in _METRIC_FIELDS else v for k, v in r.items()} for r in rows]
 
 
 #: How a "measured effect" cell written from the ablation begins.
@@ -374,17 +377,10 @@ def with_measured_effects(text: str, records: Sequence[Mapping[str, Any]]) -> st
     hand before stays after "Earlier:", a bare "not measured" goes; a cell written from an
     earlier ablation that ``records`` no longer hold goes back to its hand-written part. Applying
     it twice gives the same text."""
-    head, sep, rest = text.partition(f"\n{DEPARTURES_HEADING}\n")
-    if not sep:
-        raise ConfigError(f"no section {DEPARTURES_HEADING!r}")
-    lines = rest.split("\n")
+    head, lines, table = _table(text, "with_measured_effects")
     col = _COLUMNS.index("measured effect")
-    for k, ln in enumerate(lines):
-        if not ln.startswith("|"):
-            if k and lines[k - 1].startswith("|"):
-                break
-            continue
-        cells = _cells(ln)
+    for k in table:
+        cells = _cells(lines[k])
         if len(cells) != len(_COLUMNS):
             continue
         effect, old = effect_text(records, cells[0]), cells[col]
@@ -395,4 +391,4 @@ def with_measured_effects(text: str, records: Sequence[Mapping[str, Any]]) -> st
         if new != cells[col]:
             cells[col] = new
             lines[k] = "| " + " | ".join(cells) + " |"
-    return head + sep + "\n".join(lines)
+    return head + "\n".join(lines)
